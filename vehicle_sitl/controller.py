@@ -1,0 +1,122 @@
+"""Underactuated nonlinear position controller for the ArDrone (Brandão et al., ref. [21]).
+
+Per active axis eta = a_d + k1 tanh(k2 e) + k3 tanh(k4 e'), with k3 = sqrt(4 k1) and
+k4 = sqrt(4 k1 k2) / k3; roll and pitch references come from the passive x/y dynamics,
+phi_d = atan2((eta_x sin psi - eta_y cos psi) cos theta, eta_z + g),
+theta_d = atan2(eta_x cos psi + eta_y sin psi, eta_z + g) (DESIGN §6).
+
+The firmware loops have unit DC gain, so the commands are the references scaled to [-1, 1]:
+Ud1 = phi_d/15deg, Ud2 = -theta_d/15deg, Ud3 = z' + eta_z/25.4 (the firmware vertical-speed
+bandwidth), Ud4 = -psi'_cmd/(100deg/s). Any axis may be position, velocity or acceleration
+controlled independently, as PX4's type_mask allows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .model import G, ArDroneParams, State
+
+VZ_LOOP_BANDWIDTH = 25.4  # 1/s, firmware vertical-speed loop (DESIGN §6)
+
+Axis3 = tuple[float | None, float | None, float | None]
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """What the vehicle is asked to fly, world ENU; None leaves a component uncontrolled.
+
+    An axis with a position tracks position (velocity and acceleration are feed-forward);
+    with only a velocity it tracks velocity; with only an acceleration it flies it open loop.
+    Without yaw or yaw rate the heading is held by commanding zero yaw rate.
+    """
+
+    position: Axis3 = (None, None, None)
+    velocity: Axis3 = (None, None, None)
+    acceleration: Axis3 = (None, None, None)
+    yaw: float | None = None
+    yaw_rate: float | None = None
+
+    def is_finite(self) -> bool:
+        """True when every given component is a finite number."""
+        vals = [*self.position, *self.velocity, *self.acceleration, self.yaw, self.yaw_rate]
+        return all(v is None or math.isfinite(v) for v in vals)
+
+
+@dataclass(frozen=True, slots=True)
+class AxisGains:
+    """k1 (saturation level of the proportional term) and k2 (its slope)."""
+
+    k1: float
+    k2: float
+
+    @property
+    def k3(self) -> float:
+        return math.sqrt(4.0 * self.k1)
+
+    @property
+    def k4(self) -> float:
+        return math.sqrt(4.0 * self.k1 * self.k2) / self.k3
+
+
+@dataclass(frozen=True, slots=True)
+class Gains:
+    """Default gains from DESIGN §6: x, y (0.5, 2); z (5, 2); yaw (1, 2.5)."""
+
+    x: AxisGains = AxisGains(0.5, 2.0)
+    y: AxisGains = AxisGains(0.5, 2.0)
+    z: AxisGains = AxisGains(5.0, 2.0)
+    psi: AxisGains = AxisGains(1.0, 2.5)
+
+
+DEFAULT_GAINS = Gains()
+
+
+def _axis_accel(g: AxisGains, pos: float, vel: float, sp_pos: float | None,
+                sp_vel: float | None, sp_acc: float | None) -> float:
+    """eta for one axis under PX4 semantics (position, velocity or acceleration control)."""
+    acc = sp_acc if sp_acc is not None else 0.0
+    if sp_pos is not None:
+        v_d = sp_vel if sp_vel is not None else 0.0
+        return acc + g.k1 * math.tanh(g.k2 * (sp_pos - pos)) + g.k3 * math.tanh(g.k4 * (v_d - vel))
+    if sp_vel is not None:
+        return acc + g.k3 * math.tanh(g.k4 * (sp_vel - vel))
+    return acc
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def control(s: State, sp: Setpoint, gains: Gains = DEFAULT_GAINS,
+            params: ArDroneParams | None = None) -> tuple[float, float, float, float]:
+    """The four ArDrone commands (Ud1..Ud4, each in [-1, 1]) that fly setpoint sp from state s."""
+    pp = params or _DEFAULT_PARAMS
+    px, py, pz = sp.position
+    vx, vy, vz = sp.velocity
+    ax, ay, az = sp.acceleration
+    eta_x = _axis_accel(gains.x, s.x, s.vx, px, vx, ax)
+    eta_y = _axis_accel(gains.y, s.y, s.vy, py, vy, ay)
+    eta_z = _axis_accel(gains.z, s.z, s.vz, pz, vz, az)
+    if pz is None and vz is not None and az is None:
+        vz_cmd = vz  # pure vertical-speed control is what the firmware loop does natively
+    else:
+        vz_cmd = s.vz + eta_z / VZ_LOOP_BANDWIDTH
+    spsi, cpsi = math.sin(s.psi), math.cos(s.psi)
+    lift = max(eta_z + G, 0.1 * G)  # never ask for a tilt past horizontal
+    phi_d = math.atan2((eta_x * spsi - eta_y * cpsi) * math.cos(s.theta), lift)
+    theta_d = math.atan2(eta_x * cpsi + eta_y * spsi, lift)
+    if sp.yaw is not None:
+        ff = sp.yaw_rate if sp.yaw_rate is not None else 0.0
+        yaw_rate_cmd = ff + gains.psi.k1 * math.tanh(gains.psi.k2 * _wrap(sp.yaw - s.psi))
+    elif sp.yaw_rate is not None:
+        yaw_rate_cmd = sp.yaw_rate
+    else:
+        yaw_rate_cmd = 0.0
+    clip = lambda u: min(1.0, max(-1.0, u))  # noqa: E731
+    return (clip(phi_d / pp.max_tilt), clip(-theta_d / pp.max_tilt),
+            clip(vz_cmd / pp.max_vz), clip(-yaw_rate_cmd / pp.max_yaw_rate))
+
+
+_DEFAULT_PARAMS = ArDroneParams()
