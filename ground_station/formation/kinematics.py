@@ -1,0 +1,344 @@
+"""Forward and inverse kinematics of the three-robot triangular formation (paper section IV-A).
+
+q  = [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F]   (centroid, ZYX Euler angles, shape S_F)
+ξ  = [x1 y1 z1 x2 y2 z2 x3 y3 z3]             (robot positions)
+World frame ENU, metres, radians.
+
+The inverse map (eq. 4) is the paper's. The forward map is NOT the paper's eq. (2), which is only
+right when two of the three angles are zero (DESIGN §5): it rebuilds the formation rotation from
+the triangle and extracts ZYX angles, so that forward(inverse(q)) = q exactly.
+
+Formation body frame (fixed by eq. 4): origin at the centroid, x axis toward robot 1, robot 2 on
+the +y side and robot 3 on the −y side, z = x × y. Hence z is along (ξ2 − ξ1) × (ξ3 − ξ1), i.e.
+robots 1→2→3 run counter-clockwise seen from +z.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+ANGLE_INDICES: tuple[int, int, int] = (3, 4, 5)
+"""Indices of φ_F, θ_F, ψ_F in q (the components wrapped by error())."""
+
+LOCK_TOLERANCE = 1e-12
+"""Rotation residual (Frobenius norm, ≈ rad) within which an Euler triple counts as exact.
+
+Near gimbal lock roll and yaw are separable only to ~1e-16/|cos θ|; a triple keeping φ = φ_near
+that reproduces the rotation within this tolerance is then preferred (see _euler_zyx)."""
+
+JACOBIAN_LOCK_TOLERANCE = 1e-9
+"""|cos θ_F| below which J(ξ) = ∂q/∂ξ is refused as singular."""
+
+DEGENERATE_TOLERANCE = 1e-9
+"""Relative size (distance / largest side, area / largest side²) below which a triangle is degenerate."""
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def wrap_angle(a: ArrayLike) -> FloatArray:
+    """Wrap angles to (−π, π]."""
+    a = np.asarray(a, dtype=float)
+    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    # np.mod can round up to exactly 2π, giving −π; move that to +π to keep the interval half-open.
+    return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
+
+
+def _as_vector(x: ArrayLike, n: int, name: str) -> FloatArray:
+    """Validated finite float copy of shape (n,)."""
+    try:
+        arr = np.array(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array of shape ({n},): {exc}") from exc
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values: {arr}")
+    return arr
+
+
+def _near_angles(near: ArrayLike | None) -> FloatArray | None:
+    """Angles [φ θ ψ] of a `near` argument given as a full q (9,) or as the angles alone (3,)."""
+    if near is None:
+        return None
+    arr = np.asarray(near, dtype=float)
+    if arr.shape == (9,):
+        arr = arr[3:6]
+    return _as_vector(arr, 3, "near (a q of shape (9,) or angles of shape (3,))")
+
+
+def _check_shape(p: float, q: float, beta: float) -> None:
+    if not p > 0.0:
+        raise ValueError(f"p_F = |R1R2| must be > 0, got {p}")
+    if not q > 0.0:
+        raise ValueError(f"q_F = |R1R3| must be > 0, got {q}")
+    if not 0.0 < beta < math.pi:
+        raise ValueError(f"beta_F (angle R2-R1-R3) must be in (0, pi), got {beta}")
+
+
+def _axes(phi: float, theta: float, psi: float) -> tuple[FloatArray, ...]:
+    """Rx, Ry, Rz and their derivatives with respect to their own angle."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
+    ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
+    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+    drx = np.array([[0.0, 0.0, 0.0], [0.0, -sf, -cf], [0.0, cf, -sf]])
+    dry = np.array([[-st, 0.0, ct], [0.0, 0.0, 0.0], [-ct, 0.0, -st]])
+    drz = np.array([[-sp, -cp, 0.0], [cp, -sp, 0.0], [0.0, 0.0, 0.0]])
+    return rx, ry, rz, drx, dry, drz
+
+
+def _rotation(phi: float, theta: float, psi: float) -> FloatArray:
+    """Rz(ψ)·Ry(θ)·Rx(φ) written out as under the paper's eq. (4) (unvalidated fast path)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array(
+        [
+            [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+            [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+            [-st, ct * sf, ct * cf],
+        ]
+    )
+
+
+def rotation_matrix(angles: ArrayLike) -> FloatArray:
+    """R = Rz(ψ)·Ry(θ)·Rx(φ) for angles [φ θ ψ] or a full q (the paper's 𝓡 under eq. 4)."""
+    a = np.asarray(angles, dtype=float)
+    if a.shape == (9,):
+        a = a[3:6]
+    a = _as_vector(a, 3, "angles")
+    return _rotation(*a)
+
+
+def shape_parameters(p: float, q: float, beta: float) -> tuple[float, float, float, float, float, float]:
+    """(r_F, h1, h2, h3, α1, α2) exactly as written under the paper's eq. (4).
+
+    Kept for reference and tests; inverse() uses the algebraically identical closed form in
+    _body_offsets, which avoids arccos (ill-conditioned for thin triangles)."""
+    _check_shape(p, q, beta)
+    r = math.sqrt(p * p + q * q - 2.0 * p * q * math.cos(beta))
+    h1 = math.sqrt(0.5 * (p * p + q * q - 0.5 * r * r))
+    h2 = math.sqrt(0.5 * (r * r + p * p - 0.5 * q * q))
+    h3 = math.sqrt(0.5 * (q * q + r * r - 0.5 * p * p))
+    c1 = (4.0 * (h1 * h1 + h2 * h2) - 9.0 * p * p) / (8.0 * h1 * h2)
+    c2 = (4.0 * (h1 * h1 + h3 * h3) - 9.0 * q * q) / (8.0 * h1 * h3)
+    a1 = math.acos(min(1.0, max(-1.0, c1)))
+    a2 = math.acos(min(1.0, max(-1.0, c2)))
+    return r, h1, h2, h3, a1, a2
+
+
+def _body_offsets(p: float, q: float, beta: float) -> tuple[FloatArray, FloatArray]:
+    """Robot offsets from the centroid in the formation frame (rows), and their shape derivatives.
+
+    Substituting the paper's r_F, h_i, α_i into eq. (4) gives, with m = 2h1 = √(p²+q²+2pq·cosβ):
+        b1 = [m², 0, 0] / 3m
+        b2 = [q² − 2p² − pq·cosβ,  3pq·sinβ, 0] / 3m     (= (2h2/3)[cos α1,  sin α1, 0])
+        b3 = [p² − 2q² − pq·cosβ, −3pq·sinβ, 0] / 3m     (= (2h3/3)[cos α2, −sin α2, 0])
+    which differentiates in closed form. Returns B (3 robots × 3) and dB (3 params p,q,β × 3 × 3).
+    """
+    c, s = math.cos(beta), math.sin(beta)
+    m2 = p * p + q * q + 2.0 * p * q * c
+    m = math.sqrt(m2)
+    den = 3.0 * m
+    num = np.array(
+        [
+            [m2, 0.0, 0.0],
+            [q * q - 2.0 * p * p - p * q * c, 3.0 * p * q * s, 0.0],
+            [p * p - 2.0 * q * q - p * q * c, -3.0 * p * q * s, 0.0],
+        ]
+    )
+    dnum = np.array(
+        [
+            [  # ∂/∂p
+                [2.0 * p + 2.0 * q * c, 0.0, 0.0],
+                [-4.0 * p - q * c, 3.0 * q * s, 0.0],
+                [2.0 * p - q * c, -3.0 * q * s, 0.0],
+            ],
+            [  # ∂/∂q
+                [2.0 * q + 2.0 * p * c, 0.0, 0.0],
+                [2.0 * q - p * c, 3.0 * p * s, 0.0],
+                [-4.0 * q - p * c, -3.0 * p * s, 0.0],
+            ],
+            [  # ∂/∂β
+                [-2.0 * p * q * s, 0.0, 0.0],
+                [p * q * s, 3.0 * p * q * c, 0.0],
+                [p * q * s, -3.0 * p * q * c, 0.0],
+            ],
+        ]
+    )
+    dm = np.array([(p + q * c) / m, (q + p * c) / m, -p * q * s / m])
+    b = num / den
+    db = dnum / den - b[None, :, :] * (3.0 * dm / den)[:, None, None]
+    return b, db
+
+
+# --------------------------------------------------------------------------------------------
+# inverse kinematics (eq. 4) and its Jacobian
+
+
+def inverse(q: ArrayLike) -> FloatArray:
+    """ξ = ik(q), paper eq. (4): ξ_i = [x_F y_F z_F] + R(φ,θ,ψ)·b_i(p,q,β)."""
+    qv = _as_vector(q, 9, "q")
+    _check_shape(*qv[6:9])
+    b, _ = _body_offsets(*qv[6:9])
+    return (qv[0:3] + b @ _rotation(*qv[3:6]).T).reshape(9)
+
+
+def jacobian_inverse(q: ArrayLike) -> FloatArray:
+    """J⁻¹(q) = ∂ξ/∂q (9×9), analytic; smooth everywhere, including gimbal lock.
+
+    Columns: ∂/∂centroid = I; ∂/∂angle = (∂R/∂angle)·b_i; ∂/∂shape = R·∂b_i/∂shape."""
+    qv = _as_vector(q, 9, "q")
+    _check_shape(*qv[6:9])
+    rx, ry, rz, drx, dry, drz = _axes(*qv[3:6])
+    rot = rz @ ry @ rx
+    d_rot = (rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx)  # ∂R/∂φ, ∂R/∂θ, ∂R/∂ψ
+    b, db = _body_offsets(*qv[6:9])
+    jac = np.zeros((9, 9))
+    for i in range(3):
+        rows = slice(3 * i, 3 * i + 3)
+        jac[rows, 0:3] = np.eye(3)
+        for k in range(3):
+            jac[rows, 3 + k] = d_rot[k] @ b[i]
+            jac[rows, 6 + k] = rot @ db[k, i]
+    return jac
+
+
+# --------------------------------------------------------------------------------------------
+# forward kinematics (exact inverse of eq. 4; replaces eq. 2, keeps eq. 3's definitions)
+
+
+def _euler_zyx(rot: FloatArray, near: FloatArray | None) -> FloatArray:
+    """ZYX angles [φ θ ψ] with Rz(ψ)Ry(θ)Rx(φ) = rot, in the branch nearest `near`.
+
+    Two triples give the same rotation: (φ, θ, ψ) and (φ+π, π−θ, ψ+π). Near gimbal lock only ψ∓φ is
+    observable, so a third candidate keeps φ = φ_near and solves θ, ψ exactly (DESIGN §5). Rule:
+    among the candidates that reproduce rot within LOCK_TOLERANCE (or the best one, if none does),
+    take the one nearest `near` (squared wrapped distance), each angle unwrapped to within π of
+    near's, so the output is continuous through θ = ±90°. At exact lock only the φ_near candidate
+    reproduces rot. Without `near`: principal branch, θ ∈ [−π/2, π/2], φ = 0 at gimbal lock.
+    """
+    cos_t = math.hypot(rot[0, 0], rot[1, 0])
+    theta0 = math.atan2(-rot[2, 0], cos_t)
+    phi0 = math.atan2(rot[2, 1], rot[2, 2])
+    psi0 = math.atan2(rot[1, 0], rot[0, 0])
+
+    def fixed_roll(phi: float) -> FloatArray:
+        # rot·Rx(φ)ᵀ = Rz(ψ)Ry(θ) = [[cψcθ, −sψ, cψsθ], [sψcθ, cψ, sψsθ], [−sθ, 0, cθ]]
+        c, s = math.cos(phi), math.sin(phi)
+        m = rot @ np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])  # rot·Rx(φ)ᵀ
+        theta = math.atan2(-m[2, 0], m[2, 2])
+        psi = math.atan2(-m[0, 1], m[1, 1])
+        return np.array([phi, theta, psi])
+
+    if near is None:
+        if cos_t < LOCK_TOLERANCE:
+            return wrap_angle(fixed_roll(0.0))
+        return np.array([phi0, theta0, psi0])
+
+    def residual(angles: FloatArray) -> float:
+        return float(np.linalg.norm(_rotation(*angles) - rot))
+
+    locked = fixed_roll(float(near[0]))
+    candidates = [
+        np.array([phi0, theta0, psi0]),
+        np.array([phi0 + math.pi, math.pi - theta0, psi0 + math.pi]),
+        locked,
+    ]
+    candidates = [near + wrap_angle(c - near) for c in candidates]
+    candidates[2][0] = near[0]
+    residuals = [residual(c) for c in candidates]
+    admissible = max(LOCK_TOLERANCE, min(residuals))
+    best = min(
+        (c for c, r in zip(candidates, residuals) if r <= admissible),
+        key=lambda a: float(np.sum((a - near) ** 2)),
+    )
+    return best
+
+
+def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
+    """q = fk(ξ), the exact inverse of inverse() (eq. 4); shape per eq. (3).
+
+    The paper's eq. (2) angles are wrong for combined rotations (DESIGN §5); here the rotation is
+    rebuilt from the triangle: x toward robot 1 from the centroid, z along (ξ2−ξ1)×(ξ3−ξ1)
+    (robot 2 on body +y, robot 3 on −y, as in eq. 4), y = z × x. `near` (a q, or its 3 angles)
+    picks the Euler branch and unwraps the angles to within π of it — pass the desired q_d.
+    β uses atan2(|u×v|, u·v), equal to eq. (3)'s arccos but accurate near 0 and π.
+    """
+    xv = _as_vector(xi, 9, "xi")
+    near_a = _near_angles(near)
+    pts = xv.reshape(3, 3)
+
+    dists = {(i, j): float(np.linalg.norm(pts[i] - pts[j])) for i, j in ((0, 1), (0, 2), (1, 2))}
+    scale = max(dists.values())
+    for (i, j), d in dists.items():
+        if d <= DEGENERATE_TOLERANCE * scale or scale == 0.0:
+            raise ValueError(f"degenerate formation: robots {i + 1} and {j + 1} coincide (distance {d:.3g} m)")
+    u = pts[1] - pts[0]
+    v = pts[2] - pts[0]
+    normal = np.cross(u, v)
+    n_norm = float(np.linalg.norm(normal))
+    if n_norm <= DEGENERATE_TOLERANCE * scale * scale:
+        raise ValueError(
+            f"degenerate formation: robots are collinear (triangle area {0.5 * n_norm:.3g} m²), "
+            "orientation undefined"
+        )
+
+    centroid = pts.mean(axis=0)
+    ez = normal / n_norm
+    ex = pts[0] - centroid
+    ex = ex - np.dot(ex, ez) * ez
+    ex = ex / np.linalg.norm(ex)
+    ey = np.cross(ez, ex)
+    rot = np.column_stack((ex, ey, ez))
+
+    angles = _euler_zyx(rot, near_a)
+    p_f = dists[(0, 1)]
+    q_f = dists[(0, 2)]
+    beta = math.atan2(n_norm, float(np.dot(u, v)))
+    return np.concatenate((centroid, angles, [p_f, q_f, beta]))
+
+
+def jacobian(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
+    """J(ξ) = ∂q/∂ξ (9×9), the inverse of J⁻¹(fk(ξ)); raises ValueError at gimbal lock.
+
+    `near` selects the Euler branch as in forward() (the θ column changes sign between branches)."""
+    qv = forward(xi, near=near)
+    if abs(math.cos(qv[4])) < JACOBIAN_LOCK_TOLERANCE:
+        raise ValueError(
+            f"J(xi) is singular at gimbal lock (theta_F = {qv[4]:.6f} rad, |cos theta| "
+            f"< {JACOBIAN_LOCK_TOLERANCE:g}): roll and yaw rates are not separable"
+        )
+    return np.linalg.inv(jacobian_inverse(qv))
+
+
+# --------------------------------------------------------------------------------------------
+# errors
+
+
+def error(q_d: ArrayLike, q: ArrayLike) -> FloatArray:
+    """q̃ = q_d − q (eq. 5's formation error) with φ, θ, ψ wrapped to (−π, π]; β is not wrapped."""
+    e = _as_vector(q_d, 9, "q_d") - _as_vector(q, 9, "q")
+    idx = list(ANGLE_INDICES)
+    e[idx] = wrap_angle(e[idx])
+    return e
+
+
+def rotation_error(q_d: ArrayLike, q: ArrayLike) -> float:
+    """Angle of R_dᵀR in [0, π] (reported as `rot`): well defined where Euler errors are not.
+
+    atan2(|vee(M − Mᵀ)|/2, (tr M − 1)/2) is accurate at small angles, unlike arccos of the trace,
+    and 5× faster than scipy's Rotation.from_matrix(M).magnitude(), which tests compare it with."""
+    m = rotation_matrix(q_d).T @ rotation_matrix(q)
+    sin_a = 0.5 * math.sqrt((m[2, 1] - m[1, 2]) ** 2 + (m[0, 2] - m[2, 0]) ** 2 + (m[1, 0] - m[0, 1]) ** 2)
+    cos_a = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)
+    return math.atan2(sin_a, cos_a)

@@ -1,0 +1,60 @@
+"""Environment layer: inter-vehicle separation (paper section III, DESIGN §5).
+
+Used on commanded positions (missions refused before take-off) and on measured positions.
+Robots are numbered from 1, as in the paper."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+class SeparationError(ValueError):
+    """Two vehicles closer than the safety radius; names the pair, distance and (if given) time."""
+
+    def __init__(self, pair: tuple[int, int], distance: float, radius: float, t: float | None = None) -> None:
+        self.pair = pair
+        self.distance = distance
+        self.radius = radius
+        self.t = t
+        when = "" if t is None else f" at t = {t:.3f} s"
+        super().__init__(
+            f"robots {pair[0]} and {pair[1]} are {distance:.3f} m apart{when}, "
+            f"closer than the safety radius {radius:.3f} m"
+        )
+
+
+def _positions(xi: ArrayLike) -> np.ndarray:
+    """(n, 3) positions from ξ = [x1 y1 z1 x2 ...] (flat, length 3n) or an (n, 3) array, n ≥ 2."""
+    arr = np.asarray(xi, dtype=float)
+    if arr.ndim == 1 and arr.size % 3 == 0:
+        arr = arr.reshape(-1, 3)
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < 2:
+        raise ValueError(f"xi must hold at least two 3-D positions (flat 3n or (n, 3)), got shape {np.shape(xi)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"xi contains non-finite values: {arr}")
+    return arr
+
+
+def min_separation(xi: ArrayLike) -> tuple[float, tuple[int, int]]:
+    """Smallest pairwise distance and its 1-based pair (i, j), i < j; first pair wins ties."""
+    pts = _positions(xi)
+    best = (math.inf, (0, 0))
+    for i in range(len(pts)):
+        for j in range(i + 1, len(pts)):
+            d = float(np.linalg.norm(pts[i] - pts[j]))
+            if d < best[0]:
+                best = (d, (i + 1, j + 1))
+    return best
+
+
+def check_separation(xi: ArrayLike, radius: float, t: float | None = None) -> tuple[float, tuple[int, int]]:
+    """Raise SeparationError if any two vehicles are closer than `radius` (m); else return min_separation."""
+    if not (math.isfinite(radius) and radius > 0.0):
+        raise ValueError(f"safety radius must be finite and > 0, got {radius}")
+    distance, pair = min_separation(xi)
+    if distance < radius:
+        raise SeparationError(pair, distance, radius, t)
+    return distance, pair

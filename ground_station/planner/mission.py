@@ -1,0 +1,360 @@
+"""Missions: TOML files giving the desired formation q_d(t) and how to fly it.
+
+A mission is refused at load time, before any vehicle arms, if anything in it is wrong: unknown
+keys (typos), wrong types, out-of-range values, or a shape that becomes invalid — or brings two
+vehicles closer than `min_separation_m` — at any time of the mission (DESIGN §5, environment
+layer). Every error is a `MissionError` naming the file, the field and the reason.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import math
+import operator
+import re
+import tomllib
+from collections.abc import Collection
+from dataclasses import dataclass
+from importlib import resources
+from importlib.resources.abc import Traversable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ground_station.planner.trajectory import (
+    SHAPE_VARIABLES,
+    VARIABLES,
+    FormationTrajectory,
+    Sinusoid,
+    TimeFunction,
+)
+
+CHECK_STEP_S = 0.01
+"""Sampling step of the whole-mission shape checks."""
+
+PX4_MIN_SETPOINT_RATE_HZ = 2.0
+"""PX4 leaves offboard mode when setpoints arrive slower than 2 Hz."""
+
+
+class MissionError(ValueError):
+    """A mission file is unusable; `str()` is "<file>: <field>: <reason>"."""
+
+    def __init__(self, source: str, field: str, reason: str) -> None:
+        self.source, self.field, self.reason = source, field, reason
+        super().__init__(f"{source}: {field}: {reason}" if field else f"{source}: {reason}")
+
+
+@dataclass(frozen=True, eq=False)
+class Gains:
+    """Control law gains of q̇_r = q̇_d + K1·tanh(K2·q̃) (eq. 5 with saturation), in VARIABLES order.
+
+    K1 is the largest correction rate (unit/s); K1·K2 the small-error gain (1/s).
+    """
+
+    k1: np.ndarray
+    k2: np.ndarray
+
+
+@dataclass(frozen=True)
+class Landing:
+    """How the formation comes down after `duration_s`."""
+
+    descend_speed_m_s: float
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Geodetic position of the ENU origin, for real flights (WGS-84, degrees and metres AMSL)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class Mission:
+    """A validated mission. q_d is valid on [0, duration_s]; see `desired` for outside it."""
+
+    name: str
+    description: str
+    source: str
+    duration_s: float
+    formation: FormationTrajectory
+    gains: Gains
+    takeoff_altitude_m: float
+    assembly_s: float
+    landing: Landing
+    min_separation_m: float
+    transient_s: float
+    control_rate_hz: float = 50.0
+    setpoint_rate_hz: float = 50.0
+    paper_peak_error_m: dict[str, float] = dataclasses.field(default_factory=dict)
+    origin: Origin | None = None
+
+    def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, q̇_d, q̈_d), each (9,), at mission time t seconds (see `desired_many`)."""
+        q, dq, ddq = self.desired_many(np.array([t], dtype=float))
+        return q[0], dq[0], ddq[0]
+
+    def desired_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, q̇_d, q̈_d), each (N, 9), at times ts (N,) seconds.
+
+        Outside [0, duration_s] the pose is held at the nearest end with zero rates, so a late or
+        early tick never commands a shape the load-time checks did not see.
+        """
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        q, dq, ddq = self.formation.evaluate(np.clip(ts, 0.0, self.duration_s))
+        inside = ((ts >= 0.0) & (ts <= self.duration_s))[:, None]
+        return q, dq * inside, ddq * inside
+
+
+def _missions_dir() -> Traversable:
+    return resources.files("ground_station").joinpath("missions")
+
+
+def shipped_missions() -> list[str]:
+    """Names of the missions shipped in ground_station/missions/, sorted."""
+    return sorted(p.name[:-5] for p in _missions_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def load_mission(name_or_path: str | Path) -> Mission:
+    """Load and validate a mission: a shipped name ("line-pitch") or a path.
+
+    A `Path`, or a string ending in ".toml" or containing a path separator, is a path; any other
+    string is a shipped mission name.
+    """
+    s = str(name_or_path)
+    if isinstance(name_or_path, Path) or s.endswith(".toml") or "/" in s or "\\" in s:
+        path = Path(name_or_path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise MissionError(str(path), "", f"cannot read file: {e.strerror or e}") from None
+        return parse_mission(text, source=str(path), default_name=path.stem)
+    if s not in shipped_missions():
+        raise MissionError(s, "", f"no shipped mission named {s!r}; shipped: "
+                           + ", ".join(shipped_missions()))
+    res = _missions_dir().joinpath(f"{s}.toml")
+    return parse_mission(res.read_text(encoding="utf-8"), source=str(res), default_name=s)
+
+
+def parse_mission(text: str, source: str, default_name: str) -> Mission:
+    """Validate TOML text into a Mission; `source` names the file in errors."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = re.search(r"\s*\(at line (\d+), column (\d+)\)", str(e))
+        where = f"line {m[1]}, column {m[2]}" if m else ""
+        reason = str(e)[: m.start()] if m else str(e)
+        raise MissionError(source, where, f"malformed TOML: {reason}") from None
+    return _Parser(source).mission(doc, default_name)
+
+
+_TOP_KEYS = {
+    "name", "description", "duration_s", "takeoff_altitude_m", "assembly_s", "transient_s",
+    "min_separation_m", "control_rate_hz", "setpoint_rate_hz", "gains", "landing",
+    "paper_peak_error_m", "origin", "formation",
+}
+
+_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+           ast.Div: operator.truediv}
+_UNOPS = {ast.USub: operator.neg, ast.UAdd: operator.pos}
+
+
+def _safe_expr(text: str) -> float:
+    """Value of an arithmetic expression of numbers and `pi` (+ - * / and parentheses).
+
+    Lets mission files say omega = "0.03*pi" like the paper, without eval.
+    """
+    def walk(node: ast.AST) -> float:
+        if isinstance(node, ast.Expression):
+            return walk(node.body)
+        if isinstance(node, ast.Constant) and type(node.value) in (int, float):
+            return float(node.value)
+        if isinstance(node, ast.Name) and node.id == "pi":
+            return math.pi
+        if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
+            return _BINOPS[type(node.op)](walk(node.left), walk(node.right))
+        if isinstance(node, ast.UnaryOp) and type(node.op) in _UNOPS:
+            return _UNOPS[type(node.op)](walk(node.operand))
+        raise ValueError
+    if len(text) > 100:
+        raise ValueError
+    return walk(ast.parse(text, mode="eval"))
+
+
+class _Parser:
+    """Walks the TOML document; each method checks one part and names its dotted path."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, path: str, reason: str) -> MissionError:
+        return MissionError(self.source, path, reason)
+
+    def table(self, value: Any, path: str, allowed: Collection[str],
+              required: Collection[str] = ()) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a table, got {_type_name(value)}")
+        for key in value:
+            if key not in allowed:
+                raise self.fail(_join(path, key), "unknown key; allowed: "
+                                + ", ".join(sorted(allowed)))
+        for key in sorted(required):
+            if key not in value:
+                raise self.fail(_join(path, key), "missing required field")
+        return value
+
+    def number(self, value: Any, path: str, *, expr: bool = False) -> float:
+        if isinstance(value, str) and expr:
+            try:
+                x = _safe_expr(value)
+            except (ValueError, SyntaxError, ZeroDivisionError):
+                raise self.fail(path, f"expected a number or an expression of numbers and pi "
+                                      f"(+ - * /), got {value!r}") from None
+        elif type(value) in (int, float):
+            x = float(value)
+        else:
+            raise self.fail(path, f"expected a number, got {_type_name(value)}")
+        if not math.isfinite(x):
+            raise self.fail(path, f"must be finite, got {x}")
+        return x
+
+    def positive(self, value: Any, path: str) -> float:
+        x = self.number(value, path)
+        if x <= 0:
+            raise self.fail(path, f"must be > 0, got {x}")
+        return x
+
+    def string(self, value: Any, path: str) -> str:
+        if not isinstance(value, str):
+            raise self.fail(path, f"expected a string, got {_type_name(value)}")
+        return value
+
+    def mission(self, doc: dict[str, Any], default_name: str) -> Mission:
+        required = {"duration_s", "takeoff_altitude_m", "assembly_s", "transient_s",
+                    "min_separation_m", "gains", "landing", "formation"}
+        self.table(doc, "", _TOP_KEYS, required)
+        duration = self.positive(doc["duration_s"], "duration_s")
+        assembly = self.number(doc["assembly_s"], "assembly_s")
+        if assembly < 0:
+            raise self.fail("assembly_s", f"must be >= 0 (0: no assembly phase), got {assembly}")
+        transient = self.number(doc["transient_s"], "transient_s")
+        if not 0 <= transient < duration:
+            raise self.fail("transient_s", f"must be in [0, duration_s = {duration}), "
+                                           f"got {transient}")
+        rates: dict[str, float] = {}
+        for key in ("control_rate_hz", "setpoint_rate_hz"):
+            rates[key] = self.positive(doc.get(key, 50.0), key)
+        if rates["setpoint_rate_hz"] <= PX4_MIN_SETPOINT_RATE_HZ:
+            raise self.fail("setpoint_rate_hz", f"must be > {PX4_MIN_SETPOINT_RATE_HZ} Hz "
+                            f"(PX4 leaves offboard below it), got {rates['setpoint_rate_hz']}")
+        min_sep = self.positive(doc["min_separation_m"], "min_separation_m")
+        formation = self.formation(doc["formation"])
+        mission = Mission(
+            name=self.string(doc.get("name", default_name), "name"),
+            description=self.string(doc.get("description", ""), "description"),
+            source=self.source,
+            duration_s=duration,
+            formation=formation,
+            gains=self.gains(doc["gains"]),
+            takeoff_altitude_m=self.positive(doc["takeoff_altitude_m"], "takeoff_altitude_m"),
+            assembly_s=assembly,
+            landing=self.landing(doc["landing"]),
+            min_separation_m=min_sep,
+            transient_s=transient,
+            paper_peak_error_m=self.bounds(doc.get("paper_peak_error_m", {})),
+            origin=self.origin(doc["origin"]) if "origin" in doc else None,
+            **rates,
+        )
+        self.check_shape(mission)
+        return mission
+
+    def gains(self, value: Any) -> Gains:
+        g = self.table(value, "gains", {"k1", "k2"}, {"k1", "k2"})
+        return Gains(k1=self.gain_vector(g["k1"], "gains.k1"),
+                     k2=self.gain_vector(g["k2"], "gains.k2"))
+
+    def gain_vector(self, value: Any, path: str) -> np.ndarray:
+        if isinstance(value, dict):
+            t = self.table(value, path, set(VARIABLES), set(VARIABLES))
+            k = np.array([self.positive(t[v], _join(path, v)) for v in VARIABLES])
+        else:
+            k = np.full(len(VARIABLES), self.positive(value, path))
+        k.flags.writeable = False
+        return k
+
+    def landing(self, value: Any) -> Landing:
+        t = self.table(value, "landing", {"descend_speed_m_s"}, {"descend_speed_m_s"})
+        return Landing(self.positive(t["descend_speed_m_s"], "landing.descend_speed_m_s"))
+
+    def bounds(self, value: Any) -> dict[str, float]:
+        t = self.table(value, "paper_peak_error_m", set(VARIABLES))
+        return {v: self.positive(x, _join("paper_peak_error_m", v)) for v, x in t.items()}
+
+    def origin(self, value: Any) -> Origin:
+        keys = {"lat_deg", "lon_deg", "alt_m"}
+        t = self.table(value, "origin", keys, keys)
+        lat = self.number(t["lat_deg"], "origin.lat_deg")
+        lon = self.number(t["lon_deg"], "origin.lon_deg")
+        if not -90 <= lat <= 90:
+            raise self.fail("origin.lat_deg", f"must be in [-90, 90], got {lat}")
+        if not -180 <= lon <= 180:
+            raise self.fail("origin.lon_deg", f"must be in [-180, 180], got {lon}")
+        return Origin(lat, lon, self.number(t["alt_m"], "origin.alt_m"))
+
+    def formation(self, value: Any) -> FormationTrajectory:
+        t = self.table(value, "formation", set(VARIABLES), set(SHAPE_VARIABLES))
+        return FormationTrajectory({v: self.time_function(t[v], f"formation.{v}") for v in t})
+
+    def time_function(self, value: Any, path: str) -> TimeFunction:
+        t = self.table(value, path, {"offset", "rate", "sin"})
+        sins = t.get("sin", [])
+        if not isinstance(sins, list):
+            raise self.fail(_join(path, "sin"), f"expected an array of tables "
+                                                f"{{amplitude, omega, phase}}, got {_type_name(sins)}")
+        return TimeFunction(
+            offset=self.number(t.get("offset", 0.0), _join(path, "offset"), expr=True),
+            rate=self.number(t.get("rate", 0.0), _join(path, "rate"), expr=True),
+            sinusoids=tuple(self.sinusoid(s, f"{path}.sin[{i}]") for i, s in enumerate(sins)),
+        )
+
+    def sinusoid(self, value: Any, path: str) -> Sinusoid:
+        t = self.table(value, path, {"amplitude", "omega", "phase"}, {"amplitude", "omega"})
+        return Sinusoid(*(self.number(t.get(k, 0.0), _join(path, k), expr=True)
+                          for k in ("amplitude", "omega", "phase")))
+
+    def check_shape(self, m: Mission) -> None:
+        """p_F, q_F > 0, β_F in (0, π) and all three sides >= min_separation_m, densely sampled."""
+        ts = np.append(np.arange(0.0, m.duration_s, CHECK_STEP_S), m.duration_s)
+        q, _, _ = m.formation.evaluate(ts)
+        p, qq, beta = (q[:, VARIABLES.index(v)] for v in SHAPE_VARIABLES)
+        for name, bad, what in (
+            ("p_F", p <= 0, lambda i: f"p_F = {p[i]:.4g} m <= 0"),
+            ("q_F", qq <= 0, lambda i: f"q_F = {qq[i]:.4g} m <= 0"),
+            ("beta_F", (beta <= 0) | (beta >= math.pi),
+             lambda i: f"beta_F = {beta[i]:.4g} rad is outside (0, pi)"),
+        ):
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise self.fail(f"formation.{name}", f"{what(i)} at t = {ts[i]:.2f} s")
+        # Eq. 3: p_F = |ξ1 − ξ2|, q_F = |ξ1 − ξ3|, r_F = |ξ2 − ξ3| (law of cosines).
+        r = np.sqrt(np.maximum(p**2 + qq**2 - 2 * p * qq * np.cos(beta), 0.0))
+        for side, pair in ((p, "1 and 2"), (qq, "1 and 3"), (r, "2 and 3")):
+            bad = side < m.min_separation_m
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise self.fail("formation", f"vehicles {pair} are {side[i]:.3f} m apart at "
+                                f"t = {ts[i]:.2f} s, closer than min_separation_m = "
+                                f"{m.min_separation_m} m")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _type_name(value: Any) -> str:
+    return {bool: "boolean", str: "string", int: "integer", float: "float", list: "array",
+            dict: "table"}.get(type(value), type(value).__name__)
