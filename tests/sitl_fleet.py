@@ -1,0 +1,173 @@
+"""Test helpers: start real `mlcs sitl` processes on free loopback ports, talk to them with pymavlink."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+HOST = "127.0.0.1"
+LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
+
+
+def _ports_free(ports: list[int]) -> bool:
+    socks = []
+    try:
+        for p in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind((HOST, p))
+        return True
+    except OSError:
+        return False
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class Fleet:
+    """N SITL vehicles started by one `python -m vehicle_sitl --count N` (or --instance) process."""
+
+    count: int
+    speed_factor: float = 1.0
+    extra: list[str] = field(default_factory=list)
+    base: int = 0
+    proc: subprocess.Popen | None = None
+    lines: list[str] = field(default_factory=list)
+
+    def api_port(self, i: int) -> int:          # the vehicle binds this
+        return self.base + i
+
+    def api_remote_port(self, i: int) -> int:   # a client listens here (PX4's 14540+i)
+        return self.base + 100 + i
+
+    def gcs_port(self, i: int) -> int:
+        return self.base + 200 + i
+
+    @property
+    def gcs_remote_port(self) -> int:          # PX4's 14550
+        return self.base + 300
+
+    def start(self, timeout: float = 15.0) -> "Fleet":
+        for _ in range(50):
+            self.base = random.randrange(20000, 60000, 10)
+            ports = [self.api_port(i) for i in range(self.count)] + \
+                    [self.api_remote_port(i) for i in range(self.count)] + \
+                    [self.gcs_port(i) for i in range(self.count)] + [self.gcs_remote_port]
+            if _ports_free(ports):
+                break
+        args = [sys.executable, "-m", "vehicle_sitl",
+                *(["--count", str(self.count)] if self.count > 1 else ["--instance", "0"]),
+                "--api-port", str(self.api_port(0)), "--api-remote-port", str(self.api_remote_port(0)),
+                "--gcs-port", str(self.gcs_port(0)), "--gcs-remote-port", str(self.gcs_remote_port),
+                "--speed-factor", str(self.speed_factor), *self.extra]
+        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        threading.Thread(target=self._drain, daemon=True).start()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if sum("API udp" in ln for ln in self.lines) >= self.count:
+                return self
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"SITL did not start: {''.join(self.lines)}")
+
+    def _drain(self) -> None:
+        assert self.proc is not None and self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        return self.proc.returncode
+
+    def client(self, i: int = 0, gcs: bool = False) -> "MavClient":
+        port = self.gcs_remote_port if gcs else self.api_remote_port(i)
+        return MavClient(port, sysid=i + 1)
+
+
+class MavClient:
+    """A pymavlink ground station on one port: commands with ACK matching, fresh telemetry."""
+
+    def __init__(self, port: int, sysid: int = 1, source_system: int = 245) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:{HOST}:{port}", source_system=source_system,
+                                               source_component=190)
+        self.sysid = sysid
+        self.last: dict[str, object] = {}
+
+    def close(self) -> None:
+        self.conn.close()
+
+    @property
+    def mav(self):
+        return self.conn.mav
+
+    def _pump(self, timeout: float):
+        m = self.conn.recv_match(blocking=True, timeout=timeout)
+        if m is not None and m.get_srcSystem() == self.sysid:
+            self.last[m.get_type()] = m
+            return m
+        return None
+
+    def wait(self, kind: str, cond=lambda m: True, timeout: float = 5.0):
+        """The next message of this type from our vehicle that satisfies cond (or None)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = self._pump(0.1)
+            if m is not None and m.get_type() == kind and cond(m):
+                return m
+        return None
+
+    def fresh(self, kind: str, timeout: float = 3.0):
+        """A message of this type sent after now (drains what was queued)."""
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+        return self.wait(kind, timeout=timeout)
+
+    def command(self, cmd: int, *params: float, timeout: float = 3.0, target: int | None = None) -> int | None:
+        """Send COMMAND_LONG, return the MAV_RESULT of its ACK (None if none came)."""
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.mav.command_long_send(self.sysid if target is None else target, 1, cmd, 0, *p)
+        ack = self.wait("COMMAND_ACK", lambda a: a.command == cmd, timeout)
+        return None if ack is None else ack.result
+
+    def set_mode(self, main: int, sub: int = 0) -> int | None:
+        return self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+
+    def setpoint(self, n=0.0, e=0.0, d=0.0, vn=0.0, ve=0.0, vd=0.0, mask=0b110111111000, yaw=0.0,
+                 frame=LOCAL_NED) -> None:
+        self.mav.set_position_target_local_ned_send(0, self.sysid, 1, frame, mask, n, e, d, vn, ve, vd,
+                                                    0, 0, 0, yaw, 0)
+
+    def custom_mode(self, timeout: float = 3.0) -> int | None:
+        hb = self.fresh("HEARTBEAT", timeout)
+        return None if hb is None else hb.custom_mode
+
+    def armed(self, timeout: float = 3.0) -> bool | None:
+        hb = self.fresh("HEARTBEAT", timeout)
+        return None if hb is None else bool(hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def wait_healthy(self, timeout: float = 10.0) -> bool:
+        m = self.wait("SYS_STATUS", lambda s: s.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
+                      timeout)
+        return m is not None

@@ -1,0 +1,147 @@
+"""One SITL vehicle process: the simulation loop that ties clock, vehicle, autopilot and links.
+
+Single-threaded on purpose: physics, autopilot and MAVLink I/O interleave in one loop, so
+every message is handled at a well-defined simulation time and nothing races.
+"""
+
+from __future__ import annotations
+
+import select
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mav
+
+from .autopilot import Autopilot, Home
+from .clock import SimClock
+from .link import UdpLink
+from .model import ArDroneParams, State, Wind, with_drag
+from .params import Params
+from .streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetry
+from .vehicle import SimVehicle
+
+AUTOPILOT_EVERY = 4          # physics steps per autopilot update (50 Hz at 200 Hz physics)
+MAX_CATCHUP_STEPS = 40       # at most this many steps before servicing the sockets again
+RESYNC_LAG_S = 0.25          # further behind than this, simulation time slows instead
+
+
+@dataclass
+class VehicleConfig:
+    """Everything one vehicle process needs; ports already include the instance offset."""
+
+    instance: int
+    home: Home
+    yaw_enu: float = 1.5707963267948966   # facing north, like PX4 SITL
+    speed_factor: float = 1.0
+    host: str = "127.0.0.1"
+    api_port: int = 14580
+    api_remote_port: int = 14540
+    gcs_port: int = 18570
+    gcs_remote_port: int = 14550
+    wind_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_sigma: float = 0.0
+    seed: int = 0
+    drag: float = 0.0
+    params_file: Path | None = None
+    signing_key: bytes | None = None
+
+    @property
+    def sysid(self) -> int:
+        return self.instance + 1
+
+
+class VehicleProcess:
+    """Builds the vehicle and its links from a config and runs the loop until told to stop."""
+
+    def __init__(self, cfg: VehicleConfig) -> None:
+        self.cfg = cfg
+        params = Params(cfg.sysid)
+        if cfg.params_file is not None:
+            params.load_file(cfg.params_file)
+        model = with_drag(ArDroneParams(), cfg.drag)
+        self.vehicle = SimVehicle(state=State(psi=cfg.yaw_enu), params=model,
+                                  wind=Wind(mean=cfg.wind_mean, gust_sigma=cfg.gust_sigma, seed=cfg.seed))
+        self.autopilot = Autopilot(self.vehicle, params, cfg.home, cfg.sysid)
+        self.telemetry = Telemetry(self.autopilot)
+        self.autopilot.telemetry = self.telemetry
+        self.api = UdpLink("api", (cfg.host, cfg.api_port), (cfg.host, cfg.api_remote_port),
+                           cfg.sysid, signing_key=cfg.signing_key)
+        self.gcs = UdpLink("gcs", (cfg.host, cfg.gcs_port), (cfg.host, cfg.gcs_remote_port),
+                           cfg.sysid, signing_key=cfg.signing_key)
+        self.links = [(self.api, StreamSchedule(self.telemetry, ONBOARD_RATES_HZ)),
+                      (self.gcs, StreamSchedule(self.telemetry, NORMAL_RATES_HZ))]
+        self.clock = SimClock(cfg.speed_factor)
+        self._steps = 0
+
+    def banner(self) -> str:
+        c, h = self.cfg, self.cfg.home
+        return (f"vehicle {c.sysid}: API udp {c.host}:{c.api_port} -> {c.api_remote_port}, "
+                f"GCS {c.gcs_port} -> {c.gcs_remote_port}, home {h.lat_deg:.7f},{h.lon_deg:.7f},"
+                f"{h.alt_m:.2f}, speed x{c.speed_factor:g}")
+
+    def _step(self) -> None:
+        v, ap = self.vehicle, self.autopilot
+        v.step()
+        self._steps += 1
+        if self._steps % AUTOPILOT_EVERY == 0:
+            ap.update()
+        if ap.changed:
+            ap.changed = False
+            hb = self.telemetry.heartbeat()
+            for link, _ in self.links:
+                link.send(hb)
+        while ap.statustexts:
+            severity, text = ap.statustexts.pop(0)
+            msg = mav.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+            for link, _ in self.links:
+                link.send(msg)
+        for link, streams in self.links:
+            for msg in streams.due(v.time):
+                link.send(msg)
+
+    def _service(self, timeout: float) -> None:
+        ready, _, _ = select.select([link for link, _ in self.links], [], [], max(0.0, timeout))
+        for link, streams in self.links:
+            if link not in ready:
+                continue
+            for msg, _addr in link.receive():
+                for reply in self.autopilot.handle(msg, streams):
+                    link.send(reply)
+
+    def run(self, should_stop: Callable[[], bool], max_sim_time: float | None = None) -> None:
+        """Run until should_stop() is true (checked at least every few ms of wall time)."""
+        dt = self.vehicle.rates.physics_dt
+        clock = self.clock
+        while not should_stop():
+            n = 0
+            while n < MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time + dt) >= 0.0:
+                self._step()
+                n += 1
+            if n == MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time) > RESYNC_LAG_S:
+                clock.resync(self.vehicle.time)
+            if max_sim_time is not None and self.vehicle.time >= max_sim_time:
+                break
+            wait = clock.wall_deadline(self.vehicle.time + dt) - time.monotonic()
+            self._service(min(wait, 0.05))
+
+    def close(self) -> None:
+        for link, _ in self.links:
+            link.close()
+
+    def report(self) -> str:
+        c = self.autopilot.counters
+        a, g = self.api.stats, self.gcs.stats
+        rtf = self.vehicle.time / max(self.clock.elapsed_wall(), 1e-9)
+        return (f"vehicle {self.cfg.sysid}: sim {self.vehicle.time:.1f} s at x{rtf:.2f} real time; "
+                f"rx api {a.rx_messages} ok/{a.rx_bad} bad/{a.rx_unsigned_dropped} unsigned, "
+                f"gcs {g.rx_messages} ok/{g.rx_bad} bad/{g.rx_unsigned_dropped} unsigned; "
+                f"setpoints rejected {c.setpoints_rejected} {c.setpoint_reasons or ''}, "
+                f"wrong target {c.wrong_target}, unknown {c.unknown_messages}, "
+                f"commands refused {c.commands_refused}")
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)

@@ -1,0 +1,235 @@
+"""Telemetry the vehicle streams, built from its state in PX4's frames and units.
+
+Rates per link follow PX4's mavlink modes: the API/offboard link gets position and attitude at
+50 Hz ("onboard"), the GCS link the lighter "normal" set. SET_MESSAGE_INTERVAL changes a rate
+on the link it arrived on. Every time field is simulation time since boot.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mav
+from scipy.spatial.transform import Rotation
+
+from bridge.frames import enu_to_ned, yaw_enu_to_ned
+from .autopilot import Autopilot
+
+ONBOARD_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 50.0,
+    "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 50.0, "GLOBAL_POSITION_INT": 50.0,
+    "POSITION_TARGET_LOCAL_NED": 10.0, "ALTITUDE": 10.0, "BATTERY_STATUS": 1.0,
+    "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0,
+}
+NORMAL_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 20.0,
+    "ATTITUDE_QUATERNION": 10.0, "LOCAL_POSITION_NED": 10.0, "GLOBAL_POSITION_INT": 5.0,
+    "POSITION_TARGET_LOCAL_NED": 2.0, "ALTITUDE": 1.0, "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0, "VFR_HUD": 4.0,
+}
+MAX_RATE_HZ = 250.0
+
+# SYS_STATUS sensor bits PX4 reports for a healthy multicopter
+_S = mav
+SENSORS = (_S.MAV_SYS_STATUS_SENSOR_3D_GYRO | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+           | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | _S.MAV_SYS_STATUS_SENSOR_GPS
+           | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+           | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+           | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+           | _S.MAV_SYS_STATUS_AHRS | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_PREARM_CHECK)
+ENDURANCE_S = 900.0   # battery empties after this much armed time
+
+
+class Telemetry:
+    """Builds every message the vehicle streams, by MAVLink message id."""
+
+    def __init__(self, autopilot: Autopilot) -> None:
+        self.ap = autopilot
+        self._builders: dict[int, Callable[[], mav.MAVLink_message]] = {
+            mav.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mav.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
+            mav.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
+            mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion,
+            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned,
+            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
+            mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self.position_target_local_ned,
+            mav.MAVLINK_MSG_ID_ALTITUDE: self.altitude,
+            mav.MAVLINK_MSG_ID_BATTERY_STATUS: self.battery_status,
+            mav.MAVLINK_MSG_ID_HOME_POSITION: autopilot.home_position,
+            mav.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_raw_int,
+            mav.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
+            mav.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
+        }
+        self._armed_time = 0.0
+        self._last_t = 0.0
+
+    def can_build(self, msg_id: int) -> bool:
+        return msg_id in self._builders
+
+    def build(self, msg_id: int) -> mav.MAVLink_message:
+        return self._builders[msg_id]()
+
+    @property
+    def _boot_ms(self) -> int:
+        return int(self.ap.now * 1000) & 0xFFFFFFFF
+
+    def heartbeat(self) -> mav.MAVLink_heartbeat_message:
+        ap = self.ap
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED \
+            | mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
+        if ap.armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mav.MAV_STATE_ACTIVE if ap.armed else mav.MAV_STATE_STANDBY
+        return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                                             ap.mode.custom_mode, status, 3)
+
+    def _battery_fraction(self) -> float:
+        dt = self.ap.now - self._last_t
+        self._last_t = self.ap.now
+        if self.ap.armed and dt > 0:
+            self._armed_time += dt
+        return max(0.0, 1.0 - self._armed_time / ENDURANCE_S)
+
+    def sys_status(self) -> mav.MAVLink_sys_status_message:
+        health = SENSORS if self.ap.healthy else SENSORS & ~(mav.MAV_SYS_STATUS_PREARM_CHECK | mav.MAV_SYS_STATUS_SENSOR_GPS)
+        frac = self._battery_fraction()
+        volts = 10.5 + 2.1 * frac
+        return mav.MAVLink_sys_status_message(SENSORS, SENSORS, health, 100, int(volts * 1000),
+                                              500 if self.ap.armed else 10, int(round(frac * 100)),
+                                              0, 0, 0, 0, 0, 0)
+
+    def extended_sys_state(self) -> mav.MAVLink_extended_sys_state_message:
+        return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, self.ap.landed_state())
+
+    def _attitude_ned(self) -> tuple[float, float, float, float, float, float]:
+        """Roll, pitch, yaw and body rates in NED/FRD (ENU/FLU: pitch and yaw flip)."""
+        s = self.ap.vehicle.state
+        return s.phi, -s.theta, yaw_enu_to_ned(s.psi), s.p, -s.q, -s.r
+
+    def attitude(self) -> mav.MAVLink_attitude_message:
+        r, p, y, rr, pr, yr = self._attitude_ned()
+        return mav.MAVLink_attitude_message(self._boot_ms, r, p, y, rr, pr, yr)
+
+    def attitude_quaternion(self) -> mav.MAVLink_attitude_quaternion_message:
+        r, p, y, rr, pr, yr = self._attitude_ned()
+        qx, qy, qz, qw = Rotation.from_euler("ZYX", [y, p, r]).as_quat()
+        return mav.MAVLink_attitude_quaternion_message(self._boot_ms, qw, qx, qy, qz, rr, pr, yr, [0.0] * 4)
+
+    def local_position_ned(self) -> mav.MAVLink_local_position_ned_message:
+        s = self.ap.vehicle.state
+        n, e, d = enu_to_ned(s.x, s.y, s.z)
+        vn, ve, vd = enu_to_ned(s.vx, s.vy, s.vz)
+        return mav.MAVLink_local_position_ned_message(self._boot_ms, n, e, d, vn, ve, vd)
+
+    def global_position_int(self) -> mav.MAVLink_global_position_int_message:
+        s = self.ap.vehicle.state
+        lat, lon, alt = self.ap.geodetic()
+        vn, ve, vd = enu_to_ned(s.vx, s.vy, s.vz)
+        hdg = int(round(math.degrees(yaw_enu_to_ned(s.psi)) * 100)) % 36000
+        return mav.MAVLink_global_position_int_message(
+            self._boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round(s.z * 1000)), int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
+
+    def position_target_local_ned(self) -> mav.MAVLink_position_target_local_ned_message:
+        sp = self.ap.active_setpoint()
+        mask = 0xFFF
+        vals = [0.0] * 9
+        yaw = yaw_rate = 0.0
+        if sp is not None:
+            for base, vec in ((0, sp.position), (3, sp.velocity), (6, sp.acceleration)):
+                ned = enu_to_ned(*(c if c is not None else 0.0 for c in vec))
+                used = (vec[1], vec[0], vec[2])  # NED order of the ENU components
+                for i in range(3):
+                    if used[i] is not None:
+                        mask &= ~(1 << (base + i))
+                        vals[base + i] = ned[i]
+            if sp.yaw is not None:
+                mask &= ~(1 << 10)
+                yaw = yaw_enu_to_ned(sp.yaw)
+            if sp.yaw_rate is not None:
+                mask &= ~(1 << 11)
+                yaw_rate = -sp.yaw_rate
+            mask &= ~(1 << 9)
+        return mav.MAVLink_position_target_local_ned_message(
+            self._boot_ms, mav.MAV_FRAME_LOCAL_NED, mask, *vals, yaw, yaw_rate)
+
+    def altitude(self) -> mav.MAVLink_altitude_message:
+        s = self.ap.vehicle.state
+        amsl = self.ap.home.alt_m + s.z
+        return mav.MAVLink_altitude_message(int(self.ap.now * 1e6), amsl, amsl, s.z, s.z, -1000.0, s.z)
+
+    def battery_status(self) -> mav.MAVLink_battery_status_message:
+        frac = self._battery_fraction()
+        cell_mv = int((3.5 + 0.7 * frac) * 1000)
+        cells = [cell_mv] * 3 + [65535] * 7
+        return mav.MAVLink_battery_status_message(
+            0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells,
+            500 if self.ap.armed else 10, -1, -1, int(round(frac * 100)))
+
+    def gps_raw_int(self) -> mav.MAVLink_gps_raw_int_message:
+        s = self.ap.vehicle.state
+        lat, lon, alt = self.ap.geodetic()
+        fix = mav.GPS_FIX_TYPE_3D_FIX if self.ap.healthy else mav.GPS_FIX_TYPE_NO_FIX
+        vel = int(round(math.hypot(s.vx, s.vy) * 100))
+        return mav.MAVLink_gps_raw_int_message(int(self.ap.now * 1e6), fix, int(round(lat * 1e7)),
+                                               int(round(lon * 1e7)), int(round(alt * 1000)),
+                                               70, 100, vel, 65535, 12)
+
+    def system_time(self) -> mav.MAVLink_system_time_message:
+        return mav.MAVLink_system_time_message(0, self._boot_ms)
+
+    def vfr_hud(self) -> mav.MAVLink_vfr_hud_message:
+        s = self.ap.vehicle.state
+        speed = math.hypot(s.vx, s.vy)
+        hdg = int(round(math.degrees(yaw_enu_to_ned(s.psi)))) % 360
+        throttle = int(round(50 * sum(self.ap.vehicle.volts) / (4 * self.ap.vehicle.params.v0)))
+        return mav.MAVLink_vfr_hud_message(speed, speed, hdg, max(0, min(100, throttle)),
+                                           self.ap.home.alt_m + s.z, s.vz)
+
+
+class StreamSchedule:
+    """Which messages one link streams and when each is next due (simulation time)."""
+
+    def __init__(self, telemetry: Telemetry, rates_hz: dict[str, float]) -> None:
+        self.telemetry = telemetry
+        self._interval: dict[int, float] = {}
+        self._due: dict[int, float] = {}
+        self._defaults: dict[int, float] = {}
+        for name, hz in rates_hz.items():
+            mid = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+            self._defaults[mid] = 1.0 / hz
+            self._interval[mid] = 1.0 / hz
+            self._due[mid] = 0.0
+
+    def set_interval(self, msg_id: int, interval_us: float) -> bool:
+        """SET_MESSAGE_INTERVAL semantics: -1 stops, 0 restores the default, else microseconds."""
+        if not self.telemetry.can_build(msg_id):
+            return False
+        if interval_us < 0:
+            self._interval.pop(msg_id, None)
+            self._due.pop(msg_id, None)
+            return True
+        if interval_us == 0:
+            if msg_id not in self._defaults:
+                self._interval.pop(msg_id, None)
+                self._due.pop(msg_id, None)
+                return True
+            interval = self._defaults[msg_id]
+        else:
+            interval = max(interval_us * 1e-6, 1.0 / MAX_RATE_HZ)
+        self._interval[msg_id] = interval
+        self._due.setdefault(msg_id, 0.0)
+        return True
+
+    def due(self, t: float) -> list[mav.MAVLink_message]:
+        """Messages whose time has come at simulation time t."""
+        out = []
+        for mid, when in self._due.items():
+            if t + 1e-9 >= when:
+                out.append(self.telemetry.build(mid))
+                interval = self._interval[mid]
+                nxt = when + interval
+                self._due[mid] = nxt if nxt > t else t + interval
+        return out
