@@ -423,7 +423,7 @@ class Autopilot:
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 return R.MAV_RESULT_DENIED, []
-            force = int(p[1]) == FORCE_MAGIC
+            force = p[1] == FORCE_MAGIC
             return (self._arm() if p[0] == 1.0 else self._disarm("commanded", force)), []
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
             if not self.armed:
@@ -515,7 +515,10 @@ class Autopilot:
     def _on_timesync(self, m) -> list:
         if m.tc1 != 0:
             return []
-        return [mav.MAVLink_timesync_message(int(self.now * 1e9), m.ts1, m.get_srcSystem(), m.get_srcComponent())]
+        # TIMESYNC's target_system/component extension exists only in newer MAVLink definitions
+        target = (m.get_srcSystem(), m.get_srcComponent()) \
+            if "target_system" in mav.MAVLink_timesync_message.fieldnames else ()
+        return [mav.MAVLink_timesync_message(int(self.now * 1e9), m.ts1, *target)]
 
     def _on_mission_request_list(self, m) -> list:
         # No missions on board: say so at once so ground stations do not wait for a timeout.
@@ -527,14 +530,12 @@ class Autopilot:
 
     # ----- messages the autopilot itself answers with --------------------------------------
     def autopilot_version(self) -> mav.MAVLink_autopilot_version_message:
-        caps = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
+        caps = 0xE8FF   # what PX4 advertises: MAVLINK2, COMMAND_INT, PARAM_ENCODE_BYTEWISE, ...
         version = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF   # reported as PX4 v1.15.0 release
+        uid = 0x4D4C43530000 + self.sysid                    # "MLCS" + sysid: distinct per vehicle
         return mav.MAVLink_autopilot_version_message(
             caps, version, 0, 0, 0, b"\x00" * 8, b"\x00" * 8, b"\x00" * 8, 0x26AC, 0x0011,
-            0x4D4C4353_0000 + self.sysid, [0] * 18)
+            uid, [self.sysid] + [0] * 17)
 
     def home_position(self) -> mav.MAVLink_home_position_message:
         h = self.home

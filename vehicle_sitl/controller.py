@@ -46,10 +46,14 @@ class Setpoint:
 
 @dataclass(frozen=True, slots=True)
 class AxisGains:
-    """k1 (saturation level of the proportional term) and k2 (its slope)."""
+    """k1 (saturation level of the proportional term) and k2 (its slope); ki_pos and ki_vel
+    weigh the integral of the position (or, in velocity control, velocity) error that removes
+    the steady bias drag and wind leave (like PX4's MPC_*_VEL_I)."""
 
     k1: float
     k2: float
+    ki_pos: float = 0.0
+    ki_vel: float = 0.0
 
     @property
     def k3(self) -> float:
@@ -62,12 +66,13 @@ class AxisGains:
 
 @dataclass(frozen=True, slots=True)
 class Gains:
-    """Default gains from DESIGN §6: x, y (0.5, 2); z (5, 2); yaw (1, 2.5)."""
+    """Default gains from DESIGN §6: x, y (0.5, 2); z (5, 2); yaw (1, 2.5); plus integral gains."""
 
-    x: AxisGains = AxisGains(0.5, 2.0)
-    y: AxisGains = AxisGains(0.5, 2.0)
-    z: AxisGains = AxisGains(5.0, 2.0)
+    x: AxisGains = AxisGains(0.5, 2.0, ki_pos=0.2, ki_vel=0.5)
+    y: AxisGains = AxisGains(0.5, 2.0, ki_pos=0.2, ki_vel=0.5)
+    z: AxisGains = AxisGains(5.0, 2.0, ki_pos=0.5, ki_vel=0.5)
     psi: AxisGains = AxisGains(1.0, 2.5)
+    integral_limit: float = 1.0   # m/s^2: the most the integral term may add per axis
 
 
 DEFAULT_GAINS = Gains()
@@ -89,17 +94,37 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def integral_rates(s: State, sp: Setpoint, gains: Gains = DEFAULT_GAINS) -> tuple[float, float, float]:
+    """d/dt of the integral term per axis (m/s^3): ki times the error that axis tracks."""
+    out = []
+    for g, pos, vel, sp_pos, sp_vel in ((gains.x, s.x, s.vx, sp.position[0], sp.velocity[0]),
+                                        (gains.y, s.y, s.vy, sp.position[1], sp.velocity[1]),
+                                        (gains.z, s.z, s.vz, sp.position[2], sp.velocity[2])):
+        if sp_pos is not None:
+            out.append(g.ki_pos * (sp_pos - pos))
+        elif sp_vel is not None:
+            out.append(g.ki_vel * (sp_vel - vel))
+        else:
+            out.append(0.0)
+    return out[0], out[1], out[2]
+
+
 def control(s: State, sp: Setpoint, gains: Gains = DEFAULT_GAINS,
-            params: ArDroneParams | None = None) -> tuple[float, float, float, float]:
-    """The four ArDrone commands (Ud1..Ud4, each in [-1, 1]) that fly setpoint sp from state s."""
+            params: ArDroneParams | None = None,
+            integral: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> tuple[float, float, float, float]:
+    """The four ArDrone commands (Ud1..Ud4, each in [-1, 1]) that fly setpoint sp from state s.
+
+    `integral` is the accumulated integral term per axis (m/s^2, see integral_rates), added to
+    eta; the caller keeps it because this function has no memory.
+    """
     pp = params or _DEFAULT_PARAMS
     px, py, pz = sp.position
     vx, vy, vz = sp.velocity
     ax, ay, az = sp.acceleration
-    eta_x = _axis_accel(gains.x, s.x, s.vx, px, vx, ax)
-    eta_y = _axis_accel(gains.y, s.y, s.vy, py, vy, ay)
-    eta_z = _axis_accel(gains.z, s.z, s.vz, pz, vz, az)
-    if pz is None and vz is not None and az is None:
+    eta_x = _axis_accel(gains.x, s.x, s.vx, px, vx, ax) + integral[0]
+    eta_y = _axis_accel(gains.y, s.y, s.vy, py, vy, ay) + integral[1]
+    eta_z = _axis_accel(gains.z, s.z, s.vz, pz, vz, az) + integral[2]
+    if pz is None and vz is not None and az is None and integral[2] == 0.0:
         vz_cmd = vz  # pure vertical-speed control is what the firmware loop does natively
     else:
         vz_cmd = s.vz + eta_z / VZ_LOOP_BANDWIDTH

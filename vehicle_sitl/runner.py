@@ -75,6 +75,7 @@ class VehicleProcess:
                       (self.gcs, StreamSchedule(self.telemetry, NORMAL_RATES_HZ))]
         self.clock = SimClock(cfg.speed_factor)
         self._steps = 0
+        self.handler_errors = 0
 
     def banner(self) -> str:
         c, h = self.cfg, self.cfg.home
@@ -108,7 +109,13 @@ class VehicleProcess:
             if link not in ready:
                 continue
             for msg, _addr in link.receive():
-                for reply in self.autopilot.handle(msg, streams):
+                try:
+                    replies = self.autopilot.handle(msg, streams)
+                except Exception as e:  # noqa: BLE001 - no input may stop a flying vehicle
+                    self.handler_errors += 1
+                    log(f"vehicle {self.cfg.sysid}: dropped {msg.get_type()}: {type(e).__name__}: {e}")
+                    continue
+                for reply in replies:
                     link.send(reply)
 
     def run(self, should_stop: Callable[[], bool], max_sim_time: float | None = None) -> None:
@@ -140,7 +147,7 @@ class VehicleProcess:
                 f"gcs {g.rx_messages} ok/{g.rx_bad} bad/{g.rx_unsigned_dropped} unsigned; "
                 f"setpoints rejected {c.setpoints_rejected} {c.setpoint_reasons or ''}, "
                 f"wrong target {c.wrong_target}, unknown {c.unknown_messages}, "
-                f"commands refused {c.commands_refused}")
+                f"commands refused {c.commands_refused}, handler errors {self.handler_errors}")
 
 
 def log(text: str) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .controller import DEFAULT_GAINS, Gains, Setpoint, control
+from .controller import DEFAULT_GAINS, Gains, Setpoint, control, integral_rates
 from .model import ArDroneParams, Firmware, State, Wind, ground_contact, rk4_step
 
 IDLE_FRACTION = 0.3  # armed on the ground, rotors spin at this fraction of the hover voltage
@@ -45,6 +45,7 @@ class SimVehicle:
         self.armed = False
         self.setpoint: Setpoint | None = None
         self.commands: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self.integral: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.volts: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self.on_ground = self.state.z <= 0.0
         self.wind_now: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -55,16 +56,26 @@ class SimVehicle:
         """Motors on (idle until a setpoint arrives) or off."""
         if armed and not self.armed:
             self._firmware.reset()
+            self.integral = (0.0, 0.0, 0.0)
         self.armed = armed
         if not armed:
             self.setpoint = None
+
+    def _integrate(self, dt: float) -> None:
+        """Advance the controller's integral term; frozen on the ground so it cannot wind up."""
+        if self.on_ground:
+            return
+        lim = self.gains.integral_limit
+        rates = integral_rates(self.state, self.setpoint, self.gains)
+        self.integral = tuple(min(lim, max(-lim, i + r * dt)) for i, r in zip(self.integral, rates))
 
     def step(self) -> None:
         """Advance by one physics step."""
         dt = self.rates.physics_dt
         if self._steps % self.rates.control_every == 0:
             if self.armed and self.setpoint is not None:
-                self.commands = control(self.state, self.setpoint, self.gains, self.params)
+                self._integrate(self.rates.control_every * dt)
+                self.commands = control(self.state, self.setpoint, self.gains, self.params, self.integral)
             else:
                 self.commands = (0.0, 0.0, 0.0, 0.0)
         if not self.armed:
