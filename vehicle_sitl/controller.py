@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from .model import G, ArDroneParams, State
 
 VZ_LOOP_BANDWIDTH = 25.4  # 1/s, firmware vertical-speed loop (DESIGN §6)
+INTEGRATE_BELOW_VEL_ERR = 0.1  # m/s: integrate position error only once the axis has settled
 
 Axis3 = tuple[float | None, float | None, float | None]
 
@@ -70,9 +71,9 @@ class Gains:
 
     x: AxisGains = AxisGains(0.5, 2.0, ki_pos=0.2, ki_vel=0.5)
     y: AxisGains = AxisGains(0.5, 2.0, ki_pos=0.2, ki_vel=0.5)
-    z: AxisGains = AxisGains(5.0, 2.0, ki_pos=0.5, ki_vel=0.5)
+    z: AxisGains = AxisGains(5.0, 2.0, ki_pos=2.0, ki_vel=0.5)
     psi: AxisGains = AxisGains(1.0, 2.5)
-    integral_limit: float = 1.0   # m/s^2: the most the integral term may add per axis
+    integral_limit: float = 0.4   # m/s^2, below k1 so the proportional term stays in charge
 
 
 DEFAULT_GAINS = Gains()
@@ -101,7 +102,11 @@ def integral_rates(s: State, sp: Setpoint, gains: Gains = DEFAULT_GAINS) -> tupl
                                         (gains.y, s.y, s.vy, sp.position[1], sp.velocity[1]),
                                         (gains.z, s.z, s.vz, sp.position[2], sp.velocity[2])):
         if sp_pos is not None:
-            out.append(g.ki_pos * (sp_pos - pos))
+            # Integrating through a large move winds the term up and overshoots: wait until
+            # the axis flies its velocity reference, which is when only a bias is left.
+            v_d = sp_vel if sp_vel is not None else 0.0
+            settled = abs(v_d - vel) < INTEGRATE_BELOW_VEL_ERR
+            out.append(g.ki_pos * (sp_pos - pos) if settled else 0.0)
         elif sp_vel is not None:
             out.append(g.ki_vel * (sp_vel - vel))
         else:

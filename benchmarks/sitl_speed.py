@@ -1,0 +1,171 @@
+"""Simulation cost of the SITL vehicle: in-process steps per second, and the real-time factor
+`mlcs sitl --count N` reaches at each speed factor while a client flies it in offboard.
+
+The client behaves like our ground station: it follows the vehicles' clock, sending position,
+velocity and acceleration setpoints at 50 Hz of *simulation* time along a circle. Tracking
+in simulation time is what "unchanged" means: when the machine cannot keep up, the client's
+replies arrive later in simulation time and the vehicles' loops fall behind.
+
+    .venv/bin/python -m benchmarks.sitl_speed [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import select
+import socket
+import sys
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mav
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from sitl_fleet import Fleet  # noqa: E402
+
+from vehicle_sitl.controller import Setpoint  # noqa: E402
+from vehicle_sitl.model import hover_state  # noqa: E402
+from vehicle_sitl.vehicle import SimVehicle  # noqa: E402
+
+RADIUS, PERIOD, ALT = 1.0, 30.0, 2.0
+CLIENT_HZ = 50.0           # setpoints per second of simulation time
+POS_VEL_ACC = 0b110000000000   # position, velocity and acceleration; ignore yaw and yaw rate
+
+
+def in_process_rate(seconds: float = 20.0) -> tuple[float, float]:
+    """Physics steps per wall second and real-time factor of one vehicle (model + controller)."""
+    v = SimVehicle(state=hover_state(z=ALT))
+    v.arm(True)
+    v.setpoint = Setpoint(position=(1.0, 1.0, 2.5), yaw=0.0)
+    n = int(seconds * v.rates.physics_hz)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        v.step()
+    wall = time.perf_counter() - t0
+    return n / wall, seconds / wall
+
+
+class Client:
+    """A minimal MAVLink client for one vehicle: raw socket, pymavlink framing."""
+
+    def __init__(self, port: int, sysid: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.setblocking(False)
+        self.mav = mav.MAVLink(self, srcSystem=245, srcComponent=190)
+        self.sysid = sysid
+        self.peer: tuple[str, int] | None = None
+        self.t_sim = 0.0
+        self.pos = (0.0, 0.0, 0.0)       # NED
+        self.custom_mode = 0
+        self.acks: dict[int, int] = {}
+        self.next_sp = 0.0
+
+    def write(self, buf: bytes) -> None:
+        if self.peer is not None:
+            self.sock.sendto(buf, self.peer)
+
+    def poll(self) -> None:
+        for _ in range(500):
+            try:
+                data, addr = self.sock.recvfrom(4096)
+            except BlockingIOError:
+                return
+            self.peer = addr
+            for m in self.mav.parse_buffer(data) or []:
+                kind = m.get_type()
+                if kind == "LOCAL_POSITION_NED":
+                    self.t_sim = m.time_boot_ms / 1000.0
+                    self.pos = (m.x, m.y, m.z)
+                elif kind == "HEARTBEAT":
+                    self.custom_mode = m.custom_mode
+                elif kind == "COMMAND_ACK":
+                    self.acks[m.command] = m.result
+
+    def command(self, cmd: int, *p: float) -> None:
+        params = list(p) + [0.0] * (7 - len(p))
+        self.mav.command_long_send(self.sysid, 1, cmd, 0, *params)
+
+    def reference(self, t: float):
+        """Circle in NED: position, velocity, acceleration at simulation time t."""
+        w = 2 * math.pi / PERIOD
+        c, s = math.cos(w * t), math.sin(w * t)
+        return ((RADIUS * c, RADIUS * s, -ALT), (-RADIUS * w * s, RADIUS * w * c, 0.0),
+                (-RADIUS * w * w * c, -RADIUS * w * w * s, 0.0))
+
+    def send_setpoint(self) -> None:
+        """One setpoint per 1/CLIENT_HZ of the vehicle's time (no-op in between)."""
+        if self.t_sim < self.next_sp:
+            return
+        self.next_sp = self.t_sim + 1.0 / CLIENT_HZ
+        (n, e, d), (vn, ve, vd), (an, ae, ad) = self.reference(self.t_sim)
+        self.mav.set_position_target_local_ned_send(0, self.sysid, 1, mav.MAV_FRAME_LOCAL_NED, POS_VEL_ACC,
+                                                    n, e, d, vn, ve, vd, an, ae, ad, 0, 0)
+
+
+def fly(count: int, speed: float, track_s: float) -> tuple[float, float]:
+    """(achieved real-time factor, worst vehicle's RMS tracking error in m) for one run."""
+    fleet = Fleet(count=count, speed_factor=speed).start()
+    clients = [Client(fleet.api_remote_port(i), i + 1) for i in range(count)]
+    try:
+        def pump(wall_s: float, each=None) -> None:
+            end = time.monotonic() + wall_s
+            while time.monotonic() < end:
+                select.select([c.sock for c in clients], [], [], 0.002)
+                for c in clients:
+                    c.poll()
+                    if each is not None:
+                        each(c)
+        pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
+        for c in clients:
+            c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        pump(0.5)
+        pump(1.0 / speed + 0.3, lambda c: c.send_setpoint())   # stream before entering offboard
+        for c in clients:
+            c.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+        pump(15.0 / speed + 0.5, lambda c: c.send_setpoint())  # climb and converge onto the circle
+        errs: list[list[float]] = [[] for _ in clients]
+        t_start = [c.t_sim for c in clients]
+        wall0 = time.monotonic()
+
+        def track(c: Client) -> None:
+            if c.t_sim >= c.next_sp:
+                (n, e, d), _, _ = c.reference(c.t_sim)
+                errs[c.sysid - 1].append(math.dist((n, e, d), c.pos))
+            c.send_setpoint()
+        pump(track_s / speed, track)
+        wall = time.monotonic() - wall0
+        rtf = min(c.t_sim - t0 for c, t0 in zip(clients, t_start)) / wall
+        rms = max(math.sqrt(sum(x * x for x in e) / max(1, len(e))) for e in errs)
+        if any(c.custom_mode != (6 << 16) for c in clients):
+            rms = math.inf                            # a vehicle fell out of offboard
+        return rtf, rms
+    finally:
+        fleet.stop()
+        for c in clients:
+            c.sock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer speed factors, shorter runs")
+    a = ap.parse_args(argv)
+    steps, rtf = in_process_rate(10.0 if a.quick else 30.0)
+    print(f"in-process, one vehicle (model + firmware + controller, 200 Hz physics): "
+          f"{steps:,.0f} steps/s = {rtf:.0f}x real time (target >= 50x)\n")
+    speeds = [1, 5, 10] if a.quick else [1, 2, 5, 10, 20, 40]
+    track_s = 20.0 if a.quick else 40.0
+    print("| vehicles | speed factor | real-time factor reached | RMS tracking error (sim time) | vs x1 |")
+    print("|---:|---:|---:|---:|---:|")
+    for count in (1, 3):
+        base = None
+        for k in speeds:
+            reached, rms = fly(count, float(k), track_s)
+            base = rms if base is None else base
+            print(f"| {count} | {k} | {reached:.2f} | {rms * 1000:.1f} mm | {rms / base:.2f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
