@@ -9,6 +9,7 @@ USAGE = """usage: mlcs COMMAND [options]
 commands:
   sitl      start PX4-compatible SITL vehicles (mlcs sitl --count 3)
   sim       fly a mission in the in-process simulator (mlcs sim circle-yaw --out DIR)
+  demo      start 3 SITL vehicles and fly them (what `make demo` runs)
 
 'mlcs COMMAND --help' describes each command."""
 
@@ -22,6 +23,9 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "sitl":
         from vehicle_sitl.cli import main as sitl_main
         return sitl_main(rest)
+    if cmd == "demo":
+        from ground_station.demo import main as demo_main
+        return demo_main(rest)
     if cmd == "sim":
         from ground_station.sim_cli import main as sim_main
         return sim_main(rest)
