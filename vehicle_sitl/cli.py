@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 from bridge.frames import ned_to_geodetic
 from .autopilot import Home
@@ -17,6 +18,12 @@ from .runner import VehicleConfig, VehicleProcess, log
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home
 DEFAULT_SPACING_M = 3.0
+
+
+def _fail(message: str) -> NoReturn:
+    """Usage error: one line on stderr and exit status 2, like argparse."""
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
 
 
 def _floats(text: str, n_min: int, n_max: int, what: str) -> list[float]:
@@ -68,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
     if a.positions is not None:
         if instance >= len(a.positions):
-            raise SystemExit(f"mlcs sitl: --positions has {len(a.positions)} entries, instance {instance} has none")
+            _fail(f"mlcs sitl: --positions has {len(a.positions)} entries, instance {instance} has none")
         east, north = a.positions[instance]
     else:
         east, north = instance * a.spacing, 0.0
@@ -81,9 +88,9 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
         try:
             key = bytes.fromhex(a.signing_key)
         except ValueError:
-            raise SystemExit("mlcs sitl: --signing-key must be 64 hex digits") from None
+            _fail("mlcs sitl: --signing-key must be 64 hex digits")
         if len(key) != 32:
-            raise SystemExit("mlcs sitl: --signing-key must be 64 hex digits (32 bytes)")
+            _fail("mlcs sitl: --signing-key must be 64 hex digits (32 bytes)")
     return VehicleConfig(
         instance=instance, home=Home(lat, lon, alt), yaw_enu=math.pi / 2 - math.radians(a.yaw),
         speed_factor=a.speed_factor, host=a.host, api_port=a.api_port + instance,
@@ -94,13 +101,13 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
 
 def _validate(a: argparse.Namespace) -> None:
     if a.count is not None and not 1 <= a.count <= 250:
-        raise SystemExit("mlcs sitl: --count must be between 1 and 250")
+        _fail("mlcs sitl: --count must be between 1 and 250")
     if a.instance is not None and not 0 <= a.instance <= 253:
-        raise SystemExit("mlcs sitl: --instance must be between 0 and 253")
+        _fail("mlcs sitl: --instance must be between 0 and 253")
     if not (a.speed_factor > 0 and math.isfinite(a.speed_factor)):
-        raise SystemExit("mlcs sitl: --speed-factor must be a positive number")
+        _fail("mlcs sitl: --speed-factor must be a positive number")
     if not a.drag >= 0:
-        raise SystemExit("mlcs sitl: --drag must be >= 0")
+        _fail("mlcs sitl: --drag must be >= 0")
 
 
 def run_instance(a: argparse.Namespace, instance: int) -> int:
