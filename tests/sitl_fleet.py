@@ -59,7 +59,18 @@ class Fleet:
     def gcs_remote_port(self) -> int:          # PX4's 14550
         return self.base + 300
 
-    def start(self, timeout: float = 15.0) -> "Fleet":
+    def start(self, timeout: float = 30.0, attempts: int = 3) -> "Fleet":
+        """Start on a free port block; retry elsewhere if another test took the block meanwhile."""
+        for attempt in range(attempts):
+            try:
+                return self._start_once(timeout)
+            except RuntimeError:
+                if attempt == attempts - 1:
+                    raise
+                self.lines.clear()
+        raise AssertionError("unreachable")
+
+    def _start_once(self, timeout: float) -> "Fleet":
         for _ in range(50):
             self.base = random.randrange(20000, 60000, 10)
             ports = [self.api_port(i) for i in range(self.count)] + \
@@ -171,3 +182,124 @@ class MavClient:
         m = self.wait("SYS_STATUS", lambda s: s.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
                       timeout)
         return m is not None
+
+
+# ----- helpers for the autopilot / fuzz tests (appended) --------------------------------------
+class StreamingClient(MavClient):
+    """MavClient that keeps an offboard setpoint stream going while it waits (one thread).
+
+    `stream` is None or the keyword arguments of `setpoint()`; it is re-sent every `period`
+    wall seconds from inside every wait. `sim_ms` is the newest time_boot_ms seen (sim time).
+    Commands drain the socket first, so an ACK is never lost to a full receive buffer.
+    """
+
+    def __init__(self, port: int, sysid: int = 1, source_system: int = 245, period: float = 0.02) -> None:
+        super().__init__(port, sysid, source_system)
+        self.stream: dict | None = None
+        self.period = period
+        self.sim_ms = 0
+        self._next_sp = 0.0
+
+    def _tick(self) -> None:
+        if self.stream is not None and time.monotonic() >= self._next_sp:
+            self._next_sp = time.monotonic() + self.period
+            self.setpoint(**self.stream)
+
+    def _note(self, m) -> None:
+        if m is not None and m.get_srcSystem() == self.sysid:
+            self.last[m.get_type()] = m
+            t = getattr(m, "time_boot_ms", None)
+            if isinstance(t, int) and t > self.sim_ms:
+                self.sim_ms = t
+
+    def _pump(self, timeout: float):
+        self._tick()
+        m = self.conn.recv_match(blocking=True, timeout=min(timeout, self.period))
+        self._note(m)
+        return m if m is not None and m.get_srcSystem() == self.sysid else None
+
+    def ensure_peer(self, timeout: float = 5.0) -> None:
+        """A udpin connection can only send once it has heard the vehicle: wait for that."""
+        deadline = time.monotonic() + timeout
+        while not (getattr(self.conn, "clients", None) or getattr(self.conn, "last_address", None)) \
+                and time.monotonic() < deadline:
+            self._note(self.conn.recv_match(blocking=True, timeout=0.1))
+
+    def drain(self, max_messages: int = 100000) -> None:
+        """Read everything queued (keeps `last` and `sim_ms` current)."""
+        self.ensure_peer()
+        for _ in range(max_messages):
+            self._tick()
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                return
+            self._note(m)
+
+    def fresh(self, kind: str, timeout: float = 3.0):
+        self.drain()
+        return self.wait(kind, timeout=timeout)
+
+    def command(self, cmd: int, *params: float, timeout: float = 3.0, target: int | None = None) -> int | None:
+        self.drain()
+        return super().command(cmd, *params, timeout=timeout, target=target)
+
+    def sleep(self, seconds: float) -> None:
+        """Wait `seconds` of wall time while reading (and streaming)."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self._pump(min(0.05, max(0.0, deadline - time.monotonic())))
+
+    def sim_sleep(self, seconds: float, wall_timeout: float = 30.0) -> None:
+        """Wait `seconds` of simulation time (as seen in time_boot_ms) while reading."""
+        self.drain()
+        end = self.sim_ms + int(seconds * 1000)
+        deadline = time.monotonic() + wall_timeout
+        while self.sim_ms < end and time.monotonic() < deadline:
+            self._pump(0.05)
+
+    def wait_mode(self, mode, timeout: float = 10.0):
+        """The next HEARTBEAT reporting `mode` (a bridge.px4_modes.Mode), or None."""
+        return self.wait("HEARTBEAT", lambda h: h.custom_mode == mode.custom_mode, timeout)
+
+    def position(self, timeout: float = 3.0):
+        """Fresh LOCAL_POSITION_NED as (n, e, d), or None."""
+        m = self.fresh("LOCAL_POSITION_NED", timeout)
+        return None if m is None else (m.x, m.y, m.z)
+
+    def wait_position(self, n: float, e: float, d: float, tol: float, timeout: float = 15.0,
+                      max_speed: float | None = None):
+        """The first LOCAL_POSITION_NED within tol (m) of (n, e, d) (and slower than max_speed)."""
+        def near(m) -> bool:
+            if max_speed is not None and (m.vx ** 2 + m.vy ** 2 + m.vz ** 2) ** 0.5 >= max_speed:
+                return False
+            return ((m.x - n) ** 2 + (m.y - e) ** 2 + (m.z - d) ** 2) ** 0.5 < tol
+        return self.wait("LOCAL_POSITION_NED", near, timeout)
+
+    def param_set(self, name: str, value: float, kind: int = mav.MAV_PARAM_TYPE_REAL32, timeout: float = 3.0):
+        """PARAM_SET (int kinds packed bytewise, as PX4 expects); returns the PARAM_VALUE echo."""
+        import struct
+        wire = value
+        if kind != mav.MAV_PARAM_TYPE_REAL32:
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        self.drain()
+        self.mav.param_set_send(self.sysid, 1, name.encode(), wire, kind)
+        return self.wait("PARAM_VALUE", lambda p: p.param_id == name, timeout)
+
+    def take_off(self, timeout: float = 30.0) -> bool:
+        """Wait for health, arm, NAV_TAKEOFF to MIS_TAKEOFF_ALT; True once hovering in AUTO.LOITER."""
+        from bridge.px4_modes import Mode
+        if not self.wait_healthy(timeout):
+            return False
+        if self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) != mav.MAV_RESULT_ACCEPTED:
+            return False
+        nan = float("nan")
+        if self.command(mav.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan) != mav.MAV_RESULT_ACCEPTED:
+            return False
+        if self.wait_mode(Mode.TAKEOFF, timeout) is None:
+            return False
+        return self.wait_mode(Mode.LOITER, timeout) is not None
+
+
+def streaming_client(fleet: Fleet, i: int = 0) -> StreamingClient:
+    """A StreamingClient on vehicle i's API link (the port PX4 SITL calls 14540+i)."""
+    return StreamingClient(fleet.api_remote_port(i), sysid=i + 1)
