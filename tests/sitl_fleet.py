@@ -198,12 +198,14 @@ class StreamingClient(MavClient):
         self.stream: dict | None = None
         self.period = period
         self.sim_ms = 0
+        self.sp_sent_sim_ms = 0
         self._next_sp = 0.0
 
     def _tick(self) -> None:
         if self.stream is not None and time.monotonic() >= self._next_sp:
             self._next_sp = time.monotonic() + self.period
             self.setpoint(**self.stream)
+            self.sp_sent_sim_ms = self.sim_ms   # newest vehicle time known when it was sent
 
     def _note(self, m) -> None:
         if m is not None and m.get_srcSystem() == self.sysid:
@@ -303,3 +305,122 @@ class StreamingClient(MavClient):
 def streaming_client(fleet: Fleet, i: int = 0) -> StreamingClient:
     """A StreamingClient on vehicle i's API link (the port PX4 SITL calls 14540+i)."""
     return StreamingClient(fleet.api_remote_port(i), sysid=i + 1)
+
+
+# ----- helpers for the link tests (appended) ------------------------------------------------
+class FakeAutopilot:
+    """A scripted 'vehicle' on a loopback UDP port, for what a real one will not do on demand.
+
+    It sends PX4-style autopilot heartbeats (sysid, compid 1) at `rate_hz`, preceded in every
+    round by heartbeats of a GCS (sysid 7) and a companion computer (sysid 8, compid 191) that a
+    link must not mistake for the vehicle. It never answers a command unless `replies` says so:
+    replies[cmd] = [(delay_s, result, target_system or None = the sender), ...].
+    Everything it receives is kept in `received` (bounded). It sends to `remote_port` if given
+    and to every address that sent it something (like PX4 and our SITL).
+    """
+
+    def __init__(self, sysid: int = 5, remote_port: int | None = None, rate_hz: float = 10.0,
+                 replies: dict[int, list[tuple[float, int, int | None]]] | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((HOST, 0))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self.peers: set[tuple[str, int]] = set()
+        if remote_port is not None:
+            self.peers.add((HOST, remote_port))
+        self.sysid = sysid
+        self.vehicle = mav.MAVLink(self, srcSystem=sysid, srcComponent=1)
+        self.gcs = mav.MAVLink(self, srcSystem=7, srcComponent=190)
+        self.companion = mav.MAVLink(self, srcSystem=8, srcComponent=191)
+        self.parser = mav.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.rate_hz = rate_hz
+        self.replies = {k: list(v) for k, v in (replies or {}).items()}
+        self.received: list = []
+        self._pending: list[tuple[float, object]] = []   # (monotonic due, message)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "FakeAutopilot":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+
+    def write(self, buf: bytes) -> None:
+        for addr in list(self.peers):
+            try:
+                self.sock.sendto(buf, addr)
+            except OSError:
+                pass
+
+    def of_type(self, kind: str) -> list:
+        return [m for m in list(self.received) if m.get_type() == kind]
+
+    def _run(self) -> None:
+        import select as _select
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0 / self.rate_hz
+                self.gcs.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+                self.companion.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                              mav.MAV_STATE_ACTIVE)
+                self.vehicle.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                                            mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (3 << 24),
+                                            mav.MAV_STATE_STANDBY)
+            for due, msg in [p for p in self._pending if p[0] <= now]:
+                self._pending.remove((due, msg))
+                self.vehicle.send(msg)
+            ready, _, _ = _select.select([self.sock], [], [], 0.01)
+            if not ready:
+                continue
+            for _ in range(100):
+                try:
+                    data, addr = self.sock.recvfrom(4096)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    continue
+                self.peers.add(addr)
+                for m in self.parser.parse_buffer(data) or []:
+                    if m.get_type() == "BAD_DATA":
+                        continue
+                    if len(self.received) < 10000:
+                        self.received.append(m)
+                    if m.get_type() == "COMMAND_LONG" and self.replies.get(m.command):
+                        t0 = time.monotonic()
+                        for delay, result, target in self.replies.pop(m.command):
+                            ack = mav.MAVLink_command_ack_message(
+                                m.command, result, 0, 0,
+                                m.get_srcSystem() if target is None else target, m.get_srcComponent())
+                            self._pending.append((t0 + delay, ack))
+
+
+def free_udp_port() -> int:
+    """A loopback UDP port nobody is bound to right now."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((HOST, 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+# ----- helpers for the zenoh telemetry tests (appended) ---------------------------------------
+def free_tcp_port() -> int:
+    """A loopback TCP port that was free a moment ago (for a test's zenoh router; never 7447)."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((HOST, 0))
+            port = s.getsockname()[1]
+        if port != 7447:
+            return port
+
+
+def zenoh_endpoint() -> str:
+    """tcp/127.0.0.1:<free port>: an endpoint for a test's own zenoh router."""
+    return f"tcp/{HOST}:{free_tcp_port()}"

@@ -213,7 +213,8 @@ class Autopilot:
                 self._rtl_phase = 2
         elif self._rtl_phase == 2:  # fly home at the return altitude
             self.vehicle.setpoint = Setpoint(position=(0.0, 0.0, alt), yaw=hold.yaw)
-            if math.hypot(s.x, s.y) < 0.1:
+            # descend only once stopped over home (PX4: setpoint reached), not while overshooting it
+            if math.hypot(s.x, s.y) < 0.1 and math.hypot(s.vx, s.vy) < 0.1:
                 self._rtl_phase = 3
                 self._hold = Setpoint(position=(0.0, 0.0, alt), yaw=hold.yaw)
         else:                       # land at home
@@ -323,7 +324,7 @@ class Autopilot:
             return None, "force setpoints unsupported"
         frame = m.coordinate_frame
         if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_NED):
-            return None, f"frame {frame} unsupported"
+            return None, "coordinate frame unsupported"
         use_pos = [not mask & (1 << i) for i in range(3)]
         use_vel = [not mask & (1 << (3 + i)) for i in range(3)]
         use_acc = [not mask & (1 << (6 + i)) for i in range(3)]

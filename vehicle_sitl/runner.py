@@ -151,4 +151,6 @@ class VehicleProcess:
 
 
 def log(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+    """One line on stderr in a single write, so the lines of a fleet's vehicles never interleave."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
