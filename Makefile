@@ -18,7 +18,8 @@ test: .venv/stamp
 	$(PY) -m pytest -q
 
 bench: .venv/stamp
-	$(PY) -m benchmarks.sim_cost
+	$(PY) -m benchmarks.sitl_speed
+	$(PY) -m benchmarks.sim_speed
 
 clean:
 	rm -rf .venv runs .pytest_cache

@@ -58,3 +58,31 @@ def check_separation(xi: ArrayLike, radius: float, t: float | None = None) -> tu
     if distance < radius:
         raise SeparationError(pair, distance, radius, t)
     return distance, pair
+
+
+def check_mission(mission, dt: float = 0.02) -> tuple[float, tuple[int, int], float]:
+    """Refuse a mission before flight if its commanded positions ξ_d(t) = ik(q_d(t)) bring two
+    vehicles closer than mission.min_separation_m at any t in [0, duration_s], sampled every `dt`
+    seconds (and at duration_s). Raises SeparationError naming the first such time and pair;
+    otherwise returns the closest approach (distance m, pair, time s)."""
+    from ground_station.formation.batch import inverse_many  # batch imports controller; keep lazy
+
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"sampling step dt must be finite and > 0, got {dt}")
+    radius = float(mission.min_separation_m)
+    duration = float(mission.duration_s)
+    ts = np.append(np.arange(0.0, duration, dt), duration)
+    q_d, _, _ = mission.desired_many(ts)
+    pts = inverse_many(q_d).reshape(len(ts), -1, 3)
+    n = pts.shape[1]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    dist = np.stack([np.linalg.norm(pts[:, i] - pts[:, j], axis=1) for i, j in pairs], axis=1)
+    bad = dist < radius
+    if bad.any():
+        k = int(np.argmax(bad.any(axis=1)))
+        m = int(np.argmax(bad[k]))
+        i, j = pairs[m]
+        raise SeparationError((i + 1, j + 1), float(dist[k, m]), radius, float(ts[k]))
+    k, m = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    i, j = pairs[m]
+    return float(dist[k, m]), (i + 1, j + 1), float(ts[k])

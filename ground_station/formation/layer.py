@@ -1,0 +1,96 @@
+"""The formation control layer on a mission's control-tick grid (paper §IV-B, DESIGN §5).
+
+Every tick j (time t_j = j / rate_hz of mission time) the layer turns measured robot positions ξ
+into per-robot setpoints:
+
+    q   = fk(ξ) in the Euler branch nearest q_d(t_j)        (controller.measure)
+    q̃   = q_d − q (angles wrapped)                           (kinematics.error)
+    q̇_r = q̇_d + K1·tanh(K2·q̃)                                (eq. 5, saturated)
+    ξ̇_r = J⁻¹(q)·q̇_r                                          (velocity setpoints)
+    ξ_d = ik(q_d),  ξ̈_ff = d²/dt² ik(q_d(t))                  (position, acceleration setpoints)
+
+With jacobian="measured" (default) this is exactly controller.control (a test checks it tick by
+tick). jacobian="desired" splits ξ̇_r = J⁻¹(q_d)·q̇_d + J⁻¹(q)·K1·tanh(K2·q̃): the feed-forward
+part becomes the exact desired robot velocity d/dt ik(q_d(t)), the feedback part is unchanged.
+The two agree to O(|q̃|·|q̇_d|), but near θ_F = ±90° only the second is well conditioned: there
+the split of the measured rotation between φ and ψ is unobservable, so with any position noise
+the measured φ, ψ jump by up to ~1 rad between ticks, and ∂ξ/∂θ at the measured q (the direction
+J⁻¹(q)·θ̇_d pushes the robots) turns with them — a one-tick velocity spike of ~|b|·θ̇_d (5–9 cm/s
+on line-pitch with 1 mm noise). The φ̃ and ψ̃ feedback terms cancel each other there, as they
+should.
+
+The only other difference from controller.control is that
+the parts that depend on the mission alone (q_d, q̇_d, q̈_d, ξ_d, ξ̈_ff) are evaluated for all ticks
+before flight in one vectorised pass, so a tick costs one fk, one J⁻¹ and a few small products
+(≈ 0.2 ms instead of ≈ 0.45 ms). Nothing here knows whether the robots are simulated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ground_station.formation.batch import feedforward_many, inverse_many, jacobian_inverse_many
+from ground_station.formation.controller import FormationCommand, measure
+from ground_station.formation.kinematics import error, jacobian_inverse, rotation_error
+from ground_station.planner.mission import Mission
+
+
+class FormationLayer:
+    """Formation control of one mission on the tick grid t_j = j·dt, j = 0 … n_ticks − 1.
+
+    `gains` overrides the mission's (anything with k1, k2 arrays or scalars); `feedforward`
+    False sends no acceleration (the paper's plain law: ξ_d and ξ̇_r only); `jacobian` chooses
+    where the feed-forward q̇_d is mapped to robot velocities ("measured": eq. 5 as written,
+    J⁻¹(q)·q̇_d; "desired": J⁻¹(q_d)·q̇_d, smooth through gimbal lock — see the module doc)."""
+
+    JACOBIANS = ("measured", "desired")
+
+    def __init__(self, mission: Mission, rate_hz: float | None = None, duration_s: float | None = None,
+                 feedforward: bool = True, gains: object | None = None,
+                 jacobian: str = "measured") -> None:
+        if jacobian not in self.JACOBIANS:
+            raise ValueError(f"jacobian must be one of {self.JACOBIANS}, got {jacobian!r}")
+        self.mission = mission
+        self.jacobian = jacobian
+        self.rate_hz = float(rate_hz or mission.control_rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.duration_s = float(mission.duration_s if duration_s is None else duration_s)
+        self.feedforward = feedforward
+        g = gains if gains is not None else mission.gains
+        self.k1 = np.broadcast_to(np.asarray(g.k1, dtype=float), (9,)).copy()
+        self.k2 = np.broadcast_to(np.asarray(g.k2, dtype=float), (9,)).copy()
+        self.n_ticks = int(math.floor(self.duration_s * self.rate_hz + 1e-9)) + 1
+        self.ts = np.arange(self.n_ticks) * self.dt
+        self.q_d, self.qd_dot, self.qd_ddot = mission.desired_many(self.ts)
+        self.xi_d = inverse_many(self.q_d)
+        self.xi_ddot_ff = (feedforward_many(self.q_d, self.qd_dot, self.qd_ddot) if feedforward
+                           else np.zeros_like(self.xi_d))
+        self.xi_dot_d = (np.einsum("nij,nj->ni", jacobian_inverse_many(self.q_d), self.qd_dot)
+                         if jacobian == "desired" else None)
+
+    def formation(self, j: int, xi: np.ndarray) -> np.ndarray:
+        """q = fk(ξ) in the branch nearest q_d at tick j (for evaluation from other positions)."""
+        return measure(xi, self.q_d[j])
+
+    def step(self, j: int, xi: np.ndarray) -> tuple[np.ndarray, FormationCommand]:
+        """(q, command) at tick j from measured positions ξ (9,); ValueError if ξ is degenerate."""
+        q_d = self.q_d[j]
+        q = measure(xi, q_d)
+        q_tilde = error(q_d, q)
+        feedback = self.k1 * np.tanh(self.k2 * q_tilde)
+        q_dot_r = self.qd_dot[j] + feedback
+        if self.xi_dot_d is None:
+            xi_dot_r = jacobian_inverse(q) @ q_dot_r
+        else:
+            xi_dot_r = self.xi_dot_d[j] + jacobian_inverse(q) @ feedback
+        return q, FormationCommand(
+            xi_d=self.xi_d[j],
+            xi_dot_r=xi_dot_r,
+            xi_ddot_ff=self.xi_ddot_ff[j],
+            q_dot_r=q_dot_r,
+            q_tilde=q_tilde,
+            lyapunov=0.5 * float(q_tilde @ q_tilde),
+            rot_error=rotation_error(q_d, q),
+        )

@@ -1,0 +1,229 @@
+"""Pre- and post-mission motion: take-off pads, take-off, assembly, return and landing legs.
+
+Every motion here is a *leg*: all vehicles move at once on straight lines from p0_i to p1_i with
+the same quintic (minimum-jerk) time profile s(t), so rest-to-rest with continuous velocity and
+acceleration setpoints. Because all vehicles share s, the distance between two of them is
+|(1 − s)·D0 + s·D1| (D = difference of their positions), and its minimum over the leg is exact
+(`leg_clearance`) — no sampling. A plan is accepted only if no pair ever comes closer during a leg
+than min(clearance, its distance at the leg's start, at its end) (`leg_violation`): legs may end in
+a formation tighter than `clearance` (never tighter than the mission's min_separation_m, which the
+mission loader checks) but never cut a corner on the way.
+
+Assembly from hover-above-pads to the formation's first positions ξ_d(0):
+1. direct — one straight leg, if it keeps the clearance;
+2. layered — otherwise: climb (or descend) vertically to one altitude layer per vehicle, fly
+   horizontally inside the layers, then move vertically to the targets. Safe by construction when
+   the pads are `clearance` apart horizontally and the layers are ordered like the targets'
+   altitudes: vertical moves keep horizontal distances, layers are `clearance` apart in height,
+   and in the last leg the height differences never change sign.
+Landing is the same plan reversed (formation → above pads), then a vertical descent.
+
+World ENU, metres, seconds. Vehicles numbered from 1 in messages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ground_station.formation.safety import SeparationError
+
+
+def quintic(s: float) -> tuple[float, float, float]:
+    """Minimum-jerk profile on s ∈ [0, 1]: (σ, dσ/ds, d²σ/ds²), σ(0)=0, σ(1)=1, rest at both ends."""
+    s = min(1.0, max(0.0, s))
+    s2, s3 = s * s, s * s * s
+    return (10 * s3 - 15 * s3 * s + 6 * s3 * s2,
+            30 * s2 - 60 * s3 + 30 * s3 * s,
+            60 * s - 180 * s2 + 120 * s3)
+
+
+QUINTIC_PEAK_SPEED = 1.875
+"""Peak of dσ/ds: a leg of length L in time T peaks at 1.875·L/T."""
+
+
+@dataclass(frozen=True)
+class Leg:
+    """All vehicles from start (n, 3) to end (n, 3) during [t0, t1], quintic profile."""
+
+    name: str
+    t0: float
+    t1: float
+    start: np.ndarray
+    end: np.ndarray
+
+    def setpoints(self, t: float) -> list[tuple[tuple[float, float, float], ...]]:
+        """Per vehicle ((x, y, z), (vx, vy, vz), (ax, ay, az)) at time t (held outside the leg)."""
+        dur = self.t1 - self.t0
+        if dur <= 0.0:
+            return [(tuple(e), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)) for e in self.end.tolist()]
+        sg, ds, dds = quintic((t - self.t0) / dur)
+        if t <= self.t0 or t >= self.t1:
+            ds = dds = 0.0
+        k1, k2 = ds / dur, dds / (dur * dur)
+        out = []
+        for a, b in zip(self.start.tolist(), self.end.tolist()):
+            d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+            out.append(((a[0] + sg * d[0], a[1] + sg * d[1], a[2] + sg * d[2]),
+                        (k1 * d[0], k1 * d[1], k1 * d[2]),
+                        (k2 * d[0], k2 * d[1], k2 * d[2])))
+        return out
+
+
+def _pair_minimum(d0: np.ndarray, d1: np.ndarray) -> tuple[float, float]:
+    """min over σ ∈ [0, 1] of |(1 − σ)·d0 + σ·d1|, and the σ where it occurs."""
+    dd = d1 - d0
+    den = float(dd @ dd)
+    s = 0.0 if den == 0.0 else min(1.0, max(0.0, -float(d0 @ dd) / den))
+    return float(np.linalg.norm(d0 + s * dd)), s
+
+
+def leg_clearance(start: np.ndarray, end: np.ndarray) -> tuple[float, tuple[int, int], float]:
+    """Smallest pairwise distance along a shared-profile straight leg: (distance, pair, σ at it)."""
+    best = (math.inf, (0, 0), 0.0)
+    n = len(start)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dist, s = _pair_minimum(start[i] - start[j], end[i] - end[j])
+            if dist < best[0]:
+                best = (dist, (i + 1, j + 1), s)
+    return best
+
+
+def leg_violation(leg: "Leg", clearance: float) -> SeparationError | None:
+    """The first pair that comes closer during the leg than min(clearance, its distance at the
+    start, at the end) — i.e. a leg may end in a tight formation but never cuts a corner."""
+    n = len(leg.start)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d0, d1 = leg.start[i] - leg.start[j], leg.end[i] - leg.end[j]
+            need = min(clearance, float(np.linalg.norm(d0)), float(np.linalg.norm(d1)))
+            dist, s = _pair_minimum(d0, d1)
+            if dist < need - 1e-9:
+                return SeparationError((i + 1, j + 1), dist, need, leg.t0 + s * (leg.t1 - leg.t0))
+    return None
+
+
+def takeoff_pads(xi: np.ndarray, spacing: float) -> np.ndarray:
+    """Ground positions (n, 2) below the positions ξ (flat 3n or (n, 3)), spread out about their
+    centroid until every pair is at least `spacing` apart horizontally. If the horizontal
+    projection is too degenerate to spread (two robots one above the other), an equilateral
+    triangle of side `spacing` about the projected centroid, robot 1 toward +x."""
+    pts = np.asarray(xi, dtype=float).reshape(-1, 3)[:, :2]
+    c = pts.mean(axis=0)
+    rel = pts - c
+    dmin = min(float(np.linalg.norm(pts[i] - pts[j]))
+               for i in range(len(pts)) for j in range(i + 1, len(pts)))
+    if dmin >= spacing:
+        return pts.copy()
+    if dmin > 1e-3 * spacing:
+        return c + rel * (spacing / dmin)
+    r = spacing / math.sqrt(3.0)
+    ang = [2.0 * math.pi * k / len(pts) for k in range(len(pts))]
+    return c + r * np.array([[math.cos(a), math.sin(a)] for a in ang])
+
+
+def _leg_time(start: np.ndarray, end: np.ndarray, min_time: float, speed: float) -> float:
+    dist = float(np.max(np.linalg.norm(end - start, axis=1))) if len(start) else 0.0
+    return max(min_time, QUINTIC_PEAK_SPEED * dist / speed)
+
+
+def plan_transfer(start: np.ndarray, end: np.ndarray, t0: float, duration: float,
+                  clearance: float, name: str = "assemble") -> list[Leg]:
+    """Legs taking all vehicles from `start` to `end` (n, 3) in `duration` s, every pair at least
+    never closer than min(clearance, their distance at the start, at the end) (leg_violation).
+    The layered fallback needs `start` `clearance` apart horizontally (pads); it raises
+    SeparationError otherwise."""
+    start = np.asarray(start, dtype=float).reshape(-1, 3)
+    end = np.asarray(end, dtype=float).reshape(-1, 3)
+    direct = Leg(name, t0, t0 + duration, start, end)
+    if leg_violation(direct, clearance) is None:
+        return [direct]
+    # Layered: layer altitude order follows the targets' altitudes (see module doc).
+    order = np.argsort(end[:, 2], kind="stable")
+    top = max(float(start[:, 2].max()), float(end[:, 2].max())) + clearance
+    layer_z = np.empty(len(end))
+    layer_z[order] = top + clearance * np.arange(len(end))
+    up = np.column_stack((start[:, :2], layer_z))
+    across = np.column_stack((end[:, :2], layer_z))
+    t1, t2 = t0 + 0.3 * duration, t0 + 0.7 * duration
+    legs = [Leg(f"{name}:layer", t0, t1, start, up), Leg(f"{name}:across", t1, t2, up, across),
+            Leg(f"{name}:settle", t2, t0 + duration, across, end)]
+    for leg in legs:
+        err = leg_violation(leg, clearance)
+        if err is not None:
+            raise err
+    return legs
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """Sim/fly time line (s): take-off legs end at `mission_start`; the mission runs
+    [mission_start, mission_start + duration]; landing legs are planned when it ends."""
+
+    pads: np.ndarray            # (n, 2) ground positions
+    legs: list[Leg]             # take-off and assembly, in time order
+    mission_start: float
+
+    def setpoints(self, t: float) -> list[tuple[tuple[float, float, float], ...]]:
+        """Setpoints of the pre-mission leg active at t (the last one holds its end)."""
+        leg = self.legs[-1]
+        for candidate in self.legs:
+            if t < candidate.t1:
+                leg = candidate
+                break
+        return leg.setpoints(t)
+
+    def phase(self, t: float) -> str:
+        for leg in self.legs:
+            if t < leg.t1:
+                return leg.name
+        return self.legs[-1].name
+
+
+def plan_preflight(xi0: np.ndarray, takeoff_altitude: float, assembly_s: float, clearance: float,
+                   pads: np.ndarray | None = None, idle_s: float = 0.5, settle_s: float = 1.0,
+                   climb_speed: float = 0.75) -> FlightPlan:
+    """Take-off from `pads` (default: below ξ0 = ik(q_d(0)), spread to `clearance`) to
+    `takeoff_altitude`, then assemble ξ0 in `assembly_s` (0: no assembly, the formation layer
+    converges from the hover positions), then `settle_s` of hold before mission time 0."""
+    xi0 = np.asarray(xi0, dtype=float).reshape(-1, 3)
+    pads = takeoff_pads(xi0, clearance) if pads is None else np.asarray(pads, dtype=float).reshape(-1, 2)
+    ground = np.column_stack((pads, np.zeros(len(pads))))
+    hover = np.column_stack((pads, np.full(len(pads), takeoff_altitude)))
+    t = idle_s
+    legs = [Leg("idle", 0.0, t, ground, ground)]
+    dur = _leg_time(ground, hover, 3.0, climb_speed)
+    legs.append(Leg("takeoff", t, t + dur, ground, hover))
+    t += dur
+    legs.append(Leg("hover", t, t + settle_s, hover, hover))
+    t += settle_s
+    if assembly_s > 0.0:
+        legs += plan_transfer(hover, xi0, t, assembly_s, clearance)
+        t += assembly_s
+        legs.append(Leg("settle", t, t + settle_s, xi0, xi0))
+        t += settle_s
+    for leg in legs:
+        err = leg_violation(leg, clearance)
+        if err is not None:
+            raise err
+    return FlightPlan(pads=pads, legs=legs, mission_start=t)
+
+
+def plan_landing(xi_end: np.ndarray, pads: np.ndarray, altitude: float, t0: float, clearance: float,
+                 descend_speed: float, return_speed: float = 1.0) -> list[Leg]:
+    """From the formation's last positions back above the pads (the assembly plan reversed, so
+    equally safe), then straight down at `descend_speed` to slightly below ground (touchdown)."""
+    xi_end = np.asarray(xi_end, dtype=float).reshape(-1, 3)
+    hover = np.column_stack((pads, np.full(len(pads), altitude)))
+    dur = _leg_time(xi_end, hover, 3.0, return_speed)
+    forward = plan_transfer(hover, xi_end, 0.0, dur, clearance, name="return")
+    legs = [Leg(leg.name, t0 + dur - leg.t1, t0 + dur - leg.t0, leg.end, leg.start)
+            for leg in reversed(forward)]
+    t = t0 + dur
+    ground = np.column_stack((pads, np.full(len(pads), -0.2)))
+    down = _leg_time(hover, ground, 3.0, descend_speed)
+    legs.append(Leg("land", t, t + down, hover, ground))
+    return legs

@@ -1,0 +1,216 @@
+"""Run folders (DESIGN §9): where a flight's time series and report files go.
+
+Shared by the in-process simulator (`mlcs sim`) and the MAVLink ground station (`mlcs fly`): it
+takes plain arrays (`FormationSeries`), never simulator or link objects.
+
+Layout of a run folder:
+    timeseries.csv   one row per formation-layer tick, named columns (see FormationSeries.columns)
+    timeseries.npz   the same arrays, for fast reloading (read_timeseries)
+    report.json, report.md, *.png   written by ground_station.report
+    (mlcs fly adds per-vehicle MAVLink .tlog files)
+`make_run_dir` creates runs/<UTC timestamp>-<mission>/ and points runs/latest at it.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ground_station.formation.batch import errors_many, rotation_errors_many
+from ground_station.planner.trajectory import VARIABLES
+
+AXES = ("x", "y", "z")
+N_ROBOTS = 3
+
+
+def robot_columns(prefix: str) -> list[str]:
+    """Column names of a (N, 9) robot array: prefix + robot number + axis, e.g. xi1_x … xi3_z."""
+    return [f"{prefix}{i + 1}_{a}" for i in range(N_ROBOTS) for a in AXES]
+
+
+def formation_columns(prefix: str) -> list[str]:
+    """Column names of a (N, 9) formation array, e.g. qd_x_F … qd_beta_F."""
+    return [f"{prefix}_{v}" for v in VARIABLES]
+
+
+@dataclass(eq=False)
+class FormationSeries:
+    """Formation time series, one row per formation-layer tick (plain numpy arrays).
+
+    t        (N,)    mission time, s (0 = start of the mission proper)
+    q_d      (N, 9)  desired formation [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F] (m, rad)
+    q        (N, 9)  formation computed from the best positions available (simulator: the true
+                     positions; flight: telemetry), Euler branch nearest q_d
+    xi_d     (N, 9)  desired robot positions ik(q_d) = position setpoints (m, ENU)
+    xi       (N, 9)  robot positions behind q
+    q_meas, xi_meas  (N, 9) or None: what the formation layer saw (simulator: delayed, noisy,
+                     predicted); None means the same as q, xi
+    sp_vel, sp_acc   (N, 9) or None: velocity (ξ̇_r) and acceleration (ξ̈_ff) setpoints sent
+    q_tilde  (N, 9)  q_d − q, angles wrapped (computed if not given)
+    rot      (N,)    rotation error angle of R_dᵀR, rad (computed if not given)
+    lyapunov (N,)    V = ½ q̃ᵀq̃ (computed if not given)
+    """
+
+    t: np.ndarray
+    q_d: np.ndarray
+    q: np.ndarray
+    xi_d: np.ndarray
+    xi: np.ndarray
+    q_meas: np.ndarray | None = None
+    xi_meas: np.ndarray | None = None
+    sp_vel: np.ndarray | None = None
+    sp_acc: np.ndarray | None = None
+    q_tilde: np.ndarray | None = None
+    rot: np.ndarray | None = None
+    lyapunov: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=float).reshape(-1)
+        n = len(self.t)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None or f.name == "t":
+                continue
+            arr = np.asarray(v, dtype=float)
+            want = (n,) if f.name in ("rot", "lyapunov") else (n, 9)
+            if arr.shape != want:
+                raise ValueError(f"FormationSeries.{f.name} must have shape {want}, got {arr.shape}")
+            setattr(self, f.name, arr)
+        if self.q_tilde is None:
+            self.q_tilde = errors_many(self.q_d, self.q) if n else np.zeros((0, 9))
+        if self.rot is None:
+            self.rot = rotation_errors_many(self.q_d, self.q) if n else np.zeros(0)
+        if self.lyapunov is None:
+            self.lyapunov = 0.5 * np.einsum("ni,ni->n", self.q_tilde, self.q_tilde)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    _LAYOUT = (("q_d", "qd", "f"), ("q", "q", "f"), ("q_meas", "qm", "f"), ("q_tilde", "err", "f"),
+               ("xi_d", "xid", "r"), ("xi", "xi", "r"), ("xi_meas", "xim", "r"),
+               ("sp_vel", "spv", "r"), ("sp_acc", "spa", "r"))
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Named columns: t, qd_<var>, q_<var>, qm_<var>, err_<var>, rot, V, xid<i>_<axis>,
+        xi<i>_<axis>, xim<i>_<axis>, spv<i>_<axis>, spa<i>_<axis> (optional groups only if set)."""
+        out: dict[str, np.ndarray] = {"t": self.t}
+        for attr, prefix, kind in self._LAYOUT:
+            arr = getattr(self, attr)
+            if arr is None:
+                continue
+            names = formation_columns(prefix) if kind == "f" else robot_columns(prefix)
+            out.update({name: arr[:, k] for k, name in enumerate(names)})
+            if attr == "q_tilde":
+                out["rot"] = self.rot
+                out["V"] = self.lyapunov
+        return out
+
+    @classmethod
+    def from_columns(cls, cols: dict[str, np.ndarray]) -> "FormationSeries":
+        """Inverse of columns()."""
+        kw: dict[str, Any] = {"t": np.asarray(cols["t"], dtype=float)}
+        for attr, prefix, kind in cls._LAYOUT:
+            names = formation_columns(prefix) if kind == "f" else robot_columns(prefix)
+            if all(n in cols for n in names):
+                kw[attr] = np.column_stack([np.asarray(cols[n], dtype=float) for n in names])
+        if "rot" in cols:
+            kw["rot"] = np.asarray(cols["rot"], dtype=float)
+        if "V" in cols:
+            kw["lyapunov"] = np.asarray(cols["V"], dtype=float)
+        return cls(**kw)
+
+
+def write_timeseries(folder: str | Path, series: FormationSeries) -> list[Path]:
+    """timeseries.csv (header of column names, %.9g) and timeseries.npz; returns the paths."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    cols = series.columns()
+    names = list(cols)
+    table = np.column_stack([cols[n] for n in names]) if len(series) else np.zeros((0, len(names)))
+    csv = folder / "timeseries.csv"
+    with open(csv, "w", encoding="utf-8") as fh:
+        fh.write(",".join(names) + "\n")
+        if len(table):
+            fmt = ",".join(["%.9g"] * len(names)) + "\n"
+            fh.write("".join(fmt % tuple(row) for row in table.tolist()))
+    npz = folder / "timeseries.npz"
+    np.savez_compressed(npz, **cols)
+    return [csv, npz]
+
+
+def read_timeseries(path: str | Path) -> FormationSeries:
+    """Load a run folder's time series (the .npz if present, else the .csv)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / ("timeseries.npz" if (p / "timeseries.npz").exists() else "timeseries.csv")
+    if p.suffix == ".npz":
+        with np.load(p) as data:
+            return FormationSeries.from_columns({k: data[k] for k in data.files})
+    with open(p, encoding="utf-8") as fh:
+        names = fh.readline().strip().split(",")
+    data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+    return FormationSeries.from_columns({n: data[:, k] for k, n in enumerate(names)})
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _finite(o: Any) -> Any:
+    """NaN/inf → None, recursively (JSON has no NaN)."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (float, np.floating)) and not math.isfinite(float(o)):
+        return None
+    return o
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """Indented JSON; numpy scalars/arrays converted, NaN written as null."""
+    path = Path(path)
+    path.write_text(json.dumps(_finite(obj), indent=2, default=_json_default) + "\n", encoding="utf-8")
+    return path
+
+
+def make_run_dir(root: str | Path = "runs", mission: str = "run",
+                 when: _dt.datetime | None = None) -> Path:
+    """Create root/<UTC timestamp>-<mission>/ (suffix -2, -3 … if taken) and point root/latest at it."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = (when or _dt.datetime.now(_dt.timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", mission) or "run"
+    base = root / f"{stamp}-{safe}"
+    folder, k = base, 1
+    while True:
+        try:
+            folder.mkdir()
+            break
+        except FileExistsError:
+            k += 1
+            folder = Path(f"{base}-{k}")
+    latest = root / "latest"
+    try:
+        tmp = root / f".latest-{os.getpid()}"
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        tmp.symlink_to(folder.name)
+        os.replace(tmp, latest)
+    except OSError:
+        pass  # no symlinks here (some file systems): the folder itself is what matters
+    return folder
