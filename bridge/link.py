@@ -1,0 +1,904 @@
+"""One MAVLink connection to one vehicle: heartbeats, PX4 modes, commands with ACK/retry, params,
+offboard setpoint streaming, MAVLink 2 signing and a .tlog of everything sent and received.
+
+Uses only what PX4 documents (MAVLink command protocol, PX4 custom modes, bytewise parameter
+encoding, SET_POSITION_TARGET_LOCAL_NED type_mask), so it flies a real PX4 exactly as it flies
+our SITL. Threads: one reader per link (parses every frame, feeds listeners and waiters, sends
+our GCS heartbeat at 1 Hz) and, while streaming, one keep-alive that re-sends the last setpoint.
+Every wait is bounded in wall time; sending is serialized by one lock.
+
+Frames and units: setpoints are in the VEHICLE's own local NED frame (m, m/s, m/s^2, rad,
+rad/s); converting from the ground station's ENU world frame is `bridge.frames`' job.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from bridge.px4_modes import Mode  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+    # mavutil was imported elsewhere in MAVLink 1 mode. Switch now: pymavlink's own
+    # auto-switch on the first MAVLink 2 frame would rebuild conn.mav and drop signing.
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect(mavutil.current_dialect)
+
+mavlink = mavutil.mavlink
+MAVLinkMessage = Any  # pymavlink's MAVLink_message (dialect-specific module, so typed loosely)
+
+AUTOPILOT_COMPID = 1               # MAV_COMP_ID_AUTOPILOT1: PX4 answers from here
+HEARTBEAT_PERIOD_S = 1.0           # our GCS heartbeat, wall time (MAVLink: 1 Hz)
+READ_BATCH = 512                   # messages parsed before the reader checks its clock again
+READER_POLL_S = 0.05               # longest the reader sleeps in select()
+JOIN_TIMEOUT_S = 2.0
+IN_PROGRESS_WAIT_S = 3.0           # after IN_PROGRESS, wait at least this long for the next ACK
+IN_PROGRESS_MAX_S = 30.0           # longest a command may stay IN_PROGRESS before we give up
+FORCE_DISARM_MAGIC = 21196         # PX4: param2 of ARM_DISARM that forces it
+RADIO_STATUS_ID = 109              # the one message MAVLink signing lets through unsigned
+
+_URL_FORMS = ("udpin://HOST:PORT (listen; the vehicle sends to us, e.g. udpin://0.0.0.0:14540), "
+              "udpout://HOST:PORT (we send to the vehicle first), tcp://HOST:PORT, "
+              "serial:///dev/ttyUSB0:57600")
+_HOSTPORT = re.compile(r"^(?P<host>[A-Za-z0-9.\-_]*):(?P<port>\d{1,5})$")
+
+
+# ----- errors --------------------------------------------------------------------------------
+class LinkError(RuntimeError):
+    """A link problem; the message always names the vehicle (sysid) and the URL."""
+
+    def __init__(self, message: str, *, url: str = "", sysid: int | None = None) -> None:
+        super().__init__(message)
+        self.url = url
+        self.sysid = sysid
+
+
+class CommandError(LinkError):
+    """A COMMAND_LONG the vehicle refused (`.result` is the MAV_RESULT) or never ACKed (None)."""
+
+    def __init__(self, message: str, *, command: int, result: int | None, url: str = "",
+                 sysid: int | None = None) -> None:
+        super().__init__(message, url=url, sysid=sysid)
+        self.command = command
+        self.result = result
+
+    @property
+    def result_name(self) -> str | None:
+        return None if self.result is None else result_name(self.result)
+
+
+def result_name(result: int) -> str:
+    """MAV_RESULT as text without its prefix, e.g. 'TEMPORARILY_REJECTED'."""
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"MAV_RESULT {result}"
+
+
+def command_name(cmd: int) -> str:
+    """MAV_CMD as short text, e.g. 'ARM_DISARM', 'NAV_TAKEOFF', 'DO_SET_MODE'."""
+    entry = mavlink.enums["MAV_CMD"].get(cmd)
+    if entry is None or not entry.name:
+        return f"MAV_CMD {cmd}"
+    return entry.name.removeprefix("MAV_CMD_").removeprefix("COMPONENT_")
+
+
+# ----- URLs ----------------------------------------------------------------------------------
+def parse_url(url: str) -> str:
+    """The pymavlink mavutil connection string for a vehicle URL; ValueError lists the forms.
+
+    udpin://HOST:PORT -> 'udpin:HOST:PORT', udpout://HOST:PORT -> 'udpout:HOST:PORT',
+    tcp://HOST:PORT -> 'tcp:HOST:PORT', serial:///dev/ttyUSB0:57600 -> '/dev/ttyUSB0,57600'
+    (baud optional, default 57600).
+    """
+    def bad(why: str) -> ValueError:
+        return ValueError(f"bad vehicle URL {url!r}: {why}; accepted forms: {_URL_FORMS}")
+
+    if not isinstance(url, str) or "://" not in url:
+        raise bad("no scheme")
+    scheme, rest = url.split("://", 1)
+    scheme = scheme.lower()
+    if scheme in ("udpin", "udpout", "tcp"):
+        m = _HOSTPORT.match(rest)
+        if m is None:
+            raise bad("expected HOST:PORT")
+        host, port = m["host"], int(m["port"])
+        if not 1 <= port <= 65535:
+            raise bad(f"port {port} out of range 1..65535")
+        if not host:
+            if scheme != "udpin":
+                raise bad("a host is needed")
+            host = "0.0.0.0"
+        return f"{scheme}:{host}:{port}"
+    if scheme == "serial":
+        path, baud = rest, 57600
+        m = re.match(r"^(?P<path>.+?):(?P<baud>\d+)$", rest)
+        if m is not None:
+            path, baud = m["path"], int(m["baud"])
+        if not path or baud <= 0:
+            raise bad("expected a device path and an optional baud rate")
+        return f"{path},{baud}"
+    raise bad(f"unknown scheme {scheme!r}")
+
+
+# ----- setpoints -----------------------------------------------------------------------------
+Vec3 = tuple[float, float, float]
+
+IGNORE_POSITION = 0b111
+IGNORE_VELOCITY = 0b111 << 3
+IGNORE_ACCELERATION = 0b111 << 6
+IGNORE_YAW = 1 << 10
+IGNORE_YAW_RATE = 1 << 11
+
+
+def _check_vec(name: str, v: Any) -> Vec3 | None:
+    if v is None:
+        return None
+    try:
+        vals = tuple(float(c) for c in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"setpoint {name} must be 3 numbers, got {v!r}") from None
+    if len(vals) != 3:
+        raise ValueError(f"setpoint {name} must be 3 numbers, got {len(vals)}")
+    if not all(math.isfinite(c) for c in vals):
+        raise ValueError(f"setpoint {name} {vals} is not finite")
+    return vals  # type: ignore[return-value]
+
+
+def _check_scalar(name: str, v: Any) -> float | None:
+    if v is None:
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"setpoint {name} must be a number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ValueError(f"setpoint {name} {f} is not finite")
+    return f
+
+
+@dataclass(frozen=True)
+class NedSetpoint:
+    """An offboard setpoint in the vehicle's local NED frame (m, m/s, m/s^2, rad, rad/s).
+
+    Give any valid combination (PX4 flies position, velocity, acceleration, yaw, yaw rate, or
+    position + velocity feed-forward, ...); what is None is ignored via the type_mask. NaN/Inf
+    raises ValueError here, so a bad value can never reach the wire.
+    """
+
+    position: Vec3 | None = None
+    velocity: Vec3 | None = None
+    acceleration: Vec3 | None = None
+    yaw: float | None = None
+    yaw_rate: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("position", "velocity", "acceleration"):
+            object.__setattr__(self, name, _check_vec(name, getattr(self, name)))
+        for name in ("yaw", "yaw_rate"):
+            object.__setattr__(self, name, _check_scalar(name, getattr(self, name)))
+        if self.position is None and self.velocity is None and self.acceleration is None \
+                and self.yaw is None and self.yaw_rate is None:
+            raise ValueError("setpoint has no field: PX4 ignores a setpoint with everything masked out")
+
+    def type_mask(self) -> int:
+        """PX4's SET_POSITION_TARGET_LOCAL_NED type_mask: a set bit ignores that field."""
+        mask = 0
+        if self.position is None:
+            mask |= IGNORE_POSITION
+        if self.velocity is None:
+            mask |= IGNORE_VELOCITY
+        if self.acceleration is None:
+            mask |= IGNORE_ACCELERATION
+        if self.yaw is None:
+            mask |= IGNORE_YAW
+        if self.yaw_rate is None:
+            mask |= IGNORE_YAW_RATE
+        return mask
+
+
+# ----- parameters (PX4 bytewise encoding) ------------------------------------------------------
+_INT_FORMATS = {
+    mavlink.MAV_PARAM_TYPE_UINT8: ("<B", 1), mavlink.MAV_PARAM_TYPE_INT8: ("<b", 1),
+    mavlink.MAV_PARAM_TYPE_UINT16: ("<H", 2), mavlink.MAV_PARAM_TYPE_INT16: ("<h", 2),
+    mavlink.MAV_PARAM_TYPE_UINT32: ("<I", 4), mavlink.MAV_PARAM_TYPE_INT32: ("<i", 4),
+}
+
+
+def decode_param(raw4: bytes, param_type: int) -> float:
+    """Value of a PARAM_VALUE's 4 param_value bytes: integers are packed bytewise (PX4)."""
+    if param_type in _INT_FORMATS:
+        fmt, n = _INT_FORMATS[param_type]
+        return float(struct.unpack(fmt, raw4[:n])[0])
+    return float(struct.unpack("<f", raw4)[0])
+
+
+def encode_param(value: float, param_type: int) -> float:
+    """The float to put in PARAM_SET.param_value for this value and type (bytewise ints)."""
+    if param_type in _INT_FORMATS:
+        if not float(value).is_integer():
+            raise ValueError(f"integer parameter cannot hold {value}")
+        fmt, n = _INT_FORMATS[param_type]
+        raw = struct.pack(fmt, int(value)).ljust(4, b"\x00")
+        return struct.unpack("<f", raw)[0]
+    return float(value)
+
+
+def _param_raw(m: MAVLinkMessage) -> bytes:
+    """The exact 4 bytes of PARAM_VALUE.param_value (a float round trip could alter NaN bits)."""
+    buf = bytes(m.get_msgbuf())
+    header = 10 if buf[:1] == b"\xfd" else 6
+    raw = buf[header:header + 4]
+    return raw.ljust(4, b"\x00") if len(raw) >= 1 else struct.pack("<f", m.param_value)
+
+
+# ----- the link ------------------------------------------------------------------------------
+@dataclass
+class LinkStats:
+    """What the link saw and did, for the operator and tests."""
+
+    rx_messages: int = 0          # from our vehicle
+    rx_other: int = 0             # from other systems on the same link (ignored)
+    rx_bad: int = 0               # corrupt frames, bad CRC
+    unsigned_dropped: int = 0     # signing on: unsigned or badly signed frames dropped
+    listener_errors: int = 0      # exceptions raised by listeners or wait predicates
+    read_errors: int = 0          # exceptions from the connection itself
+    tx_messages: int = 0
+    commands_sent: int = 0
+    commands_retried: int = 0
+    setpoints_resent: int = 0     # by the keep-alive
+
+
+@dataclass
+class _Waiter:
+    predicate: Callable[[MAVLinkMessage], bool]
+    event: threading.Event = field(default_factory=threading.Event)
+    result: MAVLinkMessage | None = None
+
+
+class VehicleLink:
+    """One vehicle over one MAVLink connection, as a PX4 ground station talks to it."""
+
+    def __init__(self, url: str, sysid: int | None = None, *, source_system: int = 255,
+                 source_component: int = 190, signing_key: bytes | None = None,
+                 tlog_path: Path | None = None) -> None:
+        self._conn_str = parse_url(url)
+        if sysid is not None and not 1 <= sysid <= 255:
+            raise ValueError(f"sysid must be 1..255, got {sysid}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("MAVLink 2 signing key must be 32 bytes")
+        self._url = url
+        self._sysid = sysid
+        self._source_system = source_system
+        self._source_component = source_component
+        self._signing_key = bytes(signing_key) if signing_key is not None else None
+        self._tlog_path = Path(tlog_path) if tlog_path is not None else None
+        self.stats = LinkStats()
+
+        self._conn: Any = None
+        self._tlog: Any = None
+        self._send_lock = threading.Lock()      # one writer on the wire (seq numbers, signing)
+        self._tlog_lock = threading.Lock()
+        self._stats_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._reader: threading.Thread | None = None
+        self._listeners: list[Callable[[MAVLinkMessage], None]] = []
+
+        self._state = threading.Condition()     # heartbeat, waiters, ACKs
+        self._heartbeat: MAVLinkMessage | None = None
+        self._heartbeat_at: float | None = None  # monotonic
+        self._latest: dict[str, MAVLinkMessage] = {}
+        self._waiters: list[_Waiter] = []
+        self._acks: dict[int, list[MAVLinkMessage]] = {}
+        self._cmd_locks: dict[int, threading.Lock] = {}
+        self._cmd_locks_lock = threading.Lock()
+        self._param_types: dict[str, int] = {}
+
+        self._sp_lock = threading.Lock()
+        self._last_sp: NedSetpoint | None = None
+        self._last_sp_boot_ms = 0
+        self._last_sp_at = -math.inf            # monotonic time of the last send (any)
+        self._last_fresh_at = -math.inf         # monotonic time of the last send_setpoint()
+        self._setpoints_sent = 0
+        self._ka_thread: threading.Thread | None = None
+        self._ka_stop = threading.Event()
+        self._ka_period = 0.1
+        self._ka_max_stale: float | None = None
+
+    # ----- identity and state ------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        return self._url
+
+    @property
+    def sysid(self) -> int | None:
+        """The vehicle's MAVLink system id (adopted from its first heartbeat if not given)."""
+        return self._sysid
+
+    @property
+    def name(self) -> str:
+        """'vehicle N (URL)': how every message of this link names it."""
+        return f"vehicle {self._sysid if self._sysid is not None else '?'} ({self._url})"
+
+    @property
+    def heartbeat(self) -> MAVLinkMessage | None:
+        return self._heartbeat
+
+    @property
+    def mode(self) -> Mode | None:
+        """PX4 mode of the last vehicle heartbeat (None before one, or for a mode we do not fly)."""
+        hb = self._heartbeat
+        return None if hb is None else Mode.from_custom_mode(hb.custom_mode)
+
+    @property
+    def armed(self) -> bool:
+        hb = self._heartbeat
+        return hb is not None and bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def heartbeat_age(self) -> float:
+        """Wall seconds since the last vehicle heartbeat (inf if none yet)."""
+        at = self._heartbeat_at
+        return math.inf if at is None else time.monotonic() - at
+
+    def alive(self, timeout: float = 1.5) -> bool:
+        """A vehicle heartbeat arrived within `timeout` wall seconds."""
+        return self.heartbeat_age() < timeout
+
+    def latest(self, kind: str) -> MAVLinkMessage | None:
+        """The newest message of this type from the vehicle (e.g. 'LOCAL_POSITION_NED')."""
+        return self._latest.get(kind)
+
+    @property
+    def last_setpoint(self) -> NedSetpoint | None:
+        return self._last_sp
+
+    @property
+    def setpoints_sent(self) -> int:
+        """SET_POSITION_TARGET_LOCAL_NED messages sent, keep-alive re-sends included."""
+        return self._setpoints_sent
+
+    # ----- open / close ------------------------------------------------------------------
+    def open(self, timeout: float = 10.0) -> None:
+        """Connect, start the reader, and wait for the vehicle's first heartbeat.
+
+        Our GCS heartbeat goes out at once and then at 1 Hz: over udpout/tcp it is what makes
+        the vehicle start talking to us. Raises LinkError if no heartbeat comes within timeout.
+        """
+        if self._conn is not None:
+            raise LinkError(f"{self.name}: already open", url=self._url, sysid=self._sysid)
+        deadline = time.monotonic() + timeout
+        kwargs: dict[str, Any] = {}
+        if self._conn_str.startswith("tcp:"):
+            kwargs.update(autoreconnect=True, retries=max(1, int(timeout)), reconnect_delay=1.0)
+        try:
+            self._conn = mavutil.mavlink_connection(self._conn_str, source_system=self._source_system,
+                                                    source_component=self._source_component, **kwargs)
+        except Exception as e:  # noqa: BLE001 - socket, serial or import errors alike
+            self._conn = None
+            raise LinkError(f"{self.name}: cannot open {self._conn_str!r}: {type(e).__name__}: {e}",
+                            url=self._url, sysid=self._sysid) from e
+        if self._signing_key is not None:
+            self._conn.setup_signing(self._signing_key, sign_outgoing=True,
+                                     allow_unsigned_callback=_allow_unsigned)
+        if self._tlog_path is not None:
+            self._tlog_path.parent.mkdir(parents=True, exist_ok=True)
+            self._tlog = open(self._tlog_path, "ab")
+        self._stop.clear()
+        self._reader = threading.Thread(target=self._read_loop, name=f"mavlink-reader {self._url}",
+                                        daemon=True)
+        self._reader.start()
+        with self._state:
+            while self._heartbeat is None and not self._stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._state.wait(remaining)
+            got = self._heartbeat is not None
+        if not got:
+            self.close()
+            who = f"sysid {self._sysid}" if self._sysid is not None else "any autopilot"
+            raise LinkError(f"{self.name}: no heartbeat from {who} within {timeout:g}s",
+                            url=self._url, sysid=self._sysid)
+
+    def close(self) -> None:
+        """Stop the threads (bounded joins), close the connection and the tlog. Idempotent."""
+        self._ka_stop.set()
+        self._stop.set()
+        with self._state:
+            self._state.notify_all()
+        for t in (self._ka_thread, self._reader):
+            if t is not None and t is not threading.current_thread():
+                t.join(JOIN_TIMEOUT_S)
+        self._ka_thread = self._reader = None
+        if self._conn is not None:
+            with self._send_lock:
+                try:
+                    self._conn.close()
+                except Exception:  # noqa: BLE001 - closing must not fail
+                    pass
+                self._conn = None
+        with self._tlog_lock:
+            if self._tlog is not None:
+                self._tlog.close()
+                self._tlog = None
+
+    def __enter__(self) -> "VehicleLink":
+        if self._conn is None:
+            self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----- listeners and waiting -----------------------------------------------------------
+    def add_listener(self, cb: Callable[[MAVLinkMessage], None]) -> None:
+        """Call cb(msg) on the reader thread for every message from the vehicle.
+
+        Keep it short and never block in it (the reader parses 50 Hz streams; commands and
+        waits from a listener raise LinkError); exceptions are counted in
+        stats.listener_errors and never stop the reader.
+        """
+        with self._state:
+            self._listeners = [*self._listeners, cb]
+
+    def remove_listener(self, cb: Callable[[MAVLinkMessage], None]) -> None:
+        with self._state:
+            self._listeners = [c for c in self._listeners if c is not cb]
+
+    def wait_for(self, predicate: Callable[[MAVLinkMessage], bool], timeout: float) -> MAVLinkMessage | None:
+        """The next message from the vehicle (arriving after this call) satisfying predicate."""
+        return self._await(self._register(predicate), timeout)
+
+    def wait_mode(self, mode: Mode, timeout: float) -> bool:
+        """True once a heartbeat received after this call reports `mode`.
+
+        Not the current state: PX4's heartbeat after a command may still show the old mode
+        (e.g. AUTO.LOITER right after a take-off is accepted).
+        """
+        return self.wait_for(lambda m: _is_heartbeat_of(m) and Mode.from_custom_mode(m.custom_mode) is mode,
+                             timeout) is not None
+
+    def wait_armed(self, armed: bool, timeout: float) -> bool:
+        """True once a heartbeat received after this call reports armed == `armed`."""
+        flag = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return self.wait_for(lambda m: _is_heartbeat_of(m) and bool(m.base_mode & flag) == armed,
+                             timeout) is not None
+
+    def _register(self, predicate: Callable[[MAVLinkMessage], bool]) -> _Waiter:
+        w = _Waiter(predicate)
+        with self._state:
+            self._waiters.append(w)
+        return w
+
+    def _not_on_reader(self, what: str) -> None:
+        """Waiting on the reader thread (inside a listener) would wait for itself: refuse."""
+        if threading.current_thread() is self._reader:
+            raise LinkError(f"{self.name}: {what} called from a listener would deadlock the reader",
+                            url=self._url, sysid=self._sysid)
+
+    def _await(self, w: _Waiter, timeout: float) -> MAVLinkMessage | None:
+        try:
+            if timeout > 0:
+                self._not_on_reader("waiting")
+            w.event.wait(max(0.0, timeout))
+            return w.result
+        finally:
+            with self._state:
+                if w in self._waiters:
+                    self._waiters.remove(w)
+
+    # ----- the reader thread ---------------------------------------------------------------
+    def _read_loop(self) -> None:
+        conn = self._conn
+        next_hb = time.monotonic()
+        next_flush = next_hb + 1.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + HEARTBEAT_PERIOD_S
+                self._send_heartbeat()
+            if now >= next_flush:
+                next_flush = now + 1.0
+                self._flush_tlog()
+            drained = False
+            try:
+                for _ in range(READ_BATCH):
+                    m = conn.recv_msg()
+                    if m is None:
+                        drained = True
+                        break
+                    self._dispatch(m)
+            except Exception:  # noqa: BLE001 - socket errors, a closed connection
+                self.stats.read_errors += 1
+                if self._stop.wait(READER_POLL_S):
+                    break
+                continue
+            if self._signing_key is not None:
+                self.stats.unsigned_dropped = conn.mav.signing.reject_count
+            if drained:
+                wait = min(READER_POLL_S, max(0.0, next_hb - time.monotonic()))
+                try:
+                    conn.select(wait)
+                except Exception:  # noqa: BLE001
+                    self._stop.wait(wait)
+
+    def _dispatch(self, m: MAVLinkMessage) -> None:
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            if "signature" not in str(getattr(m, "reason", "")).lower():
+                self.stats.rx_bad += 1
+            return
+        src = m.get_srcSystem()
+        if self._sysid is None:
+            if not (_is_heartbeat_of(m)):
+                self.stats.rx_other += 1
+                return
+            self._sysid = src
+        if src != self._sysid:
+            self.stats.rx_other += 1
+            return
+        self.stats.rx_messages += 1
+        self._log(m, sent=False)
+        self._latest[kind] = m
+        if kind == "PARAM_VALUE":
+            self._param_types[m.param_id] = m.param_type
+        with self._state:
+            if _is_heartbeat_of(m):
+                self._heartbeat = m
+                self._heartbeat_at = time.monotonic()
+                self._state.notify_all()
+            if kind == "COMMAND_ACK" and m.get_srcComponent() == AUTOPILOT_COMPID \
+                    and m.target_system in (0, self._source_system) \
+                    and m.target_component in (0, self._source_component) \
+                    and m.command in self._acks:
+                self._acks[m.command].append(m)
+                self._state.notify_all()
+            waiters = list(self._waiters)
+            listeners = self._listeners
+        for w in waiters:
+            if w.event.is_set():
+                continue
+            try:
+                ok = w.predicate(m)
+            except Exception:  # noqa: BLE001 - a bad predicate must not stop the reader
+                self.stats.listener_errors += 1
+                ok = False
+            if ok:
+                w.result = m
+                w.event.set()
+        for cb in listeners:
+            try:
+                cb(m)
+            except Exception:  # noqa: BLE001
+                self.stats.listener_errors += 1
+
+    # ----- sending -----------------------------------------------------------------------
+    def _require_open(self) -> None:
+        if self._conn is None:
+            raise LinkError(f"{self.name}: link is not open", url=self._url, sysid=self._sysid)
+        if self._sysid is None:
+            raise LinkError(f"{self.name}: vehicle not identified yet", url=self._url)
+
+    def _send(self, msg: MAVLinkMessage) -> None:
+        """Send one message (serialized: pymavlink's seq and signing state are not thread-safe)."""
+        with self._send_lock:
+            conn = self._conn
+            if conn is None:
+                raise LinkError(f"{self.name}: link is closed", url=self._url, sysid=self._sysid)
+            conn.mav.send(msg)
+            self.stats.tx_messages += 1
+            self._log(msg, sent=True)
+
+    def _send_heartbeat(self) -> None:
+        try:
+            self._send(mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+        except Exception:  # noqa: BLE001 - e.g. udpout before the network is up
+            self.stats.read_errors += 1
+
+    def _log(self, msg: MAVLinkMessage, sent: bool) -> None:
+        """Append to the tlog: 8-byte big-endian usec since epoch + the raw frame (MAVProxy).
+
+        As MAVProxy does, the two low bits of the timestamp tell the direction: 0 for what the
+        vehicle sent, 3 for what we sent (pymavlink exposes them as msg._link).
+        """
+        if self._tlog is None:
+            return
+        usec = int(time.time() * 1e6)
+        usec = (usec | 3) if sent else (usec & ~3)
+        with self._tlog_lock:
+            if self._tlog is not None:
+                self._tlog.write(struct.pack(">Q", usec) + bytes(msg.get_msgbuf()))
+
+    def _flush_tlog(self) -> None:
+        with self._tlog_lock:
+            if self._tlog is not None:
+                self._tlog.flush()
+
+    # ----- commands ----------------------------------------------------------------------
+    def command(self, cmd: int, *params: float, timeout: float = 1.0, retries: int = 3) -> int:
+        """Send COMMAND_LONG to (sysid, 1) and wait for its COMMAND_ACK (MAVLink command protocol).
+
+        Re-sent up to `retries` times, `timeout` wall seconds apart, with the confirmation
+        field counting the attempts; IN_PROGRESS keeps waiting (at least 3 s after each, at most
+        30 s in all) without re-sending. Returns
+        MAV_RESULT_ACCEPTED; raises CommandError with the result (None: no ACK at all).
+        Thread-safe: concurrent commands with the same id are serialized (an ACK names only
+        the command id), different ids run in parallel.
+        """
+        if len(params) > 7:
+            raise ValueError(f"COMMAND_LONG has 7 params, got {len(params)}")
+        if retries < 0 or not timeout > 0:
+            raise ValueError("retries must be >= 0 and timeout > 0")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self._require_open()
+        name = command_name(cmd)
+        self._not_on_reader(f"{name} (a blocking command)")
+        with self._cmd_locks_lock:
+            lock = self._cmd_locks.setdefault(cmd, threading.Lock())
+        with lock:
+            with self._state:
+                self._acks[cmd] = []
+            try:
+                return self._command_attempts(cmd, name, p, timeout, retries)
+            finally:
+                with self._state:
+                    self._acks.pop(cmd, None)
+
+    def _command_attempts(self, cmd: int, name: str, p: list[float], timeout: float, retries: int) -> int:
+        start = time.monotonic()
+        in_progress = False
+        for attempt in range(retries + 1):
+            if attempt:
+                with self._stats_lock:
+                    self.stats.commands_retried += 1
+            self._send(mavlink.MAVLink_command_long_message(self._sysid, AUTOPILOT_COMPID, cmd,
+                                                            min(attempt, 255), *p))
+            with self._stats_lock:
+                self.stats.commands_sent += 1
+            deadline = time.monotonic() + timeout
+            while True:
+                with self._state:
+                    while not self._acks[cmd] and not self._stop.is_set():
+                        remaining = deadline - time.monotonic()
+                        if remaining <= 0:
+                            break
+                        self._state.wait(remaining)
+                    acks, self._acks[cmd] = self._acks[cmd], []
+                for ack in acks:
+                    if ack.result == mavlink.MAV_RESULT_ACCEPTED:
+                        return ack.result
+                    if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                        in_progress = True
+                        deadline = min(time.monotonic() + max(timeout, IN_PROGRESS_WAIT_S), start + IN_PROGRESS_MAX_S)
+                        continue
+                    raise CommandError(f"{self.name}: {name} refused: {result_name(ack.result)}",
+                                       command=cmd, result=ack.result, url=self._url, sysid=self._sysid)
+                if self._stop.is_set():
+                    raise LinkError(f"{self.name}: link closed while waiting for the {name} ACK",
+                                    url=self._url, sysid=self._sysid)
+                if time.monotonic() >= deadline:
+                    break
+            if in_progress:  # the vehicle is working on it: re-sending would restart it
+                raise CommandError(f"{self.name}: {name} stayed IN_PROGRESS without a final ACK",
+                                   command=cmd, result=None, url=self._url, sysid=self._sysid)
+        raise CommandError(f"{self.name}: {name}: no COMMAND_ACK after {retries + 1} attempts "
+                           f"({timeout:g} s each)", command=cmd, result=None, url=self._url, sysid=self._sysid)
+
+    def arm(self) -> int:
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def disarm(self, force: bool = False) -> int:
+        """Disarm; force=True (PX4's magic 21196) also disarms in the air: the vehicle falls."""
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, FORCE_DISARM_MAGIC if force else 0)
+
+    def home_position(self, timeout: float = 2.0) -> MAVLinkMessage:
+        """HOME_POSITION (last streamed one, or requested with REQUEST_MESSAGE)."""
+        home = self._latest.get("HOME_POSITION")
+        if home is None:
+            home = self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=timeout)
+        if home is None:
+            raise LinkError(f"{self.name}: no HOME_POSITION within {timeout:g}s", url=self._url, sysid=self._sysid)
+        return home
+
+    def takeoff(self, altitude_m: float | None = None) -> int:
+        """NAV_TAKEOFF. None climbs to MIS_TAKEOFF_ALT; an altitude is metres above home.
+
+        PX4 reads param7 as AMSL, so it gets home AMSL + altitude_m; NaN lat/lon/yaw keep the
+        current position and heading.
+        """
+        nan = math.nan
+        alt = nan
+        if altitude_m is not None:
+            if not math.isfinite(altitude_m):
+                raise ValueError(f"take-off altitude {altitude_m} is not finite")
+            alt = self.home_position().altitude / 1000.0 + altitude_m
+        return self.command(mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, alt)
+
+    def land(self) -> int:
+        """NAV_LAND where the vehicle is (NaN yaw/lat/lon/alt: PX4 keeps the current ones)."""
+        nan = math.nan
+        return self.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
+
+    def return_to_launch(self) -> int:
+        return self.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    def set_mode(self, mode: Mode) -> int:
+        """DO_SET_MODE with CUSTOM_MODE_ENABLED and PX4's main/sub mode (as floats)."""
+        main, sub = mode.value
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+
+    def hold(self) -> int:
+        """AUTO.LOITER: hold position where the vehicle is."""
+        return self.set_mode(Mode.LOITER)
+
+    def start_offboard(self) -> int:
+        """OFFBOARD. PX4 refuses it unless setpoints already stream at > 2 Hz: stream first."""
+        return self.set_mode(Mode.OFFBOARD)
+
+    def request_message(self, msg_id: int, timeout: float = 1.0) -> MAVLinkMessage | None:
+        """REQUEST_MESSAGE (512); returns the message once it arrives (None if it did not)."""
+        w = self._register(lambda m: m.get_msgId() == msg_id)
+        try:
+            self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id, timeout=timeout)
+        except BaseException:
+            self._await(w, 0.0)
+            raise
+        return self._await(w, timeout)
+
+    def set_message_interval(self, msg_id: int, hz: float) -> int:
+        """SET_MESSAGE_INTERVAL (511) on this link: hz > 0 sets the rate, 0 stops the stream."""
+        if not (math.isfinite(hz) and hz >= 0):
+            raise ValueError(f"message rate must be >= 0 Hz, got {hz}")
+        interval = -1.0 if hz == 0 else 1e6 / hz
+        return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+
+    # ----- parameters --------------------------------------------------------------------
+    def _param_value(self, name: str, send: Callable[[], None], timeout: float) -> MAVLinkMessage | None:
+        """Send (up to 3 times within timeout) and wait for the PARAM_VALUE naming `name`."""
+        attempts = 3
+        deadline = time.monotonic() + timeout
+        for _ in range(attempts):
+            w = self._register(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
+            send()
+            slot = max(0.0, min(timeout / attempts, deadline - time.monotonic()))
+            m = self._await(w, slot)
+            if m is not None:
+                return m
+        return None
+
+    def get_param(self, name: str, timeout: float = 3.0) -> float:
+        """PARAM_REQUEST_READ; integer params decoded from PX4's bytewise encoding."""
+        self._require_open()
+        pid = _param_id(name)
+        m = self._param_value(name, lambda: self._send(mavlink.MAVLink_param_request_read_message(
+            self._sysid, AUTOPILOT_COMPID, pid, -1)), timeout)
+        if m is None:
+            raise LinkError(f"{self.name}: no PARAM_VALUE for {name} within {timeout:g}s",
+                            url=self._url, sysid=self._sysid)
+        return decode_param(_param_raw(m), m.param_type)
+
+    def set_param(self, name: str, value: float, timeout: float = 3.0) -> float:
+        """PARAM_SET with the param's own type (read first if unknown); returns the echoed value.
+
+        PX4 echoes the value it now holds; if that is not `value` (out of range, read-only),
+        raises LinkError naming both.
+        """
+        self._require_open()
+        pid = _param_id(name)
+        if name not in self._param_types:
+            self.get_param(name, timeout)
+        kind = self._param_types[name]
+        wire = encode_param(value, kind)
+        m = self._param_value(name, lambda: self._send(mavlink.MAVLink_param_set_message(
+            self._sysid, AUTOPILOT_COMPID, pid, wire, kind)), timeout)
+        if m is None:
+            raise LinkError(f"{self.name}: no PARAM_VALUE echo for {name} within {timeout:g}s",
+                            url=self._url, sysid=self._sysid)
+        held = decode_param(_param_raw(m), m.param_type)
+        want = decode_param(struct.pack("<f", wire), kind)
+        if held != want:
+            raise LinkError(f"{self.name}: {name} set to {value:g} but the vehicle kept {held:g}",
+                            url=self._url, sysid=self._sysid)
+        return held
+
+    # ----- setpoints ---------------------------------------------------------------------
+    def send_setpoint(self, sp: NedSetpoint, time_boot_ms: int = 0) -> None:
+        """Send one SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) now."""
+        if not isinstance(sp, NedSetpoint):
+            raise TypeError(f"expected a NedSetpoint, got {type(sp).__name__}")
+        self._require_open()
+        with self._sp_lock:
+            self._last_sp = sp
+            self._last_sp_boot_ms = int(time_boot_ms) & 0xFFFFFFFF
+            self._last_fresh_at = time.monotonic()
+        self._transmit_setpoint(sp, int(time_boot_ms) & 0xFFFFFFFF)
+
+    def _transmit_setpoint(self, sp: NedSetpoint, time_boot_ms: int) -> None:
+        pos = sp.position or (0.0, 0.0, 0.0)
+        vel = sp.velocity or (0.0, 0.0, 0.0)
+        acc = sp.acceleration or (0.0, 0.0, 0.0)
+        msg = mavlink.MAVLink_set_position_target_local_ned_message(
+            time_boot_ms, self._sysid, AUTOPILOT_COMPID, mavlink.MAV_FRAME_LOCAL_NED, sp.type_mask(),
+            *pos, *vel, *acc, sp.yaw or 0.0, sp.yaw_rate or 0.0)
+        self._send(msg)
+        with self._sp_lock:
+            self._last_sp_at = time.monotonic()
+            self._setpoints_sent += 1
+
+    def keep_streaming(self, rate_hz: float, max_stale_s: float | None = None) -> None:
+        """Re-send the last setpoint whenever none was sent for 1/rate_hz wall seconds.
+
+        A stalled control loop then never makes PX4 leave offboard (it needs > 2 Hz of
+        simulation time: with a speed factor K, use rate_hz > 2K). `max_stale_s` stops the
+        re-sending once the caller has sent nothing new for that long, so PX4's offboard-loss
+        failsafe (COM_OBL_RC_ACT) takes over from a dead control loop; None re-sends until
+        stop_streaming(). Calling it again changes the rate.
+        """
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
+            raise ValueError(f"stream rate must be in (0, 1000] Hz, got {rate_hz}")
+        self._ka_period = 1.0 / rate_hz
+        self._ka_max_stale = max_stale_s
+        if self._ka_thread is not None and self._ka_thread.is_alive():
+            return
+        self._require_open()
+        self._ka_stop.clear()
+        self._ka_thread = threading.Thread(target=self._keep_alive_loop, name=f"setpoint-keepalive {self._url}",
+                                           daemon=True)
+        self._ka_thread.start()
+
+    def stop_streaming(self) -> None:
+        """Stop the keep-alive (bounded join); the last setpoint is kept."""
+        self._ka_stop.set()
+        t = self._ka_thread
+        if t is not None and t is not threading.current_thread():
+            t.join(JOIN_TIMEOUT_S)
+        self._ka_thread = None
+
+    def _keep_alive_loop(self) -> None:
+        while not self._ka_stop.is_set() and not self._stop.is_set():
+            period = self._ka_period
+            with self._sp_lock:
+                sp, boot_ms, last, fresh = self._last_sp, self._last_sp_boot_ms, self._last_sp_at, self._last_fresh_at
+            now = time.monotonic()
+            wait = period
+            if sp is not None:
+                if now - last >= period:
+                    stale = self._ka_max_stale
+                    if stale is None or now - fresh <= stale:
+                        try:
+                            self._transmit_setpoint(sp, boot_ms)
+                            self.stats.setpoints_resent += 1
+                        except LinkError:
+                            break
+                else:
+                    wait = period - (now - last)
+            self._ka_stop.wait(max(0.001, wait))
+
+
+def _allow_unsigned(mav: Any, msg_id: int) -> bool:
+    """Signing on: the only unsigned message accepted is RADIO_STATUS (from our own radio)."""
+    return msg_id == RADIO_STATUS_ID
+
+
+def _is_heartbeat_of(m: MAVLinkMessage) -> bool:
+    """A HEARTBEAT from an autopilot component (not a GCS, gimbal, camera or companion)."""
+    return (m.get_type() == "HEARTBEAT" and m.get_srcComponent() == AUTOPILOT_COMPID
+            and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+            and m.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
+                               mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_CAMERA))
+
+
+def _param_id(name: str) -> bytes:
+    raw = name.encode("ascii")
+    if not 1 <= len(raw) <= 16:
+        raise ValueError(f"parameter name {name!r} must be 1..16 ASCII characters")
+    return raw
