@@ -69,3 +69,69 @@ def ned_to_geodetic(north: float, east: float, down: float,
     lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
     lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
     return math.degrees(lat), math.degrees(lon), ref_alt_m - down
+
+
+# ----- fleet frame (appended with the zenoh bridge) -------------------------------------------
+def attitude_ned_to_enu(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
+    """ZYX Euler angles of the body from NED/FRD (MAVLink ATTITUDE) to ENU/FLU (REP-103).
+
+    Roll keeps its sign, pitch flips, yaw maps as psi_ENU = pi/2 - psi_NED (its own inverse,
+    so the same call converts ENU/FLU back to NED/FRD).
+    """
+    return roll, -pitch, yaw_ned_to_enu(yaw)
+
+
+class FleetFrame:
+    """One ENU frame for the whole fleet, with its origin at a geodetic point (default: the
+    first vehicle's home).
+
+    Every vehicle reports LOCAL_POSITION_NED from its own local origin. PX4's HOME_POSITION
+    carries both the home's geodetic position and its position in that local frame
+    (x, y, z = N, E, D m), so the local origin's place in the fleet frame is
+    ENU(home relative to the fleet origin) - ENU(home's local position). Positions then
+    convert with that offset; velocities and accelerations convert without it.
+    """
+
+    def __init__(self, origin_lat: float, origin_lon: float, origin_alt: float) -> None:
+        self.origin_lat = float(origin_lat)
+        self.origin_lon = float(origin_lon)
+        self.origin_alt = float(origin_alt)
+
+    def __repr__(self) -> str:
+        return f"FleetFrame({self.origin_lat:.7f}, {self.origin_lon:.7f}, {self.origin_alt:.3f})"
+
+    def geodetic_to_enu(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+        """ENU position (m) of a geodetic point (deg, deg, m AMSL) in the fleet frame."""
+        return ned_to_enu(*geodetic_to_ned(lat, lon, alt, self.origin_lat, self.origin_lon, self.origin_alt))
+
+    def vehicle_origin_offset_enu(self, home_lat: float, home_lon: float, home_alt: float,
+                                  home_local_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                                  ) -> tuple[float, float, float]:
+        """ENU position (m) of a vehicle's LOCAL origin in the fleet frame, from its home."""
+        he, hn, hu = self.geodetic_to_enu(home_lat, home_lon, home_alt)
+        le, ln, lu = ned_to_enu(*home_local_ned)
+        return he - le, hn - ln, hu - lu
+
+    @staticmethod
+    def to_fleet_enu(local_ned: tuple[float, float, float], offset_enu: tuple[float, float, float]
+                     ) -> tuple[float, float, float]:
+        """A vehicle's local NED position (m) as a fleet ENU position."""
+        e, n, u = ned_to_enu(*local_ned)
+        return e + offset_enu[0], n + offset_enu[1], u + offset_enu[2]
+
+    @staticmethod
+    def to_vehicle_ned(fleet_enu: tuple[float, float, float], offset_enu: tuple[float, float, float]
+                       ) -> tuple[float, float, float]:
+        """A fleet ENU position (m) in a vehicle's own local NED frame (for its setpoints)."""
+        return enu_to_ned(fleet_enu[0] - offset_enu[0], fleet_enu[1] - offset_enu[1],
+                          fleet_enu[2] - offset_enu[2])
+
+    @staticmethod
+    def velocity_to_fleet_enu(local_ned: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Velocity or acceleration from a vehicle's NED to fleet ENU (no offset: frames are parallel)."""
+        return ned_to_enu(*local_ned)
+
+    @staticmethod
+    def velocity_to_vehicle_ned(fleet_enu: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Velocity or acceleration from fleet ENU to a vehicle's NED."""
+        return enu_to_ned(*fleet_enu)

@@ -1,0 +1,646 @@
+"""The bridge: each vehicle's MAVLink telemetry onto the zenoh keys of DESIGN.md §8.
+
+`TelemetryBridge` consumes plain pymavlink messages (it knows nothing of the link class): call
+`on_message(sysid, msg)` from a MAVLink reader thread for every message of a vehicle, or
+`attach(sysid, link.add_listener)`. Per vehicle it
+
+- publishes `State` on mlcs/uav/<id>/state for every LOCAL_POSITION_NED (with the latest
+  ATTITUDE), once the vehicle's HOME_POSITION is known, in the fleet ENU frame (`FleetFrame`).
+  The fleet origin is `fleet` if given, else the home of vehicle `origin_sysid`, else the first
+  home that arrives (which vehicle that is depends on timing: pass one of the two for a
+  reproducible frame; `mlcs bridge` uses the vehicle on its first URL). Homes that arrive
+  before the origin is known are kept and resolved when it is;
+- publishes `Health` on mlcs/uav/<id>/health at ~2 Hz and at once when mode, armed state,
+  landed state or pre-arm health change;
+- holds the liveliness token mlcs/uav/<id>/alive while the vehicle is alive: declared on the
+  first HEARTBEAT, undeclared (subscribers get a DELETE) when nothing was heard from it for
+  `alive_timeout` (1.0 s; every message counts, so a 1 Hz heartbeat's jitter cannot make the
+  token flap) or no HEARTBEAT came for `heartbeat_timeout` (3.0 s), re-declared on the next
+  HEARTBEAT. A watchdog thread checks at 10 Hz. Loss and return also go out as `Event`s
+  ("link_lost" / "link_restored") on mlcs/events.
+
+HOME_POSITION: PX4 streams it slowly or only on request. Until it is known `needs_home(sysid)`
+is True and the `request_home(sysid)` callback (if given) is called about once a second; the
+link owner sends MAV_CMD_REQUEST_MESSAGE(242) with it.
+
+Standalone: `mlcs bridge URL [URL...]` (`main`), one plain pymavlink connection per URL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+from bridge import telemetry as tm  # noqa: E402
+from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
+
+MSG_ID_HOME_POSITION = mav.MAVLINK_MSG_ID_HOME_POSITION   # 242
+AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1               # 1
+
+# PX4 custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h)
+_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+             7: "STABILIZED", 8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
+_PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+             7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+_LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+
+def px4_mode_label(custom_mode: int, base_mode: int = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                   autopilot: int = mav.MAV_AUTOPILOT_PX4) -> str:
+    """"OFFBOARD", "AUTO.LOITER", ... from HEARTBEAT fields; "custom:<n>" when not PX4-style."""
+    if autopilot != mav.MAV_AUTOPILOT_PX4 or not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return f"custom:{custom_mode}"
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = _PX4_MAIN.get(main)
+    if name is None:
+        return f"custom:{custom_mode}"
+    if main == 4:
+        return f"AUTO.{_PX4_AUTO.get(sub, str(sub))}"
+    return name
+
+
+def _finite(*vals: float) -> bool:
+    return all(math.isfinite(v) for v in vals)
+
+
+@dataclass
+class _Vehicle:
+    sysid: int
+    last_rx: float                       # monotonic, any message
+    last_hb: float | None = None         # monotonic, HEARTBEAT from the autopilot
+    rx_count: int = 0
+    rx_mark: tuple[float, int] = (0.0, 0)
+    rx_rate: float = 0.0
+    mode: str = "UNKNOWN"
+    armed: bool = False
+    landed: str = "UNDEFINED"
+    battery: float = -1.0
+    battery_from_status: bool = False    # BATTERY_STATUS seen: prefer it to SYS_STATUS
+    prearm_ok: bool | None = None
+    t: float = 0.0                       # newest vehicle time seen, s since boot
+    home: tuple[float, float, float, tuple[float, float, float]] | None = None
+    offset: tuple[float, float, float] | None = None
+    attitude: tuple[float, float, float] | None = None
+    token: Any = None
+    alive: bool = False
+    ever_alive: bool = False
+    health_key: tuple | None = None
+    next_health: float = 0.0
+    next_home_request: float = 0.0
+    state: tm.State | None = None
+
+
+class TelemetryBridge:
+    """MAVLink messages in, zenoh State/Health/liveliness out (see the module docstring).
+
+    session: an open zenoh session (the bridge never closes it).
+    fleet: the common ENU frame; None = the first vehicle's home, once it is known.
+    request_home: called as request_home(sysid) while a vehicle's home is unknown (~1 Hz).
+    origin_sysid: without `fleet`, the vehicle whose home is the fleet origin (None: the first
+    home received). defer_origin: take no origin until set_origin_sysid() is called.
+    compid: only this component's messages describe the vehicle (None = any component).
+    Thread-safe: on_message may be called from one reader thread per vehicle.
+    """
+
+    def __init__(self, session, fleet: FleetFrame | None = None,
+                 request_home: Callable[[int], None] | None = None, *,
+                 origin_sysid: int | None = None, defer_origin: bool = False,
+                 alive_timeout: float = 1.0, heartbeat_timeout: float = 3.0,
+                 health_period: float = 0.5, home_request_period: float = 1.0,
+                 compid: int | None = AUTOPILOT_COMPID, publish_events: bool = True,
+                 publishers: tm.Publishers | None = None) -> None:
+        self.session = session
+        self.publishers = publishers or tm.Publishers(session)
+        self._own_publishers = publishers is None
+        self.fleet = fleet
+        self.origin_sysid = origin_sysid
+        self._defer_origin = defer_origin and origin_sysid is None
+        self.request_home = request_home
+        self.alive_timeout = alive_timeout
+        self.heartbeat_timeout = heartbeat_timeout
+        self.health_period = health_period
+        self.home_request_period = home_request_period
+        self.compid = compid
+        self.publish_events = publish_events
+        self.states_published = 0
+        self._vehicles: dict[int, _Vehicle] = {}
+        self._asking: set[int] = set()
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._closed = False
+        self._watchdog = threading.Thread(target=self._watch, name="mav2zenoh-watchdog", daemon=True)
+        self._watchdog.start()
+
+    # ----- wiring -----
+    def attach(self, sysid: int | None, add_listener: Callable[[Callable[[Any], None]], Any]) -> None:
+        """Register with a link's add_listener(cb); cb(msg) is then fed to on_message(sysid, msg)."""
+        add_listener(self.listener(sysid))
+
+    def listener(self, sysid: int | None = None) -> Callable[[Any], None]:
+        """A callback msg -> on_message(sysid, msg) (sysid None: the message's source system)."""
+        return lambda msg: self.on_message(sysid, msg)
+
+    def set_origin_sysid(self, sysid: int) -> None:
+        """Make vehicle `sysid`'s home the fleet origin (no effect once the origin is fixed)."""
+        out: list = []
+        with self._lock:
+            if self.fleet is not None or (self.origin_sysid is not None and not self._defer_origin):
+                return
+            self.origin_sysid, self._defer_origin = sysid, False
+            v = self._vehicles.get(sysid)
+            if v is not None and v.home is not None:
+                self._fix_origin(v.home, time.monotonic(), out)
+        for key, obj in out:
+            self._put(key, obj)
+
+    def needs_home(self, sysid: int) -> bool:
+        """True while a vehicle that was heard from has no HOME_POSITION yet."""
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return v is not None and v.home is None
+
+    def origin_offset(self, sysid: int) -> tuple[float, float, float] | None:
+        """The vehicle's local origin in the fleet ENU frame (for FleetFrame.to_vehicle_ned);
+        None before its home (and the fleet origin) is known."""
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return None if v is None else v.offset
+
+    offset_enu = origin_offset
+
+    def is_alive(self, sysid: int) -> bool:
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return v is not None and v.alive
+
+    def latest_state(self, sysid: int) -> tm.State | None:
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return None if v is None else v.state
+
+    @property
+    def sysids(self) -> list[int]:
+        with self._lock:
+            return sorted(self._vehicles)
+
+    # ----- input -----
+    def on_message(self, sysid: int | None, msg: Any) -> None:
+        """Feed one pymavlink message of vehicle `sysid` (None: msg.get_srcSystem())."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA" or self._closed:
+            return
+        src = msg.get_srcSystem()
+        if sysid is None:
+            sysid = src
+        elif src != sysid:
+            return
+        if sysid <= 0:
+            return
+        now = time.monotonic()
+        wall = getattr(msg, "_timestamp", None) or time.time()
+        out: list[tuple[str, tm._Msg]] = []
+        with self._lock:
+            if self._closed:
+                return
+            v = self._vehicles.get(sysid)
+            if v is None:
+                v = self._vehicles[sysid] = _Vehicle(sysid, now, rx_mark=(now, 0))
+            v.last_rx = now
+            v.rx_count += 1
+            if self.compid is not None and msg.get_srcComponent() != self.compid:
+                return
+            handler = _HANDLERS.get(kind)
+            if handler is not None:
+                handler(self, v, msg, now, wall, out)
+        for key, obj in out:
+            self._put(key, obj)
+
+    # ----- message handlers (called with the lock held; append what to publish) -----
+    def _on_heartbeat(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        if m.type == mav.MAV_TYPE_GCS or m.autopilot == mav.MAV_AUTOPILOT_INVALID:
+            return
+        v.last_hb = now
+        v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        v.mode = px4_mode_label(m.custom_mode, m.base_mode, m.autopilot)
+        if not v.alive:
+            v.token = self.session.liveliness().declare_token(tm.uav_alive(v.sysid))
+            v.alive = True
+            if self.publish_events:
+                kind, text = ("link_restored", "heartbeat back") if v.ever_alive else ("link_up", "first heartbeat")
+                out.append((tm.EVENTS, tm.Event(t=v.t, wall=time.time(), kind=kind, sysid=v.sysid,
+                                                message=f"vehicle {v.sysid}: {text}")))
+            v.ever_alive = True
+            if v.home is None:
+                v.next_home_request = 0.0        # ask at once (from the watchdog thread)
+        self._health_if_changed(v, now, out)
+
+    def _on_local_position(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        v.t = max(v.t, m.time_boot_ms / 1000.0)
+        if v.offset is None or v.attitude is None or not _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
+            return
+        local = (float(m.x), float(m.y), float(m.z))
+        st = tm.State(sysid=v.sysid, t=m.time_boot_ms / 1000.0,
+                      position=FleetFrame.to_fleet_enu(local, v.offset),
+                      velocity=ned_to_enu(m.vx, m.vy, m.vz), attitude=v.attitude,
+                      local_ned=local, received=wall)
+        v.state = st
+        out.append((tm.uav_state(v.sysid), st))
+
+    def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        if _finite(m.roll, m.pitch, m.yaw):
+            v.attitude = attitude_ned_to_enu(m.roll, m.pitch, m.yaw)
+
+    def _on_home(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        home = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3, (m.x, m.y, m.z))
+        if not _finite(*home[:3], *home[3]):
+            return
+        v.home = home
+        if self.fleet is None:
+            if self._defer_origin or (self.origin_sysid is not None and self.origin_sysid != v.sysid):
+                return                          # kept in v.home until the origin is known
+            self._fix_origin(home, now, out)
+            return
+        first = v.offset is None
+        v.offset = self.fleet.vehicle_origin_offset_enu(*home)
+        if first:
+            self._health(v, now, out)
+
+    def _fix_origin(self, home, now: float, out: list) -> None:
+        self.fleet = FleetFrame(*home[:3])
+        for other in self._vehicles.values():
+            if other.home is not None:
+                other.offset = self.fleet.vehicle_origin_offset_enu(*other.home)
+                if other.last_hb is not None:
+                    self._health(other, now, out)
+
+    def _on_extended_sys_state(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        v.landed = _LANDED.get(m.landed_state, str(m.landed_state))
+        self._health_if_changed(v, now, out)
+
+    def _on_sys_status(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        if not v.battery_from_status:
+            v.battery = m.battery_remaining / 100.0 if m.battery_remaining >= 0 else -1.0
+        bit = mav.MAV_SYS_STATUS_PREARM_CHECK
+        if m.onboard_control_sensors_present & bit:
+            v.prearm_ok = bool(m.onboard_control_sensors_health & bit)
+        self._health_if_changed(v, now, out)
+
+    def _on_battery_status(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        if m.id == 0:
+            v.battery_from_status = True
+            v.battery = m.battery_remaining / 100.0 if m.battery_remaining >= 0 else -1.0
+
+    def _on_timed(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
+        v.t = max(v.t, m.time_boot_ms / 1000.0)
+
+    # ----- health -----
+    def _health_if_changed(self, v: _Vehicle, now: float, out: list) -> None:
+        if (v.mode, v.armed, v.landed, v.prearm_ok) != v.health_key and v.last_hb is not None:
+            self._health(v, now, out)
+
+    def _health(self, v: _Vehicle, now: float, out: list) -> None:
+        t0, n0 = v.rx_mark
+        if now - t0 >= 0.25:
+            v.rx_rate = (v.rx_count - n0) / (now - t0)
+            v.rx_mark = (now, v.rx_count)
+        v.health_key = (v.mode, v.armed, v.landed, v.prearm_ok)
+        v.next_health = now + self.health_period
+        link_age = now - v.last_hb if v.last_hb is not None else now - v.last_rx
+        out.append((tm.uav_health(v.sysid), tm.Health(
+            sysid=v.sysid, t=v.t, mode=v.mode, armed=v.armed, landed_state=v.landed,
+            battery_remaining=v.battery, link_age=link_age, rx_rate_hz=v.rx_rate,
+            prearm_ok=v.prearm_ok, origin_enu=v.offset)))
+
+    # ----- watchdog: liveliness, periodic health, home requests -----
+    def _watch(self) -> None:
+        while not self._stop.wait(0.1):
+            try:
+                self.check()
+            except Exception as exc:  # never let the watchdog die
+                print(f"mav2zenoh: watchdog error: {exc!r}", file=sys.stderr)
+
+    def check(self, now: float | None = None) -> None:
+        """One watchdog pass (the thread calls this at 10 Hz)."""
+        now = time.monotonic() if now is None else now
+        out: list[tuple[str, tm._Msg]] = []
+        ask: list[int] = []
+        with self._lock:
+            for v in self._vehicles.values():
+                if v.alive:
+                    silent = now - v.last_rx
+                    no_hb = now - v.last_hb if v.last_hb is not None else silent
+                    if silent > self.alive_timeout or no_hb > self.heartbeat_timeout:
+                        self._undeclare(v)
+                        if self.publish_events:
+                            why = (f"nothing heard for {silent:.1f} s" if silent > self.alive_timeout
+                                   else f"no heartbeat for {no_hb:.1f} s")
+                            out.append((tm.EVENTS, tm.Event(t=v.t, wall=time.time(), kind="link_lost",
+                                                            sysid=v.sysid, message=f"vehicle {v.sysid}: {why}")))
+                        self._health(v, now, out)
+                    elif v.home is None and now >= v.next_home_request:
+                        v.next_home_request = now + self.home_request_period
+                        ask.append(v.sysid)
+                if v.last_hb is not None and now >= v.next_health:
+                    self._health(v, now, out)
+        for key, obj in out:
+            self._put(key, obj)
+        if self.request_home is not None:
+            for sysid in ask:
+                self._ask_home(sysid)
+
+    def _ask_home(self, sysid: int) -> None:
+        """request_home(sysid) on a short-lived thread (it may block, e.g. waiting for an ACK:
+        the watchdog must keep its 10 Hz), at most one in flight per vehicle."""
+        with self._lock:
+            if sysid in self._asking:
+                return
+            self._asking.add(sysid)
+
+        def ask() -> None:
+            try:
+                self.request_home(sysid)
+            except Exception as exc:
+                print(f"mav2zenoh: request_home({sysid}) failed: {exc!r}", file=sys.stderr)
+            finally:
+                with self._lock:
+                    self._asking.discard(sysid)
+        threading.Thread(target=ask, name=f"mav2zenoh-home {sysid}", daemon=True).start()
+
+    def _undeclare(self, v: _Vehicle) -> None:
+        token, v.token, v.alive = v.token, None, False
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+
+    def _put(self, key: str, obj: tm._Msg) -> None:
+        if self._closed:
+            return
+        try:
+            if self.publishers.put(key, obj) and isinstance(obj, tm.State):
+                self.states_published += 1
+        except Exception as exc:   # a publishing error must not kill a MAVLink reader thread
+            print(f"mav2zenoh: cannot publish {key}: {exc!r}", file=sys.stderr)
+
+    def close(self) -> None:
+        """Stop the watchdog, drop every liveliness token and publisher (not the session)."""
+        with self._lock:
+            self._closed = True
+        self._stop.set()
+        if self._watchdog.is_alive() and threading.current_thread() is not self._watchdog:
+            self._watchdog.join(timeout=2.0)
+        with self._lock:
+            for v in self._vehicles.values():
+                self._undeclare(v)
+        if self._own_publishers:
+            self.publishers.close()
+
+    def __enter__(self) -> "TelemetryBridge":
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+_HANDLERS: dict[str, Callable] = {
+    "HEARTBEAT": TelemetryBridge._on_heartbeat,
+    "LOCAL_POSITION_NED": TelemetryBridge._on_local_position,
+    "ATTITUDE": TelemetryBridge._on_attitude,
+    "HOME_POSITION": TelemetryBridge._on_home,
+    "EXTENDED_SYS_STATE": TelemetryBridge._on_extended_sys_state,
+    "SYS_STATUS": TelemetryBridge._on_sys_status,
+    "BATTERY_STATUS": TelemetryBridge._on_battery_status,
+    "GLOBAL_POSITION_INT": TelemetryBridge._on_timed,
+}
+
+
+# ----- standalone `mlcs bridge` -----------------------------------------------------------------
+def mavutil_device(url: str) -> tuple[str, dict]:
+    """pymavlink device string and kwargs of a URL: udpin://H:P, udpout://H:P, udp://[H]:P
+    (listen), tcp://H:P, tcpin://H:P, serial:///dev/X:BAUD; mavutil's own forms pass through."""
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        return url, {}
+    scheme = scheme.lower()
+    if scheme == "serial":
+        dev, _, baud = rest.rpartition(":")
+        if not dev or not baud.isdigit():
+            dev, baud = rest, "57600"
+        return dev, {"baud": int(baud)}
+    if scheme in ("udp", "udpin"):
+        host, _, port = rest.rpartition(":")
+        return f"udpin:{host or '0.0.0.0'}:{port}", {}
+    if scheme in ("udpout", "tcp", "tcpin"):
+        return f"{scheme}:{rest}", {}
+    raise ValueError(f"unsupported MAVLink URL {url!r} (udpin://, udpout://, udp://, tcp://, tcpin://, serial://)")
+
+
+class MavConnection:
+    """One plain pymavlink connection feeding a bridge: a reader thread and a GCS heartbeat."""
+
+    def __init__(self, url: str, bridge: TelemetryBridge, gcs_heartbeat: bool = True,
+                 source_system: int = 255, source_component: int = mav.MAV_COMP_ID_MISSIONPLANNER,
+                 on_first_vehicle: Callable[[int], None] | None = None) -> None:
+        device, kw = mavutil_device(url)
+        self.url = url
+        self.conn = mavutil.mavlink_connection(device, source_system=source_system,
+                                               source_component=source_component, autoreconnect=True, **kw)
+        self.bridge = bridge
+        self.sysids: set[int] = set()
+        self.gcs_heartbeat = gcs_heartbeat
+        self.on_first_vehicle = on_first_vehicle
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._read, name=f"mav-read {url}", daemon=True),
+                         threading.Thread(target=self._beat, name=f"mav-hb {url}", daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            except (OSError, ValueError) as exc:
+                if self._stop.is_set():
+                    return
+                print(f"mlcs bridge: {self.url}: {exc}", file=sys.stderr)
+                self._stop.wait(0.5)
+                continue
+            if msg is None:
+                continue
+            sysid = msg.get_srcSystem()
+            self.sysids.add(sysid)
+            if self.on_first_vehicle is not None and msg.get_type() == "HEARTBEAT" \
+                    and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
+                callback, self.on_first_vehicle = self.on_first_vehicle, None
+                callback(sysid)
+            self.bridge.on_message(None, msg)
+
+    def _beat(self) -> None:
+        while not self._stop.is_set():
+            if self.gcs_heartbeat:
+                self.send(lambda m: m.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+            self._stop.wait(1.0)
+
+    def send(self, fn: Callable[[Any], None]) -> None:
+        with self._send_lock:
+            try:
+                fn(self.conn.mav)
+            except OSError:
+                pass
+
+    def request_message(self, sysid: int, msg_id: int) -> None:
+        self.send(lambda m: m.command_long_send(sysid, AUTOPILOT_COMPID, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                float(msg_id), 0, 0, 0, 0, 0, 0))
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.conn.close()
+
+
+class _MavLink:
+    """MavConnection behind the VehicleLink calls main() uses (when bridge.link is missing)."""
+
+    def __init__(self, url: str, bridge: TelemetryBridge, gcs_heartbeat: bool) -> None:
+        self.c = MavConnection(url, bridge, gcs_heartbeat)
+        self.sysid: int | None = None
+
+    def open(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for sysid in sorted(self.c.sysids):
+                if self.c.bridge.is_alive(sysid):
+                    self.sysid = sysid
+                    return
+            time.sleep(0.05)
+        self.close()
+        raise RuntimeError(f"no heartbeat within {timeout:g}s")
+
+    def request_message(self, msg_id: int) -> None:
+        self.c.request_message(self.sysid, msg_id)
+
+    def close(self) -> None:
+        self.c.close()
+
+
+def _open_link(url: str, bridge: TelemetryBridge, timeout: float, gcs_heartbeat: bool = True):
+    """An open link to the vehicle at url feeding the bridge: bridge.link.VehicleLink (GCS
+    heartbeat, URL forms, command/ACK) when available, else a plain MavConnection."""
+    try:
+        from bridge.link import VehicleLink
+    except ImportError:
+        VehicleLink = None
+    if VehicleLink is None or not gcs_heartbeat:
+        link = _MavLink(url, bridge, gcs_heartbeat)
+        link.open(timeout)
+        return link
+    link = VehicleLink(url)
+    link.add_listener(bridge.listener(None))     # VehicleLink passes only its vehicle's messages
+    link.open(timeout=timeout)
+    return link
+
+
+def _origin(text: str) -> FleetFrame:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected LAT,LON,ALT (deg, deg, m AMSL)") from None
+    return FleetFrame(lat, lon, alt)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`mlcs bridge URL [URL...]`: publish these vehicles' telemetry on zenoh until Ctrl-C/SIGTERM."""
+    p = argparse.ArgumentParser(prog="mlcs bridge", description=(
+        "Publish MAVLink vehicles' telemetry on zenoh (mlcs/uav/<id>/state, health, alive). "
+        "Connects as a zenoh client to the router (default "
+        f"${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT}); --router runs one instead."))
+    p.add_argument("urls", nargs="+", metavar="URL",
+                   help="MAVLink URL: udpin://0.0.0.0:14540, udpout://host:port, tcp://host:port, "
+                        "serial:///dev/ttyUSB0:57600")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT", help="zenoh router endpoint to connect to")
+    p.add_argument("--router", action="store_true",
+                   help="run a router-mode session listening on the endpoint instead of connecting")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON,ALT",
+                   help="fleet frame origin (default: the home of the vehicle on the first URL)")
+    p.add_argument("--origin-sysid", type=int, default=None, metavar="ID",
+                   help="fleet frame origin at this vehicle's home")
+    p.add_argument("--timeout", type=float, default=1.0, metavar="S",
+                   help="drop a vehicle's liveliness token after S s of silence (default 1.0)")
+    p.add_argument("--no-gcs-heartbeat", action="store_true",
+                   help="do not send a 1 Hz GCS heartbeat (plain pymavlink connections only)")
+    p.add_argument("--wait", type=float, default=15.0, metavar="S",
+                   help="give each vehicle S seconds to send its first heartbeat (default 15)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
+    a = p.parse_args(argv)
+    for url in a.urls:
+        try:
+            mavutil_device(url)
+        except ValueError as exc:
+            p.error(str(exc))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = tm.open_session("router" if a.router else "client", a.zenoh_config, a.connect)
+    except tm.ConfigError as exc:
+        print(f"mlcs bridge: {exc}", file=sys.stderr)
+        return 1
+    links: dict[int, Any] = {}
+
+    def request_home(sysid: int) -> None:
+        link = links.get(sysid)
+        if link is not None:
+            link.request_message(MSG_ID_HOME_POSITION)
+
+    first_url = a.origin is None and a.origin_sysid is None
+    bridge = TelemetryBridge(session, fleet=a.origin, request_home=request_home, alive_timeout=a.timeout,
+                             origin_sysid=a.origin_sysid, defer_origin=first_url)
+    opened: list[Any] = []
+    try:
+        for i, url in enumerate(a.urls):
+            try:
+                link = _open_link(url, bridge, a.wait, gcs_heartbeat=not a.no_gcs_heartbeat)
+            except (OSError, RuntimeError, ValueError) as exc:
+                print(f"mlcs bridge: {url}: {exc}", file=sys.stderr)
+                return 1
+            opened.append(link)
+            if link.sysid in links:
+                print(f"mlcs bridge: {url}: sysid {link.sysid} is already bridged from another URL", file=sys.stderr)
+                return 1
+            links[link.sysid] = link
+            if first_url and i == 0:
+                bridge.set_origin_sysid(link.sysid)
+            if stop.is_set():
+                return 0
+        print(f"mlcs bridge: vehicles {', '.join(map(str, links))} -> zenoh "
+              f"({'router' if a.router else 'client'}, {tm.config_source(a.zenoh_config)}); Ctrl-C to stop",
+              file=sys.stderr, flush=True)
+        deadline = None if a.duration is None else time.monotonic() + a.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+    finally:
+        for link in opened:
+            link.close()
+        bridge.close()
+        session.close()
+    print(f"mlcs bridge: stopped ({bridge.states_published} states published)", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""`mlcs monitor`: watch a flight live from zenoh only (no MAVLink), e.g. one started elsewhere.
+
+    mlcs monitor [KEYEXPR] [--json] [--connect ENDPOINT] [--zenoh-config F] [--count N] [--duration S]
+
+Table mode (default) shows one row per vehicle: alive (liveliness token), mode, armed, landed
+state, battery, fleet ENU position and velocity, its formation position error, link age, rx
+rate and state latency; plus the formation's error and the last event. It redraws ~5 Hz on a
+terminal and prints a plain table once a second otherwise.
+
+`--json` prints one line per sample for scripts:
+    {"key": "mlcs/uav/1/state", "schema": "mlcs.State/1", "kind": "put", "data": {...}}
+Liveliness changes appear as {"key": "mlcs/uav/1/alive", "schema": null, "kind": "alive"|"lost",
+"data": null}; a sample whose schema is unknown has "data": null and "error": "...".
+
+`--count N` stops after N samples (json lines or received samples), `--duration S` after S
+seconds; exit status 0, or 1 when --count was given and not reached. It connects as a zenoh
+client (endpoint: --connect, else $MLCS_ZENOH_ENDPOINT, else tcp/127.0.0.1:7447; or a JSON5
+config from --zenoh-config / $ZENOH_CONFIG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import zenoh
+
+from bridge import telemetry as tm
+
+REFRESH_TTY_S = 0.2
+REFRESH_PLAIN_S = 1.0
+JSON_BACKLOG = 20000       # lines held for a slow stdout; beyond it the oldest are dropped
+
+
+class LineWriter:
+    """Writes JSON lines to stdout from its own thread, so a slow or blocked reader of stdout
+    never blocks zenoh's callback threads: up to `backlog` lines wait, then the oldest drop."""
+
+    def __init__(self, out, backlog: int = JSON_BACKLOG) -> None:
+        self.out = out
+        self.queue: deque[str] = deque(maxlen=backlog)
+        self.cv = threading.Condition()
+        self.dropped = 0
+        self.broken = False
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="monitor-writer", daemon=True)
+        self._thread.start()
+
+    def put(self, line: str) -> None:
+        with self.cv:
+            if len(self.queue) == self.queue.maxlen:
+                self.dropped += 1
+            self.queue.append(line)
+            self.cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self.cv:
+                while not self.queue and not self._closing:
+                    self.cv.wait(0.5)
+                if not self.queue and self._closing:
+                    return
+                lines = list(self.queue)
+                self.queue.clear()
+            try:
+                self.out.write("\n".join(lines) + "\n")
+                self.out.flush()
+            except (BrokenPipeError, ValueError, OSError):
+                self.broken = True
+                return
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Write what is queued (bounded by timeout) and stop."""
+        with self.cv:
+            self._closing = True
+            self.cv.notify()
+        self._thread.join(timeout)
+
+
+@dataclass
+class _Row:
+    alive: bool | None = None
+    state: tm.State | None = None
+    state_wall: float = 0.0
+    health: tm.Health | None = None
+    health_wall: float = 0.0
+    setpoint: tm.SetpointMsg | None = None
+
+
+@dataclass
+class MonitorModel:
+    """What the table shows, updated from zenoh callback threads."""
+
+    rows: dict[int, _Row] = field(default_factory=dict)
+    formation_error: tm.FormationError | None = None
+    formation_state: tm.FormationState | None = None
+    last_event: tm.Event | None = None
+    samples: int = 0
+    errors: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def row(self, sysid: int) -> _Row:
+        r = self.rows.get(sysid)
+        if r is None:
+            r = self.rows[sysid] = _Row()
+        return r
+
+    def update(self, key: str, obj, alive: bool | None = None) -> None:
+        now = time.time()
+        sysid = tm.sysid_from_key(key)
+        with self.lock:
+            self.samples += 1
+            if alive is not None and sysid is not None:
+                self.row(sysid).alive = alive
+            elif isinstance(obj, tm.State):
+                r = self.row(obj.sysid)
+                r.state, r.state_wall = obj, now
+            elif isinstance(obj, tm.Health):
+                r = self.row(obj.sysid)
+                r.health, r.health_wall = obj, now
+            elif isinstance(obj, tm.SetpointMsg):
+                self.row(obj.sysid).setpoint = obj
+            elif isinstance(obj, tm.FormationError):
+                self.formation_error = obj
+            elif isinstance(obj, tm.FormationState):
+                self.formation_state = obj
+            elif isinstance(obj, tm.Event):
+                self.last_event = obj
+
+    def vehicle_error(self, sysid: int) -> float | None:
+        fe = self.formation_error
+        if fe is None:
+            return None
+        if fe.sysids:
+            return fe.per_vehicle[fe.sysids.index(sysid)] if sysid in fe.sysids else None
+        order = sorted(self.rows)
+        i = order.index(sysid) if sysid in order else -1
+        return fe.per_vehicle[i] if 0 <= i < len(fe.per_vehicle) else None
+
+    def render(self) -> str:
+        now = time.time()
+        head = (f"{'id':>3} {'alive':5} {'mode':13} {'arm':3} {'landed':9} {'batt':>4} "
+                f"{'E':>8} {'N':>8} {'U':>7} {'|v|':>5} {'err':>6} {'link':>5} {'rx Hz':>5} {'lat ms':>6}")
+        lines = [head]
+        with self.lock:
+            for sysid in sorted(self.rows):
+                r = self.rows[sysid]
+                h, s = r.health, r.state
+                alive = "?" if r.alive is None else ("yes" if r.alive else "LOST")
+                mode = h.mode if h else "-"
+                armed = ("yes" if h.armed else "no") if h else "-"
+                landed = h.landed_state if h else "-"
+                batt = f"{h.battery_remaining * 100:3.0f}%" if h and h.battery_remaining >= 0 else "-"
+                if s:
+                    e, n, u = s.position
+                    pos = f"{e:8.2f} {n:8.2f} {u:7.2f}"
+                    speed = f"{math.sqrt(sum(c * c for c in s.velocity)):5.2f}"
+                    lat = f"{(r.state_wall - s.received) * 1000:6.1f}"
+                else:
+                    pos, speed, lat = f"{'-':>8} {'-':>8} {'-':>7}", f"{'-':>5}", f"{'-':>6}"
+                err = self.vehicle_error(sysid)
+                err_s = f"{err:6.3f}" if err is not None else f"{'-':>6}"
+                link = f"{h.link_age + (now - r.health_wall):5.1f}" if h else f"{'-':>5}"
+                rx = f"{h.rx_rate_hz:5.0f}" if h else f"{'-':>5}"
+                lines.append(f"{sysid:>3} {alive:5} {mode:13.13} {armed:3} {landed:9.9} {batt:>4} "
+                             f"{pos} {speed} {err_s} {link} {rx} {lat}")
+            if not self.rows:
+                lines.append("  (no vehicles yet)")
+            fe, fs, ev = self.formation_error, self.formation_state, self.last_event
+            if fe is not None:
+                shape = math.sqrt(sum(c * c for c in fe.q_tilde[:3]))
+                lines.append(f"formation t={fe.t:7.2f} s  |centroid err|={shape:.3f} m  "
+                             f"rot err={math.degrees(fe.rot):.2f} deg"
+                             + (f"  V={fs.lyapunov:.4g}" if fs is not None else ""))
+            if ev is not None:
+                who = f" uav {ev.sysid}" if ev.sysid is not None else ""
+                phase = f" [{ev.phase}]" if ev.phase else ""
+                lines.append(f"event {ev.kind}{phase}{who}: {ev.message}")
+            lines.append(f"{self.samples} samples" + (f", {self.errors} undecodable" if self.errors else ""))
+        return "\n".join(lines)
+
+
+def _json_line(key: str, sample) -> str:
+    schema = tm.schema_of(sample.encoding) or None
+    kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
+    rec: dict = {"key": key, "schema": schema, "kind": kind, "data": None}
+    if kind == "put":
+        try:
+            rec["data"] = tm.to_builtins(tm.decode(sample))
+        except tm.SchemaError as exc:
+            rec["error"] = str(exc)
+            rec["raw"] = sample.payload.to_bytes().decode("utf-8", "replace")[:500]
+    return json.dumps(rec, separators=(",", ":"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mlcs monitor", description=(
+        "Live table (or JSON lines) of every vehicle's state, health and liveliness and the "
+        "formation's errors, from zenoh only."))
+    p.add_argument("keyexpr", nargs="?", default=tm.ALL, help=f"key expression to watch (default {tm.ALL})")
+    p.add_argument("--json", action="store_true", help="one JSON line per sample instead of the table")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help=f"zenoh router endpoint (default ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT})")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
+    p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N samples")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    a = p.parse_args(argv)
+    try:
+        zenoh.KeyExpr(a.keyexpr)
+    except zenoh.ZError as exc:
+        p.error(f"bad key expression {a.keyexpr!r}: {exc}")
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = tm.open_session("client", a.zenoh_config, a.connect)
+    except tm.ConfigError as exc:
+        print(f"mlcs monitor: {exc}", file=sys.stderr)
+        return 1
+
+    model = MonitorModel()
+    out_lock = threading.Lock()
+    printed = [0]
+    writer = LineWriter(sys.stdout) if a.json else None
+
+    def emit(line: str) -> None:
+        with out_lock:
+            if stop.is_set() or writer.broken:
+                stop.set()
+                return
+            writer.put(line)
+            printed[0] += 1
+            if a.count is not None and printed[0] >= a.count:
+                stop.set()
+
+    def on_sample(sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            if a.json:
+                emit(_json_line(key, sample))
+            elif sample.kind == zenoh.SampleKind.PUT:
+                try:
+                    model.update(key, tm.decode(sample))
+                except tm.SchemaError:
+                    with model.lock:
+                        model.errors += 1
+            if not a.json and a.count is not None and model.samples >= a.count:
+                stop.set()
+        except BrokenPipeError:
+            stop.set()
+
+    def on_alive(sample) -> None:
+        key = str(sample.key_expr)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        try:
+            if a.json:
+                emit(json.dumps({"key": key, "schema": None, "kind": "alive" if alive else "lost", "data": None},
+                                separators=(",", ":")))
+            else:
+                model.update(key, None, alive=alive)
+                if a.count is not None and model.samples >= a.count:
+                    stop.set()
+        except BrokenPipeError:
+            stop.set()
+
+    subs = [session.declare_subscriber(a.keyexpr, on_sample),
+            session.liveliness().declare_subscriber(a.keyexpr, on_alive, history=True)]
+    tty = sys.stdout.isatty() and not a.json
+    deadline = None if a.duration is None else time.monotonic() + a.duration
+    period = REFRESH_TTY_S if tty else REFRESH_PLAIN_S
+    next_draw = time.monotonic() + (0.0 if tty else period)
+    try:
+        while not stop.is_set():
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                break
+            if not a.json and now >= next_draw:
+                text = model.render()
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
+                else:
+                    sys.stdout.write(text + "\n\n")
+                sys.stdout.flush()
+                next_draw = now + period
+            wait = period if deadline is None else min(period, max(0.0, deadline - now))
+            stop.wait(min(wait, max(0.0, next_draw - now)) if not a.json else wait)
+    except BrokenPipeError:
+        pass
+    finally:
+        stop.set()
+        for s in subs:
+            s.undeclare()
+        session.close()
+        if writer is not None:
+            writer.close()
+            if writer.dropped:
+                print(f"mlcs monitor: stdout too slow, dropped {writer.dropped} samples", file=sys.stderr)
+    if not a.json:
+        try:
+            print(model.render())
+        except BrokenPipeError:
+            pass
+    got = printed[0] if a.json else model.samples
+    if a.count is not None and got < a.count:
+        print(f"mlcs monitor: only {got} of {a.count} samples before the end", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
