@@ -1,0 +1,134 @@
+"""What the ground station knows of its vehicles, taken from zenoh only (DESIGN §2).
+
+The formation layer never reads MAVLink: it reads `mlcs/uav/<id>/state`, as any other zenoh
+subscriber would, so a real drone and a SITL vehicle take one code path. This module also keeps
+the fleet's clock (the vehicles' reported time, never the wall clock) and notices a vehicle
+that went silent or whose liveliness token disappeared.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bridge import telemetry
+
+LOST_AFTER_S = 0.5   # wall seconds without state from a vehicle (state streams at >= 50 Hz)
+
+
+@dataclass
+class Sample:
+    state: telemetry.State
+    wall: float          # when the bridge received it (time.time())
+
+
+class FleetView:
+    """Latest state, health and liveliness per vehicle, plus the fleet clock."""
+
+    def __init__(self, session, sysids: list[int], speed_factor: float = 1.0) -> None:
+        self.sysids = list(sysids)
+        self.speed_factor = speed_factor
+        self._lock = threading.Condition()
+        self._state: dict[int, Sample] = {}
+        self._health: dict[int, telemetry.Health] = {}
+        self._alive: set[int] = set()
+        self._ever_alive: set[int] = set()
+        self._new = 0
+        self._subs = [
+            session.declare_subscriber("mlcs/uav/*/state", self._on_state),
+            session.declare_subscriber("mlcs/uav/*/health", self._on_health),
+            session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
+        ]
+
+    # ----- zenoh callbacks (zenoh's threads) ----------------------------------------------
+    def _on_state(self, sample) -> None:
+        try:
+            st = telemetry.decode(sample)
+        except Exception:  # noqa: BLE001 - a foreign publisher must not stop the flight
+            return
+        if st.sysid not in self.sysids:
+            return
+        with self._lock:
+            self._state[st.sysid] = Sample(st, st.received)
+            self._new += 1
+            self._lock.notify_all()
+
+    def _on_health(self, sample) -> None:
+        try:
+            h = telemetry.decode(sample)
+        except Exception:  # noqa: BLE001
+            return
+        with self._lock:
+            self._health[h.sysid] = h
+
+    def _on_alive(self, sample) -> None:
+        sysid = telemetry.sysid_from_key(str(sample.key_expr))
+        if sysid is None:
+            return
+        import zenoh
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._alive.discard(sysid)
+            else:
+                self._alive.add(sysid)
+                self._ever_alive.add(sysid)
+            self._lock.notify_all()
+
+    # ----- queries -------------------------------------------------------------------------
+    def wait_update(self, seen: int, timeout: float) -> int:
+        """Block until a state newer than counter `seen` arrives (or timeout); returns the counter."""
+        with self._lock:
+            if self._new == seen:
+                self._lock.wait(timeout)
+            return self._new
+
+    def has_state(self, sysid: int) -> bool:
+        with self._lock:
+            return sysid in self._state
+
+    def state(self, sysid: int) -> Sample | None:
+        with self._lock:
+            return self._state.get(sysid)
+
+    def health(self, sysid: int) -> telemetry.Health | None:
+        with self._lock:
+            return self._health.get(sysid)
+
+    def age(self, sysid: int) -> float:
+        """Wall seconds since the last state of this vehicle reached the bridge."""
+        s = self.state(sysid)
+        return float("inf") if s is None else time.time() - s.wall
+
+    def vehicle_time(self, sysid: int) -> float:
+        """The vehicle's clock now: its last reported time advanced by the (scaled) wall time since."""
+        s = self.state(sysid)
+        if s is None:
+            raise KeyError(sysid)
+        return s.state.t + self.speed_factor * (time.time() - s.wall)
+
+    def predicted_position(self, sysid: int, predict: bool = True) -> np.ndarray:
+        """Fleet-ENU position now: the delayed sample pushed forward by its velocity (DESIGN §5)."""
+        s = self.state(sysid)
+        if s is None:
+            raise KeyError(sysid)
+        p = np.asarray(s.state.position, dtype=float)
+        if not predict:
+            return p
+        tau = min(self.speed_factor * (time.time() - s.wall), 0.25)
+        return p + np.asarray(s.state.velocity, dtype=float) * tau
+
+    def lost(self) -> list[int]:
+        """Vehicles that went silent or whose liveliness token was deleted."""
+        with self._lock:
+            gone = {i for i in self._ever_alive if i not in self._alive}
+        return sorted(gone | {i for i in self.sysids if self.has_state(i) and self.age(i) > LOST_AFTER_S})
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # noqa: BLE001
+                pass

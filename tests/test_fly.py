@@ -1,0 +1,208 @@
+"""End to end: three `mlcs sitl` processes + `mlcs fly` over real UDP and a real zenoh session.
+
+Also every failure the ground station must handle: a vehicle that never connects, a vehicle
+killed mid-flight, the ground station killed mid-flight, SIGTERM, an invalid mission.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from bridge.px4_modes import Mode
+from sitl_fleet import MavClient
+
+SPEED = 5.0
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str, urls: list[str] | None = None) -> list[str]:
+    urls = urls or [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(3)]
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(SPEED),
+           "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}"]
+    for u in urls:
+        cmd += ["--vehicle", u]
+    return cmd + list(extra)
+
+
+@pytest.fixture
+def fleet3(fleet_factory):
+    fleet = fleet_factory(3, speed_factor=SPEED)
+    fleet.zenoh_port = free_tcp_port()
+    return fleet
+
+
+def run_folder(tmp_path: Path) -> Path:
+    return (tmp_path / "runs" / "latest").resolve()
+
+
+def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
+    """Mode, armed and altitude of every vehicle, read by a pymavlink GCS on the GCS port."""
+    c = MavClient(fleet.gcs_remote_port, sysid=0)
+    out: dict[int, dict] = {}
+    deadline = time.monotonic() + seconds + 2.0
+    while time.monotonic() < deadline and (len(out) < 3 or time.monotonic() < deadline - 2.0):
+        m = c.conn.recv_match(blocking=True, timeout=0.1)
+        if m is None:
+            continue
+        d = out.setdefault(m.get_srcSystem(), {})
+        if m.get_type() == "HEARTBEAT":
+            d["mode"] = Mode.from_custom_mode(m.custom_mode)
+            d["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif m.get_type() == "LOCAL_POSITION_NED":
+            d["alt"] = -m.z
+    c.close()
+    return out
+
+
+@pytest.mark.timeout(240)
+def test_formation_flight_end_to_end(fleet3, tmp_path):
+    """A shortened circle-yaw: exit 0, errors within the paper's bounds, a separate zenoh
+    subscriber process sees every vehicle's state and the formation error."""
+    monitor = subprocess.Popen(
+        [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3.zenoh_port}",
+         "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40"),
+                           capture_output=True, text=True, timeout=200)
+    finally:
+        monitor.send_signal(signal.SIGTERM)
+        out, _ = monitor.communicate(timeout=20)
+    assert r.returncode == 0, r.stdout + r.stderr
+    folder = run_folder(tmp_path)
+    report = json.loads((folder / "report.json").read_text())
+    assert report["mission"] == "circle-yaw" and report["ended"] == "completed"
+    for key in ("x_F", "y_F"):
+        assert report["errors"][key]["peak"] < 0.25, report["errors"][key]   # the paper's bound
+    assert set(report["vehicles"]) == {"1", "2", "3"}
+    for name in ("vehicle1.tlog", "vehicle2.tlog", "vehicle3.tlog", "timeseries.csv", "report.md",
+                 "path3d.png", "position_errors.png", "angle_errors.png"):
+        assert (folder / name).stat().st_size > 0, name
+    keys = set()
+    for line in out.splitlines():
+        try:
+            keys.add(json.loads(line)["key"])
+        except (ValueError, KeyError):
+            continue
+    assert {"mlcs/uav/1/state", "mlcs/uav/2/state", "mlcs/uav/3/state", "mlcs/formation/error"} <= keys, keys
+    states = gcs_states(fleet3)
+    assert all(not s.get("armed", True) for s in states.values()), states
+
+
+@pytest.mark.timeout(120)
+def test_vehicle_that_never_connects_aborts_before_arming(fleet3, tmp_path):
+    dead = f"udpin://127.0.0.1:{free_udp_port()}"
+    urls = [f"udpin://127.0.0.1:{fleet3.api_remote_port(0)}", dead,
+            f"udpin://127.0.0.1:{fleet3.api_remote_port(2)}"]
+    r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--connect-timeout", "2", urls=urls),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    last = r.stdout.strip().splitlines()[-1]
+    assert dead in last and "never connected" in last, last
+    assert all(not s.get("armed", True) for s in gcs_states(fleet3).values())
+    report = json.loads((run_folder(tmp_path) / "report.json").read_text())
+    assert "never connected" in report["ended"]
+
+
+@pytest.mark.timeout(180)
+def test_vehicle_killed_mid_flight_others_land(fleet3, tmp_path):
+    proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
+        victim = _children(fleet3.proc.pid)[1]          # instance 1 = sysid 2
+        killed_at = time.time()
+        os.kill(victim, signal.SIGKILL)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "vehicle 2 lost" in out.strip().splitlines()[-1], out + err
+    report = json.loads((run_folder(tmp_path) / "report.json").read_text())
+    lost = report["vehicles_lost"]
+    assert [d["sysid"] for d in lost] == [2]
+    assert lost[0]["wall"] - killed_at < 1.0, "loss detected too late"
+    states = gcs_states(fleet3)
+    for sysid in (1, 3):
+        assert states[sysid]["armed"] is False and states[sysid]["alt"] < 0.1, states
+
+
+@pytest.mark.timeout(180)
+def test_ground_station_killed_vehicles_hold(fleet3, tmp_path):
+    proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
+        proc.kill()
+        proc.wait(timeout=10)
+        time.sleep(3.0 / SPEED + 1.0)                 # past COM_OF_LOSS_T in vehicle time
+        states = gcs_states(fleet3)
+        for sysid in (1, 2, 3):
+            assert states[sysid]["mode"] is Mode.LOITER, states
+            assert states[sysid]["armed"] and states[sysid]["alt"] > 1.0, states
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.timeout(180)
+def test_sigterm_lands_everyone_and_says_so(fleet3, tmp_path):
+    proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert "interrupted by SIGTERM" in out.strip().splitlines()[-1]
+    folder = run_folder(tmp_path)
+    assert "interrupted by SIGTERM" in json.loads((folder / "report.json").read_text())["ended"]
+    assert (folder / "report.md").exists() and (folder / "timeseries.csv").exists()
+    assert all(not s["armed"] for s in gcs_states(fleet3).values())
+
+
+def test_invalid_mission_refused_before_arming(fleet3, tmp_path):
+    shipped = Path(__file__).resolve().parent.parent / "ground_station" / "missions" / "circle-yaw.toml"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(re.sub(r"(?m)^duration_s = .*$", 'duration_s = "long"', shipped.read_text()))
+    r = subprocess.run(fly_cmd(fleet3, tmp_path, str(bad)), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "refused before anything was armed" in r.stderr and "duration_s" in r.stderr
+    assert all(not s.get("armed", True) for s in gcs_states(fleet3).values())
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_phase(tmp_path: Path, phase: str, timeout: float) -> bool:
+    """Wait for the run's phase event, read from zenoh-independent evidence: the live events file."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        f = tmp_path / "runs" / "latest" / "phase"
+        if f.exists() and f.read_text().strip() == phase:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return sorted(int(p) for p in out.split())
