@@ -2,16 +2,32 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 
 USAGE = """usage: mlcs COMMAND [options]
 
 commands:
   sitl      start PX4-compatible SITL vehicles (mlcs sitl --count 3)
+  fly       fly a formation mission over MAVLink (mlcs fly circle-yaw --vehicle URL x3)
   sim       fly a mission in the in-process simulator (mlcs sim circle-yaw --out DIR)
-  demo      start 3 SITL vehicles and fly them (what `make demo` runs)
+  monitor   live table of every vehicle and the formation, from zenoh (--json for scripts)
+  bridge    publish MAVLink vehicles' telemetry on zenoh (mlcs bridge udpin://0.0.0.0:14540)
+  router    run the zenoh router the other processes connect to (tcp/127.0.0.1:7447)
+  demo      3 SITL vehicles + mlcs fly circle-yaw: what `make demo` runs
 
 'mlcs COMMAND --help' describes each command."""
+
+
+COMMANDS = {   # subcommand -> (module, function taking argv); imported only when used
+    "sitl": ("vehicle_sitl.cli", "main"),
+    "fly": ("ground_station.fly_cli", "main"),
+    "sim": ("ground_station.sim_cli", "main"),
+    "monitor": ("ground_station.monitor", "main"),
+    "bridge": ("bridge.mav2zenoh", "main"),
+    "router": ("bridge.telemetry", "router_main"),
+    "demo": ("ground_station.demo", "main"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,15 +36,10 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0
     cmd, rest = argv[0], argv[1:]
-    if cmd == "sitl":
-        from vehicle_sitl.cli import main as sitl_main
-        return sitl_main(rest)
-    if cmd == "demo":
-        from ground_station.demo import main as demo_main
-        return demo_main(rest)
-    if cmd == "sim":
-        from ground_station.sim_cli import main as sim_main
-        return sim_main(rest)
+    entry = COMMANDS.get(cmd)
+    if entry is not None:
+        module, func = entry
+        return getattr(importlib.import_module(module), func)(rest)
     print(f"mlcs: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -150,7 +150,7 @@ def _write_run(run_dir: Path, sup: Supervisor, mission, reason: str, a, started:
     ended = reason
     extra = {"events": [{"t_s": e["t"], **{k: v for k, v in e.items() if k != "t"}} for e in sup.events],
              "vehicles_lost": sup.lost, "urls": sup.cfg.urls,
-             "wall_time_s": round(time.time() - started, 2)}
+             "wall_time_s": round(time.time() - started, 2), "performance": sup.performance}
     cond = {"source": "mlcs fly", "speed_factor": a.speed_factor, "predict": not a.no_predict}
     write_json(run_dir / "events.json", sup.events)
     n = len(s["t"])

@@ -37,7 +37,8 @@ LAND_TIMEOUT_S = 60.0        # vehicle time to land and disarm
 SETTLE_S = 1.0               # hold after assembly and before landing
 STREAM_BEFORE_OFFBOARD_S = 0.5
 ALT_TOLERANCE_M = 0.15
-KEEPALIVE_STALE_S = 0.5      # vehicle seconds a setpoint may be re-sent without a new one
+SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
+KEEPALIVE_STALE_S = 1.0      # vehicle seconds a setpoint may be re-sent without a new one
 
 
 class Abort(Exception):
@@ -83,7 +84,10 @@ class Supervisor:
         self._ground_z: dict[int, float] = {}
         self.samples: dict[str, list] = {k: [] for k in ("t", "q_d", "q", "xi_d", "xi", "sp_vel", "sp_acc")}
         self.mission_end_reached = False
+        self.latencies: list[float] = []        # wall s from newest state used to setpoints sent
+        self.performance: dict = {}
         self._last_status = 0.0
+        self._offboard = False                  # vehicles must stay in OFFBOARD while True
 
     # ----- small helpers ---------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -141,6 +145,13 @@ class Supervisor:
                                       "wall": time.time()})
                     self._event("vehicle_lost", f"vehicle {s} lost (no state / liveliness)", s)
                 raise Abort(f"vehicle {', '.join(map(str, gone))} lost during {self.phase}")
+        if self._offboard:
+            left = [(lk.sysid, lk.mode) for lk in self.links if lk.mode is not Mode.OFFBOARD]
+            if left:
+                sysid, mode = left[0]
+                self._event("left_offboard", f"vehicle {sysid} left offboard ({mode.label if mode else mode})", sysid)
+                raise Abort(f"vehicle {sysid} left offboard during {self.phase} "
+                            f"(now {mode.label if mode else 'unknown mode'}): its setpoints stopped or were refused")
 
     def _wait(self, cond: Callable[[], bool], vehicle_seconds: float, what: str) -> None:
         """Wait until cond() holds, at most `vehicle_seconds` of vehicle time."""
@@ -194,6 +205,13 @@ class Supervisor:
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
             self.bridge.attach(link.sysid, link.add_listener)
+            # The formation needs LOCAL_POSITION_NED and ATTITUDE at full rate, not the rest:
+            # slowing what we never use halves the parsing and logging load (as MAVSDK does).
+            for msg_id, hz in SLOW_STREAMS_HZ.items():
+                try:
+                    link.set_message_interval(msg_id, hz)
+                except (CommandError, LinkError):
+                    pass   # a vehicle that refuses just keeps streaming at its own rate
         self._wait(lambda: all(self.fleet.has_state(s) for s in self.sysids), 10.0 * self.cfg.speed_factor,
                    "every vehicle's position on zenoh (HOME_POSITION needed)")
 
@@ -242,6 +260,8 @@ class Supervisor:
         legs.append(Leg("settle", t, t + SETTLE_S, xi0 if m.assembly_s > 0 else hover,
                         xi0 if m.assembly_s > 0 else hover))
         t_mission0 = t + SETTLE_S
+        # Built before offboard: precomputing every tick takes ~0.1 s, a stall mid-flight.
+        layer = FormationLayer(m, rate_hz=m.control_rate_hz, jacobian="desired")
         self._stream(legs[0].setpoints(0.0))
         t_stream_end = time.monotonic() + STREAM_BEFORE_OFFBOARD_S / self.cfg.speed_factor
         while time.monotonic() < t_stream_end:
@@ -254,6 +274,9 @@ class Supervisor:
             link.keep_streaming(10.0 * self.cfg.speed_factor,
                                 max_stale_s=KEEPALIVE_STALE_S / self.cfg.speed_factor)
         self._all(lambda lk: lk.start_offboard(), "entering offboard")
+        self._wait(lambda: all(lk.mode is Mode.OFFBOARD for lk in self.links), 3.0 * self.cfg.speed_factor,
+                   "every vehicle to report OFFBOARD")
+        self._offboard = True
         self._t0_vehicle = self._vehicle_time()
         self._set_phase("assemble")
         dt = 1.0 / m.control_rate_hz
@@ -267,19 +290,31 @@ class Supervisor:
             self._stream(leg.setpoints(tp))
             tick += 1
         self._set_phase("mission")
-        layer = FormationLayer(m, rate_hz=m.control_rate_hz, jacobian="desired")
+        sent0 = [lk.setpoints_sent for lk in self.links]
+        cpu0, wall0, tv0 = time.process_time(), time.monotonic(), self._vehicle_time()
         for j in range(layer.n_ticks):
             tm = t_mission0 + layer.ts[j]
             self._at(tm)
+            newest = max(self.fleet.state(sid).wall for sid in self.sysids)
             xi = self._positions(self.cfg.predict).reshape(-1)
             q, cmd = layer.step(j, xi)
             sps = [(tuple(cmd.xi_d[3 * i:3 * i + 3]), tuple(cmd.xi_dot_r[3 * i:3 * i + 3]),
                     tuple(cmd.xi_ddot_ff[3 * i:3 * i + 3])) for i in range(3)]
             self._stream(sps)
+            self.latencies.append(time.time() - newest)
             self._record(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._publish_formation(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._progress(layer.ts[j], m.duration_s, cmd)
         self.mission_end_reached = True
+        wall, tv = time.monotonic() - wall0, self._vehicle_time() - tv0
+        self.performance = {
+            "latency_ms_median": round(1000 * float(np.median(self.latencies)), 3),
+            "latency_ms_p99": round(1000 * float(np.percentile(self.latencies, 99)), 3),
+            "setpoint_rate_hz": {str(lk.sysid): round((lk.setpoints_sent - n0) / tv, 2)
+                                 for lk, n0 in zip(self.links, sent0)},
+            "cpu_percent_of_one_core": round(100 * (time.process_time() - cpu0) / wall, 1),
+            "vehicle_time_per_wall_s": round(tv / wall, 3),
+        }
         self._set_phase("return")
         end = self._positions(predict=False)
         ret = [lg for lg in plan_landing(end, pads, m.takeoff_altitude_m,
@@ -295,6 +330,7 @@ class Supervisor:
             tick += 1
 
     def land(self) -> None:
+        self._offboard = False
         self._set_phase("land")
         self._all(lambda lk: lk.land(), "landing")
         self._wait(lambda: all(not lk.armed for lk in self.links), LAND_TIMEOUT_S,
@@ -363,6 +399,7 @@ class Supervisor:
     # ----- safe state --------------------------------------------------------------------------
     def safe_state(self) -> None:
         """Every vehicle still with us: hold, then land and disarm (bounded in time)."""
+        self._offboard = False
         self._set_phase("safe-state")
         lost = {d["sysid"] for d in self.lost}
         alive = [lk for lk in self.links if lk.sysid not in lost and lk.alive()]

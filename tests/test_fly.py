@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
 from bridge.px4_modes import Mode
@@ -141,6 +142,37 @@ def test_vehicle_killed_mid_flight_others_land(fleet3, tmp_path):
     states = gcs_states(fleet3)
     for sysid in (1, 3):
         assert states[sysid]["armed"] is False and states[sysid]["alt"] < 0.1, states
+
+
+@pytest.mark.timeout(180)
+def test_operator_takes_a_vehicle_out_of_offboard(fleet3, tmp_path):
+    """Someone switches vehicle 3 to Hold from a GCS mid-mission: the ground station notices,
+    stops the formation and lands everyone instead of flying on as if nothing happened."""
+    proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
+        # A second GCS talking to vehicle 3's own GCS port (the shared 14550 mixes vehicles).
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{fleet3.gcs_port(2)}", source_system=250)
+        try:
+            acked = None
+            for _ in range(20):
+                gcs.mav.command_long_send(3, 1, mav.MAV_CMD_DO_SET_MODE, 0,
+                                          mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3, 0, 0, 0, 0)
+                ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
+                if ack is not None and ack.command == mav.MAV_CMD_DO_SET_MODE:
+                    acked = ack.result
+                    break
+            assert acked == mav.MAV_RESULT_ACCEPTED      # AUTO.LOITER
+        finally:
+            gcs.close()
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "vehicle 3 left offboard" in out.strip().splitlines()[-1], out + err
+    assert all(not s["armed"] for s in gcs_states(fleet3).values())
 
 
 @pytest.mark.timeout(180)
