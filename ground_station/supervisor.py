@@ -27,7 +27,7 @@ from bridge.px4_modes import Mode
 from ground_station.fleet_view import FleetView
 from ground_station.formation.kinematics import inverse
 from ground_station.formation.layer import FormationLayer
-from ground_station.formation.safety import min_separation
+from ground_station.formation.safety import SeparationError, min_separation
 from ground_station.planner.assembly import Leg, plan_landing, plan_transfer
 from ground_station.planner.mission import Mission
 
@@ -249,24 +249,46 @@ class Supervisor:
         m = self.cfg.mission
         hover = self._positions(predict=False)
         pads = hover[:, :2].copy()
-        q0, _, _ = m.desired(0.0)
-        xi0 = inverse(q0).reshape(3, 3)
-        clearance = m.min_separation_m
-        legs: list[Leg] = []
-        t = 0.0
-        if m.assembly_s > 0.0:
-            legs += plan_transfer(hover, xi0, t, m.assembly_s, clearance)
-            t += m.assembly_s
-        legs.append(Leg("settle", t, t + SETTLE_S, xi0 if m.assembly_s > 0 else hover,
-                        xi0 if m.assembly_s > 0 else hover))
-        t_mission0 = t + SETTLE_S
+        legs, t_mission0 = self._plan_assembly(hover)
         # Built before offboard: precomputing every tick takes ~0.1 s, a stall mid-flight.
         layer = FormationLayer(m, rate_hz=m.control_rate_hz, jacobian="desired")
-        self._stream(legs[0].setpoints(0.0))
-        t_stream_end = time.monotonic() + STREAM_BEFORE_OFFBOARD_S / self.cfg.speed_factor
-        while time.monotonic() < t_stream_end:
+        self._enter_offboard(legs[0].setpoints(0.0))
+        self._set_phase("assemble")
+        self._follow(legs, 0, t_mission0)
+        self._set_phase("mission")
+        t_last = self._fly_mission(layer, t_mission0)
+        self._set_phase("return")
+        try:
+            ret = [lg for lg in plan_landing(self._positions(predict=False), pads, m.takeoff_altitude_m,
+                                             t_last, m.min_separation_m, m.landing.descend_speed_m_s)
+                   if lg.name != "land"]
+        except SeparationError as e:
+            raise Abort(f"no safe way back above the take-off points: {e}") from None
+        if ret:
+            self._follow(ret, t_last, ret[-1].t1 + SETTLE_S)
+
+    def _plan_assembly(self, hover: np.ndarray) -> tuple[list[Leg], float]:
+        """Collision-checked legs from the hover points to the start formation; mission start time."""
+        m = self.cfg.mission
+        q0, _, _ = m.desired(0.0)
+        xi0 = inverse(q0).reshape(3, 3)
+        try:
+            legs = plan_transfer(hover, xi0, 0.0, m.assembly_s, m.min_separation_m) if m.assembly_s > 0 else []
+        except SeparationError as e:
+            raise Abort(f"no collision-free assembly from the take-off points: {e}") from None
+        t = m.assembly_s if legs else 0.0
+        target = xi0 if legs else hover    # without assembly the formation layer converges itself
+        legs.append(Leg("settle", t, t + SETTLE_S, target, target))
+        return legs, t + SETTLE_S
+
+    def _enter_offboard(self, first: list[tuple]) -> None:
+        """Stream the first setpoints, switch every vehicle to OFFBOARD, start the fleet clock."""
+        t_end = time.monotonic() + STREAM_BEFORE_OFFBOARD_S / self.cfg.speed_factor
+        while True:
             self._check()
-            self._stream(legs[0].setpoints(0.0))
+            self._stream(first)
+            if time.monotonic() >= t_end:
+                break
             time.sleep(0.02)
         # Keep-alive covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S
         # of vehicle time stops it, so the vehicles' own offboard-loss failsafe takes over.
@@ -278,29 +300,30 @@ class Supervisor:
                    "every vehicle to report OFFBOARD")
         self._offboard = True
         self._t0_vehicle = self._vehicle_time()
-        self._set_phase("assemble")
-        dt = 1.0 / m.control_rate_hz
-        tick = 0
-        while True:                                  # pre-mission legs
+
+    def _follow(self, legs: list[Leg], t_from: float, t_to: float) -> None:
+        """Fly planned legs on the control-tick grid from plan time t_from to t_to."""
+        dt = 1.0 / self.cfg.mission.control_rate_hz
+        tick = math.ceil(t_from / dt - 1e-9)
+        while tick * dt < t_to:
             tp = tick * dt
-            if tp >= t_mission0:
-                break
             self._at(tp)
             leg = next((lg for lg in legs if tp < lg.t1), legs[-1])
             self._stream(leg.setpoints(tp))
             tick += 1
-        self._set_phase("mission")
+
+    def _fly_mission(self, layer: FormationLayer, t0: float) -> float:
+        """The formation layer at every tick from plan time t0; returns the plan time after it."""
+        m = self.cfg.mission
         sent0 = [lk.setpoints_sent for lk in self.links]
         cpu0, wall0, tv0 = time.process_time(), time.monotonic(), self._vehicle_time()
         for j in range(layer.n_ticks):
-            tm = t_mission0 + layer.ts[j]
-            self._at(tm)
+            self._at(t0 + layer.ts[j])
             newest = max(self.fleet.state(sid).wall for sid in self.sysids)
             xi = self._positions(self.cfg.predict).reshape(-1)
             q, cmd = layer.step(j, xi)
-            sps = [(tuple(cmd.xi_d[3 * i:3 * i + 3]), tuple(cmd.xi_dot_r[3 * i:3 * i + 3]),
-                    tuple(cmd.xi_ddot_ff[3 * i:3 * i + 3])) for i in range(3)]
-            self._stream(sps)
+            self._stream([(tuple(cmd.xi_d[3 * i:3 * i + 3]), tuple(cmd.xi_dot_r[3 * i:3 * i + 3]),
+                           tuple(cmd.xi_ddot_ff[3 * i:3 * i + 3])) for i in range(3)])
             self.latencies.append(time.time() - newest)
             self._record(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._publish_formation(layer.ts[j], layer.q_d[j], q, cmd, xi)
@@ -315,19 +338,7 @@ class Supervisor:
             "cpu_percent_of_one_core": round(100 * (time.process_time() - cpu0) / wall, 1),
             "vehicle_time_per_wall_s": round(tv / wall, 3),
         }
-        self._set_phase("return")
-        end = self._positions(predict=False)
-        ret = [lg for lg in plan_landing(end, pads, m.takeoff_altitude_m,
-                                         tm + dt, clearance, m.landing.descend_speed_m_s)
-               if lg.name != "land"]
-        t_end = ret[-1].t1 + SETTLE_S if ret else tm + dt
-        tick = int(math.ceil((tm + dt) / dt))
-        while tick * dt < t_end:
-            tp = tick * dt
-            self._at(tp)
-            leg = next((lg for lg in ret if tp < lg.t1), ret[-1])
-            self._stream(leg.setpoints(tp))
-            tick += 1
+        return t0 + layer.ts[-1] + 1.0 / m.control_rate_hz
 
     def land(self) -> None:
         self._offboard = False
@@ -403,24 +414,21 @@ class Supervisor:
         self._set_phase("safe-state")
         lost = {d["sysid"] for d in self.lost}
         alive = [lk for lk in self.links if lk.sysid not in lost and lk.alive()]
-        for lk in alive:
-            if lk.armed:
-                try:
-                    lk.hold()
-                except (CommandError, LinkError):
-                    pass
-        hold_until = time.monotonic() + 2.0 / self.cfg.speed_factor
-        while time.monotonic() < hold_until:
-            time.sleep(0.02)
-        for lk in alive:
-            if lk.armed:
-                try:
-                    lk.land()
-                except (CommandError, LinkError):
-                    pass
+        self._each_armed(alive, "hold", VehicleLink.hold)
+        time.sleep(2.0 / self.cfg.speed_factor)
+        self._each_armed(alive, "land", VehicleLink.land)
         deadline = time.monotonic() + LAND_TIMEOUT_S / self.cfg.speed_factor + 5.0
         while time.monotonic() < deadline and any(lk.armed for lk in alive if lk.alive()):
             time.sleep(0.05)
+
+    def _each_armed(self, links: list[VehicleLink], what: str, command: Callable[[VehicleLink], object]) -> None:
+        """Send a safe-state command to every armed vehicle; a refusal is recorded, not fatal."""
+        for lk in links:
+            if lk.armed:
+                try:
+                    command(lk)
+                except (CommandError, LinkError) as e:
+                    self._event("command_failed", f"{what}: {e}", lk.sysid)
 
     def all_landed(self) -> bool:
         lost = {d["sysid"] for d in self.lost}
