@@ -11,6 +11,7 @@ import os
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -208,13 +209,41 @@ def test_sigterm_lands_everyone_and_says_so(fleet3, tmp_path):
     assert all(not s["armed"] for s in gcs_states(fleet3).values())
 
 
-def test_invalid_mission_refused_before_arming(fleet3, tmp_path):
-    shipped = Path(__file__).resolve().parent.parent / "ground_station" / "missions" / "circle-yaw.toml"
+@pytest.mark.timeout(120)
+def test_vehicle_that_never_becomes_healthy_aborts_before_arming(fleet3, tmp_path):
+    """GPS failure injected (PX4's MAV_CMD_INJECT_FAILURE) on vehicle 2: pre-arm checks fail."""
+    c = MavClient(fleet3.api_remote_port(1), sysid=2)
+    assert c.wait("HEARTBEAT", timeout=5)
+    assert c.command(mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_GPS,
+                     mav.FAILURE_TYPE_OFF) == mav.MAV_RESULT_DENIED        # not enabled: PX4 refuses
+    c.mav.param_set_send(2, 1, b"SYS_FAILURE_EN", struct.unpack("<f", struct.pack("<i", 1))[0],
+                         mav.MAV_PARAM_TYPE_INT32)
+    assert c.wait("PARAM_VALUE", lambda m: m.param_id == "SYS_FAILURE_EN", timeout=3)
+    assert c.command(mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_GPS, mav.FAILURE_TYPE_OFF) == 0
+    c.close()
+    r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw"), capture_output=True, text=True, timeout=90)
+    assert r.returncode != 0
+    last = r.stdout.strip().splitlines()[-1]
+    assert "vehicle 2" in last and "never became healthy" in last, last
+    assert all(not s.get("armed", True) for s in gcs_states(fleet3).values())
+
+
+MISSIONS = Path(__file__).resolve().parent.parent / "ground_station" / "missions"
+
+
+@pytest.mark.parametrize("edit, message", [
+    ((r"(?m)^duration_s = .*$", 'duration_s = "long"'), "duration_s"),            # invalid
+    ((r"(?m)^\[formation\.p_F\]\noffset = .*$", "[formation.p_F]\noffset = 0.3"), "closer"),  # unsafe
+])
+def test_invalid_or_unsafe_mission_refused_before_arming(fleet3, tmp_path, edit, message):
+    text = (MISSIONS / "circle-yaw.toml").read_text()
+    bad_text = re.sub(edit[0], edit[1], text)
+    assert bad_text != text
     bad = tmp_path / "bad.toml"
-    bad.write_text(re.sub(r"(?m)^duration_s = .*$", 'duration_s = "long"', shipped.read_text()))
+    bad.write_text(bad_text)
     r = subprocess.run(fly_cmd(fleet3, tmp_path, str(bad)), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "refused before anything was armed" in r.stderr and "duration_s" in r.stderr
+    assert "refused before anything was armed" in r.stderr and message in r.stderr, r.stderr
     assert all(not s.get("armed", True) for s in gcs_states(fleet3).values())
 
 

@@ -91,6 +91,7 @@ class Autopilot:
         self._ground_since: float | None = 0.0
         self._last_gcs_heartbeat: float | None = None
         self._dll_triggered = False
+        self.gps_failed = False             # MAV_CMD_INJECT_FAILURE (SITL testing, like PX4)
 
     # ----- state the streams report -------------------------------------------------------
     @property
@@ -103,8 +104,8 @@ class Autopilot:
 
     @property
     def healthy(self) -> bool:
-        """Pre-arm checks pass: sensors calibrated and the position estimate converged."""
-        return self.now >= HEALTH_WARMUP_S
+        """Pre-arm checks pass: sensors calibrated, position estimate converged, GPS not failed."""
+        return self.now >= HEALTH_WARMUP_S and not self.gps_failed
 
     @property
     def landed(self) -> bool:
@@ -459,7 +460,18 @@ class Autopilot:
             return R.MAV_RESULT_ACCEPTED, [self.home_position()]
         if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(p[0], p[1]), []
+        if cmd == mav.MAV_CMD_INJECT_FAILURE:
+            return self._inject_failure(p[0], p[1]), []
         return R.MAV_RESULT_UNSUPPORTED, []
+
+    def _inject_failure(self, unit: float, kind: float) -> int:
+        """PX4's failure injection (needs SYS_FAILURE_EN = 1): GPS off makes pre-arm checks fail."""
+        if int(self.params["SYS_FAILURE_EN"]) != 1:
+            return R.MAV_RESULT_DENIED
+        if unit != mav.FAILURE_UNIT_SENSOR_GPS or kind not in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF):
+            return R.MAV_RESULT_UNSUPPORTED
+        self.gps_failed = kind == mav.FAILURE_TYPE_OFF
+        return R.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg_id: float) -> tuple[int, list]:
         if not math.isfinite(msg_id):

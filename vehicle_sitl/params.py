@@ -47,6 +47,7 @@ def _defaults(sysid: int) -> dict[str, Param]:
         "GF_MAX_VER_DIST": Param(20.0, f, 0.0, 1000.0),
         "GF_ACTION": Param(1, i, 0, 5),
         "SYS_HAS_MAG": Param(1, i, 0, 2),
+        "SYS_FAILURE_EN": Param(0, i, 0, 1),
     }
 
 
