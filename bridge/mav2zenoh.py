@@ -39,11 +39,11 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
+from bridge.link import LinkError, VehicleLink, parse_url  # noqa: E402
 
 MSG_ID_HOME_POSITION = mav.MAVLINK_MSG_ID_HOME_POSITION   # 242
 AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1               # 1
@@ -427,133 +427,6 @@ _HANDLERS: dict[str, Callable] = {
 
 
 # ----- standalone `mlcs bridge` -----------------------------------------------------------------
-def mavutil_device(url: str) -> tuple[str, dict]:
-    """pymavlink device string and kwargs of a URL: udpin://H:P, udpout://H:P, udp://[H]:P
-    (listen), tcp://H:P, tcpin://H:P, serial:///dev/X:BAUD; mavutil's own forms pass through."""
-    scheme, sep, rest = url.partition("://")
-    if not sep:
-        return url, {}
-    scheme = scheme.lower()
-    if scheme == "serial":
-        dev, _, baud = rest.rpartition(":")
-        if not dev or not baud.isdigit():
-            dev, baud = rest, "57600"
-        return dev, {"baud": int(baud)}
-    if scheme in ("udp", "udpin"):
-        host, _, port = rest.rpartition(":")
-        return f"udpin:{host or '0.0.0.0'}:{port}", {}
-    if scheme in ("udpout", "tcp", "tcpin"):
-        return f"{scheme}:{rest}", {}
-    raise ValueError(f"unsupported MAVLink URL {url!r} (udpin://, udpout://, udp://, tcp://, tcpin://, serial://)")
-
-
-class MavConnection:
-    """One plain pymavlink connection feeding a bridge: a reader thread and a GCS heartbeat."""
-
-    def __init__(self, url: str, bridge: TelemetryBridge, gcs_heartbeat: bool = True,
-                 source_system: int = 255, source_component: int = mav.MAV_COMP_ID_MISSIONPLANNER,
-                 on_first_vehicle: Callable[[int], None] | None = None) -> None:
-        device, kw = mavutil_device(url)
-        self.url = url
-        self.conn = mavutil.mavlink_connection(device, source_system=source_system,
-                                               source_component=source_component, autoreconnect=True, **kw)
-        self.bridge = bridge
-        self.sysids: set[int] = set()
-        self.gcs_heartbeat = gcs_heartbeat
-        self.on_first_vehicle = on_first_vehicle
-        self._send_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._read, name=f"mav-read {url}", daemon=True),
-                         threading.Thread(target=self._beat, name=f"mav-hb {url}", daemon=True)]
-        for t in self._threads:
-            t.start()
-
-    def _read(self) -> None:
-        while not self._stop.is_set():
-            try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.2)
-            except (OSError, ValueError) as exc:
-                if self._stop.is_set():
-                    return
-                print(f"mlcs bridge: {self.url}: {exc}", file=sys.stderr)
-                self._stop.wait(0.5)
-                continue
-            if msg is None:
-                continue
-            sysid = msg.get_srcSystem()
-            self.sysids.add(sysid)
-            if self.on_first_vehicle is not None and msg.get_type() == "HEARTBEAT" \
-                    and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
-                callback, self.on_first_vehicle = self.on_first_vehicle, None
-                callback(sysid)
-            self.bridge.on_message(None, msg)
-
-    def _beat(self) -> None:
-        while not self._stop.is_set():
-            if self.gcs_heartbeat:
-                self.send(lambda m: m.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0))
-            self._stop.wait(1.0)
-
-    def send(self, fn: Callable[[Any], None]) -> None:
-        with self._send_lock:
-            try:
-                fn(self.conn.mav)
-            except OSError:
-                pass
-
-    def request_message(self, sysid: int, msg_id: int) -> None:
-        self.send(lambda m: m.command_long_send(sysid, AUTOPILOT_COMPID, mav.MAV_CMD_REQUEST_MESSAGE, 0,
-                                                float(msg_id), 0, 0, 0, 0, 0, 0))
-
-    def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
-        self.conn.close()
-
-
-class _MavLink:
-    """MavConnection behind the VehicleLink calls main() uses (when bridge.link is missing)."""
-
-    def __init__(self, url: str, bridge: TelemetryBridge, gcs_heartbeat: bool) -> None:
-        self.c = MavConnection(url, bridge, gcs_heartbeat)
-        self.sysid: int | None = None
-
-    def open(self, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for sysid in sorted(self.c.sysids):
-                if self.c.bridge.is_alive(sysid):
-                    self.sysid = sysid
-                    return
-            time.sleep(0.05)
-        self.close()
-        raise RuntimeError(f"no heartbeat within {timeout:g}s")
-
-    def request_message(self, msg_id: int) -> None:
-        self.c.request_message(self.sysid, msg_id)
-
-    def close(self) -> None:
-        self.c.close()
-
-
-def _open_link(url: str, bridge: TelemetryBridge, timeout: float, gcs_heartbeat: bool = True):
-    """An open link to the vehicle at url feeding the bridge: bridge.link.VehicleLink (GCS
-    heartbeat, URL forms, command/ACK) when available, else a plain MavConnection."""
-    try:
-        from bridge.link import VehicleLink
-    except ImportError:
-        VehicleLink = None
-    if VehicleLink is None or not gcs_heartbeat:
-        link = _MavLink(url, bridge, gcs_heartbeat)
-        link.open(timeout)
-        return link
-    link = VehicleLink(url)
-    link.add_listener(bridge.listener(None))     # VehicleLink passes only its vehicle's messages
-    link.open(timeout=timeout)
-    return link
-
-
 def _origin(text: str) -> FleetFrame:
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
@@ -581,15 +454,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="fleet frame origin at this vehicle's home")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S",
                    help="drop a vehicle's liveliness token after S s of silence (default 1.0)")
-    p.add_argument("--no-gcs-heartbeat", action="store_true",
-                   help="do not send a 1 Hz GCS heartbeat (plain pymavlink connections only)")
     p.add_argument("--wait", type=float, default=15.0, metavar="S",
                    help="give each vehicle S seconds to send its first heartbeat (default 15)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
     a = p.parse_args(argv)
     for url in a.urls:
         try:
-            mavutil_device(url)
+            parse_url(url)
         except ValueError as exc:
             p.error(str(exc))
     stop = threading.Event()
@@ -613,9 +484,12 @@ def main(argv: list[str] | None = None) -> int:
     opened: list[Any] = []
     try:
         for i, url in enumerate(a.urls):
+            link = VehicleLink(url)
+            link.add_listener(bridge.listener(None))     # the link passes only its vehicle's messages
             try:
-                link = _open_link(url, bridge, a.wait, gcs_heartbeat=not a.no_gcs_heartbeat)
-            except (OSError, RuntimeError, ValueError) as exc:
+                link.open(timeout=a.wait)
+            except (OSError, LinkError, ValueError) as exc:
+                link.close()
                 print(f"mlcs bridge: {url}: {exc}", file=sys.stderr)
                 return 1
             opened.append(link)

@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge import telemetry as tm
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_geodetic
-from bridge.mav2zenoh import MavConnection, TelemetryBridge, mavutil_device, px4_mode_label
+from bridge.link import VehicleLink
+from bridge.mav2zenoh import TelemetryBridge, px4_mode_label
 from sitl_fleet import Fleet, zenoh_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -311,18 +312,11 @@ def test_two_vehicles_one_frame():
     assert attitude_ned_to_enu(0.1, 0.2, 0.0) == pytest.approx((0.1, -0.2, math.pi / 2))
 
 
-def test_mode_labels_and_urls():
+def test_mode_labels():
     assert px4_mode_label(6 << 16) == "OFFBOARD"
     assert px4_mode_label((4 << 16) | (3 << 24)) == "AUTO.LOITER"
     assert px4_mode_label(3 << 16) == "POSCTL"
     assert px4_mode_label(5, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA) == "custom:5"
-    assert mavutil_device("udpin://0.0.0.0:14540") == ("udpin:0.0.0.0:14540", {})
-    assert mavutil_device("udp://:14540") == ("udpin:0.0.0.0:14540", {})
-    assert mavutil_device("udpout://10.0.0.2:14580") == ("udpout:10.0.0.2:14580", {})
-    assert mavutil_device("tcp://127.0.0.1:5760") == ("tcp:127.0.0.1:5760", {})
-    assert mavutil_device("serial:///dev/ttyUSB0:57600") == ("/dev/ttyUSB0", {"baud": 57600})
-    with pytest.raises(ValueError):
-        mavutil_device("http://x")
 
 
 # ----- zenoh sessions ---------------------------------------------------------------------------
@@ -581,9 +575,11 @@ def test_liveliness_delete_when_vehicle_killed(fleet_factory):
     bridge_s, sub_s = zenoh.open(tm.client_config(ep)), zenoh.open(tm.client_config(ep))
     alive = Collector()
     sub = sub_s.liveliness().declare_subscriber(tm.UAV_ALIVE_ALL, alive, history=True)
-    conn: list[MavConnection] = []
-    bridge = TelemetryBridge(bridge_s, request_home=lambda sysid: conn[0].request_message(sysid, 242))
-    conn.append(MavConnection(f"udpin://127.0.0.1:{fleet.api_remote_port(0)}", bridge))
+    link = VehicleLink(f"udpin://127.0.0.1:{fleet.api_remote_port(0)}")
+    bridge = TelemetryBridge(bridge_s, request_home=lambda sysid: link.request_message(242, timeout=0.5))
+    link.add_listener(bridge.listener(None))
+    link.open(timeout=10.0)
+    conn = [link]
     try:
         assert alive.wait(lambda it: it[1] == "mlcs/uav/1/alive" and it[2] == zenoh.SampleKind.PUT, 10.0)
         deadline = time.monotonic() + 5.0
