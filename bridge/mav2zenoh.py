@@ -44,30 +44,13 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.link import LinkError, VehicleLink, parse_url  # noqa: E402
+from bridge.px4_modes import px4_mode_label  # noqa: E402
 
 MSG_ID_HOME_POSITION = mav.MAVLINK_MSG_ID_HOME_POSITION   # 242
 AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1               # 1
 
 # PX4 custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h)
-_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-             7: "STABILIZED", 8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
-_PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-             7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
-
-
-def px4_mode_label(custom_mode: int, base_mode: int = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                   autopilot: int = mav.MAV_AUTOPILOT_PX4) -> str:
-    """"OFFBOARD", "AUTO.LOITER", ... from HEARTBEAT fields; "custom:<n>" when not PX4-style."""
-    if autopilot != mav.MAV_AUTOPILOT_PX4 or not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return f"custom:{custom_mode}"
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    name = _PX4_MAIN.get(main)
-    if name is None:
-        return f"custom:{custom_mode}"
-    if main == 4:
-        return f"AUTO.{_PX4_AUTO.get(sub, str(sub))}"
-    return name
 
 
 def _finite(*vals: float) -> bool:

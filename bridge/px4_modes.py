@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from enum import Enum
 
+from pymavlink.dialects.v20 import common as mav
+
 
 class Mode(Enum):
     """Main and sub mode of each PX4 mode this vehicle flies (px4_custom_mode.h)."""
@@ -40,3 +42,24 @@ class Mode(Enum):
     @classmethod
     def from_custom_mode(cls, custom_mode: int) -> "Mode | None":
         return cls.from_main_sub((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
+
+
+# Every PX4 main mode and AUTO sub mode, for labelling what a real vehicle reports.
+_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+             7: "STABILIZED", 8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
+_PX4_AUTO = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+             7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND", 10: "VTOL_TAKEOFF"}
+
+
+def px4_mode_label(custom_mode: int, base_mode: int = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                   autopilot: int = mav.MAV_AUTOPILOT_PX4) -> str:
+    """"OFFBOARD", "AUTO.LOITER", ... from HEARTBEAT fields; "custom:<n>" when not PX4-style."""
+    if autopilot != mav.MAV_AUTOPILOT_PX4 or not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return f"custom:{custom_mode}"
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = _PX4_MAIN.get(main)
+    if name is None:
+        return f"custom:{custom_mode}"
+    if main == 4:
+        return f"AUTO.{_PX4_AUTO.get(sub, str(sub))}"
+    return name
