@@ -17,6 +17,12 @@ import numpy as np
 from bridge import telemetry
 
 LOST_AFTER_S = 0.5   # wall seconds without state from a vehicle (state streams at >= 50 Hz)
+# Vehicle seconds a clock or position may be projected past its last sample: a vehicle that
+# stalls then stops the fleet clock instead of letting it run ahead and jump back later.
+MAX_EXTRAPOLATION_S = 0.25
+CLOCK_LEAK = 0.002   # vehicle s per wall s the least-delay clock offset is allowed to drift
+CLOCK_RESET_S = 0.1  # apparent backlog (wall s) that, held for CLOCK_RESET_N states, re-seeds it
+CLOCK_RESET_N = 10
 
 
 @dataclass
@@ -37,6 +43,7 @@ class FleetView:
         self._alive: set[int] = set()
         self._ever_alive: set[int] = set()
         self._new = 0
+        self._clock: dict[int, list] = {}    # sysid -> [offset, wall of offset, n over]
         self._subs = [
             session.declare_subscriber("mlcs/uav/*/state", self._on_state),
             session.declare_subscriber("mlcs/uav/*/health", self._on_health),
@@ -52,9 +59,34 @@ class FleetView:
         if st.sysid not in self.sysids:
             return
         with self._lock:
-            self._state[st.sysid] = Sample(st, st.received)
+            self._state[st.sysid] = Sample(st, self._arrival(st))
             self._new += 1
             self._lock.notify_all()
+
+    def _arrival(self, st: telemetry.State) -> float:
+        """When the state would have arrived with the least delay seen (wall, time.time()).
+
+        A MAVLink reader that was held up (GIL, CPU) parses a backlog at once and stamps every
+        old message "now": taken at face value that makes old states look fresh and moves the
+        fleet clock backwards. The offset vehicle time - K*wall of the least-delayed recent
+        samples does not move with a backlog; it is re-seeded when a vehicle's clock really
+        jumps (a SITL that fell behind resyncs)."""
+        k = self.speed_factor
+        off = st.t - k * st.received
+        c = self._clock.get(st.sysid)
+        if c is None:
+            self._clock[st.sysid] = [off, st.received, 0]
+            return st.received
+        best = c[0] - CLOCK_LEAK * (st.received - c[1])
+        if off >= best:
+            c[:] = [off, st.received, 0]
+            return st.received
+        arrival = (st.t - best) / k
+        c[2] = c[2] + 1 if st.received - arrival > CLOCK_RESET_S else 0
+        if c[2] >= CLOCK_RESET_N:
+            c[:] = [off, st.received, 0]
+            return st.received
+        return arrival
 
     def _on_health(self, sample) -> None:
         try:
@@ -103,11 +135,12 @@ class FleetView:
         return float("inf") if s is None else time.time() - s.wall
 
     def vehicle_time(self, sysid: int) -> float:
-        """The vehicle's clock now: its last reported time advanced by the (scaled) wall time since."""
+        """The vehicle's clock now: its last reported time advanced by the (scaled) wall time since,
+        at most MAX_EXTRAPOLATION_S."""
         s = self.state(sysid)
         if s is None:
             raise KeyError(sysid)
-        return s.state.t + self.speed_factor * (time.time() - s.wall)
+        return s.state.t + min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
 
     def predicted_position(self, sysid: int, predict: bool = True) -> np.ndarray:
         """Fleet-ENU position now: the delayed sample pushed forward by its velocity (DESIGN §5)."""
@@ -117,7 +150,7 @@ class FleetView:
         p = np.asarray(s.state.position, dtype=float)
         if not predict:
             return p
-        tau = min(self.speed_factor * (time.time() - s.wall), 0.25)
+        tau = min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
         return p + np.asarray(s.state.velocity, dtype=float) * tau
 
     def lost(self) -> list[int]:

@@ -305,9 +305,11 @@ class Supervisor:
         """Fly planned legs on the control-tick grid from plan time t_from to t_to."""
         dt = 1.0 / self.cfg.mission.control_rate_hz
         tick = math.ceil(t_from / dt - 1e-9)
-        while tick * dt < t_to:
+        last = math.ceil(t_to / dt - 1e-9) - 1
+        while tick <= last:
+            self._at(tick * dt)
+            tick = max(tick, min(last, math.floor(self._mission_time() / dt + 1e-9)))   # no replay
             tp = tick * dt
-            self._at(tp)
             leg = next((lg for lg in legs if tp < lg.t1), legs[-1])
             self._stream(leg.setpoints(tp))
             tick += 1
@@ -317,8 +319,13 @@ class Supervisor:
         m = self.cfg.mission
         sent0 = [lk.setpoints_sent for lk in self.links]
         cpu0, wall0, tv0 = time.process_time(), time.monotonic(), self._vehicle_time()
-        for j in range(layer.n_ticks):
+        j = 0
+        while j < layer.n_ticks:
             self._at(t0 + layer.ts[j])
+            # Late (the loop was starved of CPU or the GIL): fly the tick of now and drop the
+            # missed ones. Replaying them would send stale setpoints, then sweep through them
+            # faster than real time: at K = 5 that is 1-2 s of vehicle time and 0.1 m peaks.
+            j = max(j, min(layer.n_ticks - 1, int((self._mission_time() - t0) / layer.dt + 1e-9)))
             newest = max(self.fleet.state(sid).wall for sid in self.sysids)
             xi = self._positions(self.cfg.predict).reshape(-1)
             q, cmd = layer.step(j, xi)
@@ -328,6 +335,7 @@ class Supervisor:
             self._record(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._publish_formation(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._progress(layer.ts[j], m.duration_s, cmd)
+            j += 1
         self.mission_end_reached = True
         wall, tv = time.monotonic() - wall0, self._vehicle_time() - tv0
         self.performance = {
