@@ -1,0 +1,174 @@
+"""MAVLink + zenoh path of `mlcs fly` against the in-process ideal (issue 4, "Benchmark").
+
+For each speed factor K it starts three SITL vehicles (`python -m vehicle_sitl --count 3`) on a
+free loopback UDP port block, flies `circle-yaw` with `python -m ground_station.fly_cli` (own
+zenoh router on a free TCP port, so a flight on the default ports is not disturbed), reads the
+run folder's report.json and then flies the same (shortened) mission in `ground_station.sim_cli`
+with the SITL's default drag (0.17 kg/s) and `--latency` = the measured median (converted to
+vehicle time: K x the wall median, since the simulator's clock is vehicle time), so the two rows
+differ only by what the real link adds (jitter, stalls, clock estimation, SITL pacing).
+
+    .venv/bin/python -m benchmarks.fly_latency [--quick] [--speeds 1,2,5] [--keep DIR]
+
+Targets (issue 4): latency median <= 5 ms on loopback, 50 Hz setpoints held per vehicle, ground
+station < 25 % of one core. Errors are after the mission's transient T0 (report.json "errors");
+the flight's are measured on the (predicted) telemetry the formation layer used, the
+simulator's on the true positions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+
+MISSION = "circle-yaw"
+SITL_DRAG = 0.17            # vehicle_sitl's default --drag
+K1_DURATION_S = 40.0        # K = 1 flies only the first 40 s (~70 s wall in all)
+TARGETS = {"latency_ms_median": 5.0, "setpoint_rate_hz": 50.0, "cpu_percent_of_one_core": 25.0}
+RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
+
+
+def fly(k: float, duration: float | None, work: Path, log=print) -> dict:
+    """One SITL fleet + fly_cli run; the report.json dict plus SITL real-time factors."""
+    fleet = Fleet(count=3, speed_factor=k).start()
+    runs = work / f"fly-x{k:g}"
+    runs.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", MISSION,
+           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
+           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs)]
+    if duration is not None:
+        cmd += ["--duration", f"{duration:g}"]
+    mission_s = duration if duration is not None else 200.0
+    budget = (mission_s + 120.0) / k + 60.0              # take-off, assembly, return, landing
+    t0 = time.monotonic()
+    with open(runs / "fly_cli.stderr", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+                                start_new_session=True)
+        try:
+            out, _ = proc.communicate(timeout=budget)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)               # fly_cli lands the fleet on SIGINT
+            try:
+                out, _ = proc.communicate(timeout=30.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                out, _ = proc.communicate()
+    wall = time.monotonic() - t0
+    fleet.stop()
+    time.sleep(0.2)                                      # let the drain thread read the reports
+    (runs / "sitl.stderr").write_text("".join(fleet.lines))
+    rtf = {m[1]: float(m[3]) for m in map(RTF_RE.search, fleet.lines) if m}
+    run_dir = (runs / "latest").resolve()
+    report = json.loads((run_dir / "report.json").read_text())
+    report["_wall_s"] = wall
+    report["_exit"] = proc.returncode
+    report["_run_dir"] = str(run_dir)
+    report["_sitl_rtf"] = rtf
+    report["_last_line"] = (out or "").strip().splitlines()[-1:] or [""]
+    return report
+
+
+def sim(duration: float | None, latency_ms: float, work: Path, k: float) -> dict:
+    out = work / f"sim-x{k:g}"
+    cmd = [sys.executable, "-m", "ground_station.sim_cli", MISSION, "--out", str(out), "--quiet",
+           "--drag", f"{SITL_DRAG:g}", "--latency", f"{latency_ms:.3f}"]
+    if duration is not None:
+        cmd += ["--duration", f"{duration:g}"]
+    subprocess.run(cmd, cwd=ROOT, check=False, timeout=600, stdout=subprocess.DEVNULL)
+    return json.loads((out / "report.json").read_text())
+
+
+def _mm(e: dict, key: str, kind: str) -> str:
+    v = e.get(key, {}).get(kind)
+    return "—" if v is None else f"{1000 * v:.1f}"
+
+
+def row(label: str, k: float, duration: float | None, rep: dict, flown: bool) -> str:
+    e = rep.get("errors", {})
+    p = rep.get("performance", {}) if flown else {}
+    if flown:
+        rates = list(p.get("setpoint_rate_hz", {}).values())
+        rate = f"{min(rates):.1f}–{max(rates):.1f}" if rates else "—"
+        rtf = rep.get("_sitl_rtf", {})
+        sitl = f"{min(rtf.values()):.2f}" if rtf else "—"
+        lat = f"{p.get('latency_ms_median', float('nan')):.2f} / {p.get('latency_ms_p99', float('nan')):.2f}"
+        cpu = f"{p.get('cpu_percent_of_one_core', float('nan')):.1f}"
+        vt = f"{p.get('vehicle_time_per_wall_s', float('nan')):.2f}"
+        wall = f"{rep['_wall_s']:.0f}"
+        ok = "ok" if rep.get("_exit") == 0 else f"exit {rep.get('_exit')}"
+    else:
+        lat = f"{rep.get('conditions', {}).get('latency_ms', 0.0):.2f} (set, vehicle ms)"
+        rate = cpu = sitl = "—"
+        vt = f"{rep.get('performance', {}).get('sim_s_per_wall_s', float('nan')):.0f}"
+        wall = f"{rep.get('performance', {}).get('wall_time_s', float('nan')):.0f}"
+        ok = "ok" if rep.get("ended") == "completed" else rep.get("ended", "?")
+    dur = f"{duration:g}" if duration is not None else f"{rep.get('duration_s', 200):g}"
+    cells = [label, f"{k:g}", dur, wall, lat, rate, cpu, vt, sitl,
+             f"{_mm(e, 'x_F', 'peak')} / {_mm(e, 'x_F', 'rms')}", f"{_mm(e, 'y_F', 'peak')} / {_mm(e, 'y_F', 'rms')}",
+             f"{_mm(e, 'p_F', 'peak')} / {_mm(e, 'p_F', 'rms')}", f"{_mm(e, 'q_F', 'peak')} / {_mm(e, 'q_F', 'rms')}",
+             ok]
+    return "| " + " | ".join(cells) + " |"
+
+
+HEADER = ("| run | K | mission s | wall s | latency ms med / p99 | setpoint Hz (min–max of 3) | GS CPU % of a core "
+          "| vehicle s / wall s | SITL RTF (min) | x_F peak / rms mm | y_F peak / rms mm | p_F peak / rms mm "
+          "| q_F peak / rms mm | ended |\n" + "|---" * 14 + "|")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="K = 1 and 5 only")
+    ap.add_argument("--speeds", default=None, help="comma-separated speed factors (default 1,2,5)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help=f"mission seconds for every K (default: {K1_DURATION_S:g} at K = 1, full 200 s otherwise)")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the run folders here (default: a temp dir, deleted)")
+    a = ap.parse_args(argv)
+    speeds = [float(s) for s in a.speeds.split(",")] if a.speeds else ([1.0, 5.0] if a.quick else [1.0, 2.0, 5.0])
+    work = a.keep or Path(tempfile.mkdtemp(prefix="fly-latency-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    passes = []
+    try:
+        for k in speeds:
+            duration = a.duration if a.duration is not None else (K1_DURATION_S if k == 1 else None)
+            print(f"flying {MISSION} at x{k:g} ({duration or 200:g} s mission) ...", file=sys.stderr, flush=True)
+            rep = fly(k, duration, work)
+            p = rep.get("performance", {})
+            med = p.get("latency_ms_median", 0.0)
+            srep = sim(duration, med * k, work, k)     # wall ms -> vehicle-time ms
+            rows += [row(f"fly x{k:g}", k, duration, rep, True), row("sim (drag 0.17, latency = K·median)", k,
+                                                                    duration, srep, False)]
+            if p:
+                rates = list(p["setpoint_rate_hz"].values())
+                passes.append(f"x{k:g}: median {med:.2f} ms {'≤' if med <= 5 else '>'} 5 ms, "
+                              f"setpoints {min(rates):.1f} Hz {'≥' if min(rates) >= 49.5 else '<'} 50 Hz, "
+                              f"CPU {p['cpu_percent_of_one_core']:.1f} % {'<' if p['cpu_percent_of_one_core'] < 25 else '≥'} 25 %")
+            print("\n".join(rows[-2:]), file=sys.stderr, flush=True)
+    finally:
+        if a.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    print(HEADER)
+    print("\n".join(rows))
+    print()
+    print("Targets (issue 4): " + "; ".join(passes))
+    if a.keep is not None:
+        print(f"\nrun folders in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
