@@ -59,6 +59,7 @@ class Client:
         self.t_sim = 0.0
         self.pos = (0.0, 0.0, 0.0)       # NED
         self.custom_mode = 0
+        self.armed = False
         self.acks: dict[int, int] = {}
         self.next_sp = 0.0
 
@@ -80,6 +81,7 @@ class Client:
                     self.pos = (m.x, m.y, m.z)
                 elif kind == "HEARTBEAT":
                     self.custom_mode = m.custom_mode
+                    self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 elif kind == "COMMAND_ACK":
                     self.acks[m.command] = m.result
 
@@ -120,8 +122,10 @@ def fly(count: int, speed: float, track_s: float) -> tuple[float, float]:
         pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
         for c in clients:
             c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        pump(0.5)
-        pump(1.0 / speed + 0.3, lambda c: c.send_setpoint())   # stream before entering offboard
+        # Waits scale with the speed factor: an armed vehicle that idles on the ground for
+        # COM_DISARM_PRFLT (10 s of vehicle time) disarms itself, as PX4 does.
+        pump(0.2 / speed + 0.05)
+        pump(0.5 / speed + 0.05, lambda c: c.send_setpoint())   # stream before entering offboard
         for c in clients:
             c.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
         pump(15.0 / speed + 0.5, lambda c: c.send_setpoint())  # climb and converge onto the circle
@@ -138,8 +142,8 @@ def fly(count: int, speed: float, track_s: float) -> tuple[float, float]:
         wall = time.monotonic() - wall0
         rtf = min(c.t_sim - t0 for c, t0 in zip(clients, t_start)) / wall
         rms = max(math.sqrt(sum(x * x for x in e) / max(1, len(e))) for e in errs)
-        if any(c.custom_mode != (6 << 16) for c in clients):
-            rms = math.inf                            # a vehicle fell out of offboard
+        if any(c.custom_mode != (6 << 16) or not c.armed for c in clients):
+            rms = math.inf                            # a vehicle fell out of offboard or disarmed
         return rtf, rms
     finally:
         fleet.stop()
@@ -150,11 +154,14 @@ def fly(count: int, speed: float, track_s: float) -> tuple[float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer speed factors, shorter runs")
+    ap.add_argument("--speeds", default=None, help="comma-separated speed factors to run")
     a = ap.parse_args(argv)
     steps, rtf = in_process_rate(10.0 if a.quick else 30.0)
     print(f"in-process, one vehicle (model + firmware + controller, 200 Hz physics): "
           f"{steps:,.0f} steps/s = {rtf:.0f}x real time (target >= 50x)\n")
     speeds = [1, 5, 10] if a.quick else [1, 2, 5, 10, 20, 40]
+    if a.speeds:
+        speeds = [int(k) for k in a.speeds.split(",")]
     track_s = 20.0 if a.quick else 40.0
     print("| vehicles | speed factor | real-time factor reached | RMS tracking error (sim time) | vs x1 |")
     print("|---:|---:|---:|---:|---:|")

@@ -130,9 +130,10 @@ class FleetView:
             return self._health.get(sysid)
 
     def age(self, sysid: int) -> float:
-        """Wall seconds since the last state of this vehicle reached the bridge."""
+        """Wall seconds since the last state of this vehicle reached the bridge (its true receipt
+        time: a late state still proves the vehicle is alive)."""
         s = self.state(sysid)
-        return float("inf") if s is None else time.time() - s.wall
+        return float("inf") if s is None else time.time() - s.state.received
 
     def vehicle_time(self, sysid: int) -> float:
         """The vehicle's clock now: its last reported time advanced by the (scaled) wall time since,

@@ -24,8 +24,12 @@ from .streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetr
 from .vehicle import SimVehicle
 
 AUTOPILOT_EVERY = 4          # physics steps per autopilot update (50 Hz at 200 Hz physics)
-MAX_CATCHUP_STEPS = 40       # at most this many steps before servicing the sockets again
-RESYNC_LAG_S = 0.25          # further behind than this, simulation time slows instead
+MAX_CATCHUP_STEPS = 20       # at most this many steps before servicing the sockets again
+# After a stall (the process was descheduled), at most this much simulation time is run in a
+# burst to catch up; beyond it simulation time slows down instead. A longer burst would pass
+# COM_OF_LOSS_T of vehicle time in a few wall milliseconds, with no chance for any client to
+# send a setpoint in it (PX4's lockstep SITL has the same guarantee).
+MAX_BURST_SIM_S = 0.1
 
 
 @dataclass
@@ -127,7 +131,7 @@ class VehicleProcess:
             while n < MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time + dt) >= 0.0:
                 self._step()
                 n += 1
-            if n == MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time) > RESYNC_LAG_S:
+            if clock.lag(self.vehicle.time) * clock.speed_factor > MAX_BURST_SIM_S:
                 clock.resync(self.vehicle.time)
             if max_sim_time is not None and self.vehicle.time >= max_sim_time:
                 break
@@ -142,7 +146,8 @@ class VehicleProcess:
         c = self.autopilot.counters
         a, g = self.api.stats, self.gcs.stats
         rtf = self.vehicle.time / max(self.clock.elapsed_wall(), 1e-9)
-        return (f"vehicle {self.cfg.sysid}: sim {self.vehicle.time:.1f} s at x{rtf:.2f} real time; "
+        return (f"vehicle {self.cfg.sysid}: sim {self.vehicle.time:.1f} s at x{rtf:.2f} real time "
+                f"({self.clock.resyncs} slow-downs); "
                 f"rx api {a.rx_messages} ok/{a.rx_bad} bad/{a.rx_unsigned_dropped} unsigned, "
                 f"gcs {g.rx_messages} ok/{g.rx_bad} bad/{g.rx_unsigned_dropped} unsigned; "
                 f"setpoints rejected {c.setpoints_rejected} {c.setpoint_reasons or ''}, "
