@@ -299,7 +299,8 @@ class Supervisor:
         self._wait(lambda: all(lk.mode is Mode.OFFBOARD for lk in self.links), 3.0 * self.cfg.speed_factor,
                    "every vehicle to report OFFBOARD")
         self._offboard = True
-        self._t0_vehicle = self._vehicle_time()
+        # The tick grid starts on a reported state time, so ticks fall on state arrivals.
+        self._t0_vehicle = self.fleet.state(self._ref()).state.t
 
     def _follow(self, legs: list[Leg], t_from: float, t_to: float) -> None:
         """Fly planned legs on the control-tick grid from plan time t_from to t_to."""
@@ -326,7 +327,7 @@ class Supervisor:
             # missed ones. Replaying them would send stale setpoints, then sweep through them
             # faster than real time: at K = 5 that is 1-2 s of vehicle time and 0.1 m peaks.
             j = max(j, min(layer.n_ticks - 1, int((self._mission_time() - t0) / layer.dt + 1e-9)))
-            newest = max(self.fleet.state(sid).wall for sid in self.sysids)
+            newest = max(self.fleet.state(sid).state.received for sid in self.sysids)   # true receipt
             xi = self._positions(self.cfg.predict).reshape(-1)
             q, cmd = layer.step(j, xi)
             self._stream([(tuple(cmd.xi_d[3 * i:3 * i + 3]), tuple(cmd.xi_dot_r[3 * i:3 * i + 3]),
@@ -358,15 +359,22 @@ class Supervisor:
 
     # ----- the control tick --------------------------------------------------------------------
     def _at(self, t_plan: float) -> None:
-        """Wait until the fleet clock reaches plan time t_plan (offboard start = 0)."""
+        """Wait for plan time t_plan (offboard start = 0): normally until the reference vehicle
+        reports the state stamped nearest to it, so a tick runs the moment fresh state arrives
+        (phase-locked to the telemetry, lowest latency); at the latest half a tick after the
+        extrapolated fleet clock passed it, so a stalled stream cannot stop the ticks."""
+        half = 0.5 / self.cfg.mission.control_rate_hz
+        late = t_plan + half
         seen = 0
         while True:
             self._check()
-            now = self._mission_time()
-            if now >= t_plan:
+            ref = self.fleet.state(self._ref())
+            if ref is not None and ref.state.t - self._t0_vehicle >= t_plan - half:
                 return
-            wait_vehicle = t_plan - now
-            seen = self.fleet.wait_update(seen, min(0.05, wait_vehicle / self.cfg.speed_factor))
+            now = self._mission_time()
+            if now >= late:
+                return
+            seen = self.fleet.wait_update(seen, min(0.05, (late - now) / self.cfg.speed_factor))
 
     def _stream(self, per_vehicle: list[tuple]) -> None:
         """Send one setpoint per vehicle (fleet ENU -> each vehicle's own NED) and publish it."""
