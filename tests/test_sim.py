@@ -280,3 +280,24 @@ def test_make_run_dir_points_latest_at_the_newest(tmp_path):
     b = make_run_dir(tmp_path, "circle-yaw", when)
     assert a.name == "20250102T030405Z-circle-yaw" and b.name == "20250102T030405Z-circle-yaw-2"
     assert (tmp_path / "latest").resolve() == b.resolve()
+
+
+def test_mlcs_plot_redraws_a_run_folder(tmp_path):
+    """`mlcs plot` rebuilds deleted figures from the time series; a non-run folder is refused."""
+    import subprocess
+    import sys
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "ground_station.sim_cli", "positioning", "--out", str(out),
+                        "--duration", "3", "--quiet"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for png in out.glob("*.png"):
+        png.unlink()
+    r = subprocess.run([sys.executable, "-m", "ground_station.plot_cli", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.glob("*.png")) == ["angle_errors.png", "path3d.png",
+                                                         "position_errors.png", "shape_errors.png"]
+    assert all(p.stat().st_size > 10_000 for p in out.glob("*.png"))
+    r = subprocess.run([sys.executable, "-m", "ground_station.plot_cli", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a readable run folder" in r.stderr
