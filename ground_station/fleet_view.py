@@ -32,21 +32,19 @@ class Sample:
 
 
 class FleetView:
-    """Latest state, health and liveliness per vehicle, plus the fleet clock."""
+    """Latest state and liveliness per vehicle, plus the fleet clock."""
 
     def __init__(self, session, sysids: list[int], speed_factor: float = 1.0) -> None:
         self.sysids = list(sysids)
         self.speed_factor = speed_factor
         self._lock = threading.Condition()
         self._state: dict[int, Sample] = {}
-        self._health: dict[int, telemetry.Health] = {}
         self._alive: set[int] = set()
         self._ever_alive: set[int] = set()
         self._new = 0
         self._clock: dict[int, list] = {}    # sysid -> [offset, wall of offset, n over]
         self._subs = [
             session.declare_subscriber("mlcs/uav/*/state", self._on_state),
-            session.declare_subscriber("mlcs/uav/*/health", self._on_health),
             session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
         ]
 
@@ -88,14 +86,6 @@ class FleetView:
             return st.received
         return arrival
 
-    def _on_health(self, sample) -> None:
-        try:
-            h = telemetry.decode(sample)
-        except Exception:  # noqa: BLE001
-            return
-        with self._lock:
-            self._health[h.sysid] = h
-
     def _on_alive(self, sample) -> None:
         sysid = telemetry.sysid_from_key(str(sample.key_expr))
         if sysid is None:
@@ -124,10 +114,6 @@ class FleetView:
     def state(self, sysid: int) -> Sample | None:
         with self._lock:
             return self._state.get(sysid)
-
-    def health(self, sysid: int) -> telemetry.Health | None:
-        with self._lock:
-            return self._health.get(sysid)
 
     def age(self, sysid: int) -> float:
         """Wall seconds since the last state of this vehicle reached the bridge (its true receipt

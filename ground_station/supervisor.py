@@ -83,7 +83,6 @@ class Supervisor:
         self._yaw_ned: dict[int, float] = {}
         self._ground_z: dict[int, float] = {}
         self.samples: dict[str, list] = {k: [] for k in ("t", "q_d", "q", "xi_d", "xi", "sp_vel", "sp_acc")}
-        self.mission_end_reached = False
         self.latencies: list[float] = []        # wall s from newest state used to setpoints sent
         self.performance: dict = {}
         self._last_status = 0.0
@@ -337,7 +336,6 @@ class Supervisor:
             self._publish_formation(layer.ts[j], layer.q_d[j], q, cmd, xi)
             self._progress(layer.ts[j], m.duration_s, cmd)
             j += 1
-        self.mission_end_reached = True
         wall, tv = time.monotonic() - wall0, self._vehicle_time() - tv0
         self.performance = {
             "latency_ms_median": round(1000 * float(np.median(self.latencies)), 3),

@@ -333,11 +333,6 @@ class Autopilot:
         use_rate = not mask & IGNORE_YAW_RATE
         if not (any(use_pos) or any(use_vel) or any(use_acc) or use_yaw or use_rate):
             return None, "every field ignored"
-        vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz]
-        used = use_pos + use_vel + use_acc
-        if any(u and not math.isfinite(v) for u, v in zip(used, vals)) or \
-                (use_yaw and not math.isfinite(m.yaw)) or (use_rate and not math.isfinite(m.yaw_rate)):
-            return None, "non-finite value"
         vel = [m.vx, m.vy, m.vz]
         acc = [m.afx, m.afy, m.afz]
         if frame == mav.MAV_FRAME_BODY_NED:
@@ -356,16 +351,19 @@ class Autopilot:
         acc_enu = ned_to_enu(*acc)
         # NED axis order n, e, d maps to ENU e, n, u: ENU axis i uses NED mask bit perm[i]
         perm = (1, 0, 2)
-        pos = tuple(pos_enu[i] if use_pos[perm[i]] else None for i in range(3))
-        if any(p is not None for p in pos) and not self._inside_geofence(pos):
-            return None, "outside geofence"
-        return Setpoint(
-            position=pos,
+        sp = Setpoint(
+            position=tuple(pos_enu[i] if use_pos[perm[i]] else None for i in range(3)),
             velocity=tuple(vel_enu[i] if use_vel[perm[i]] else None for i in range(3)),
             acceleration=tuple(acc_enu[i] if use_acc[perm[i]] else None for i in range(3)),
             yaw=yaw_ned_to_enu(m.yaw) if use_yaw else None,
             yaw_rate=-m.yaw_rate if use_rate else None,
-        ), ""
+        )
+        # NaN in an ignored field is fine (MAVSDK sends them); in a used one it is never flown.
+        if not sp.is_finite():
+            return None, "non-finite value"
+        if any(p is not None for p in sp.position) and not self._inside_geofence(sp.position):
+            return None, "outside geofence"
+        return sp, ""
 
     def _inside_geofence(self, pos: tuple[float | None, float | None, float | None]) -> bool:
         hor, ver = self.params["GF_MAX_HOR_DIST"], self.params["GF_MAX_VER_DIST"]
