@@ -21,66 +21,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+from benchmarks.sitl_flight import ROOT, fly as fly_sitl
 
 MISSION = "circle-yaw"
 SITL_DRAG = 0.17            # vehicle_sitl's default --drag
 K1_DURATION_S = 40.0        # K = 1 flies only the first 40 s (~70 s wall in all)
 TARGETS = {"latency_ms_median": 5.0, "setpoint_rate_hz": 50.0, "cpu_percent_of_one_core": 25.0}
-RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
 
 
 def fly(k: float, duration: float | None, work: Path, truth: bool = True) -> dict:
     """One SITL fleet + fly_cli run; the report.json dict plus SITL real-time factors."""
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet = Fleet(count=3, speed_factor=k, extra=["--zenoh", endpoint] if truth else ["--no-truth"]).start()
-    runs = work / f"fly-x{k:g}"
-    runs.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", MISSION,
-           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
-           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs)]
-    if duration is not None:
-        cmd += ["--duration", f"{duration:g}"]
-    mission_s = duration if duration is not None else 200.0
-    budget = (mission_s + 120.0) / k + 60.0              # take-off, assembly, return, landing
-    t0 = time.monotonic()
-    with open(runs / "fly_cli.stderr", "w") as err:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
-                                start_new_session=True)
-        try:
-            out, _ = proc.communicate(timeout=budget)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGINT)               # fly_cli lands the fleet on SIGINT
-            try:
-                out, _ = proc.communicate(timeout=30.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                out, _ = proc.communicate()
-    wall = time.monotonic() - t0
-    fleet.stop()
-    time.sleep(0.2)                                      # let the drain thread read the reports
-    (runs / "sitl.stderr").write_text("".join(fleet.lines))
-    rtf = {m[1]: float(m[3]) for m in map(RTF_RE.search, fleet.lines) if m}
-    run_dir = (runs / "latest").resolve()
-    report = json.loads((run_dir / "report.json").read_text())
-    report["_wall_s"] = wall
-    report["_exit"] = proc.returncode
-    report["_run_dir"] = str(run_dir)
-    report["_sitl_rtf"] = rtf
-    report["_last_line"] = (out or "").strip().splitlines()[-1:] or [""]
-    return report
+    return fly_sitl(MISSION, k, duration, work / f"fly-x{k:g}", truth=truth)
 
 
 def sim(duration: float | None, latency_ms: float, work: Path, k: float) -> dict:

@@ -1,0 +1,100 @@
+"""`mlcs fly` against `mlcs sitl` beside `mlcs sim`, in issue 8's lab and field conditions, errors
+measured on ground truth in both, same seed, side by side in one run.
+
+    .venv/bin/python -m benchmarks.fly_vs_sim [--conditions lab,field] [--missions circle-yaw,line-pitch]
+        [--speed-factor 5] [--duration S] [--seed 1] [--keep DIR]
+
+For each condition and mission: `mlcs sim MISSION FLAGS --seed S --jacobian desired` (the
+feed-forward split `mlcs fly` always uses, docs/design.md §5.2), then three `mlcs sitl` vehicles
+with the same FLAGS and seed (vehicle i draws the sensor errors and gusts of the simulator's
+vehicle i) flown by `mlcs fly` over loopback MAVLink + zenoh, its errors taken from the
+vehicles' published truth. The flags are benchmarks.conditions'. Target (issue 8): the flight's
+worst x/y/z_F peak after T0 within 1.5× of the simulator's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from benchmarks.conditions import CONDITIONS
+from benchmarks.sitl_flight import ROOT, fly
+
+AXES = ("x_F", "y_F", "z_F")
+TARGET_RATIO = 1.5
+
+
+def sim(mission: str, flags: tuple[str, ...], duration: float | None, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "ground_station.cli", "sim", mission, *flags, "--jacobian", "desired",
+           "--out", str(out), "--quiet"]
+    if duration is not None:
+        cmd += ["--duration", f"{duration:g}"]
+    subprocess.run(cmd, cwd=ROOT, check=False, timeout=900, stdout=subprocess.DEVNULL)
+    return json.loads((out / "report.json").read_text())
+
+
+def _peaks_mm(rep: dict) -> list[float]:
+    out = []
+    for k in AXES:
+        v = (rep.get("errors") or {}).get(k, {}).get("peak")
+        out.append(float("nan") if v is None else 1000.0 * v)
+    return out
+
+
+def _row(cond: str, mission: str, source: str, rep: dict, ratio: str) -> str:
+    peaks = _peaks_mm(rep)
+    ended = rep.get("ended", "?")
+    return (f"| {cond:<5} | {mission:<10} | {source:<28} | " + " | ".join(f"{p:7.1f}" for p in peaks)
+            + f" | {max(peaks):7.1f} | {ratio:>13} | {rep.get('errors_source', 'telemetry'):<9} | {ended[:48]} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.fly_vs_sim", description=__doc__.split("\n")[0])
+    ap.add_argument("--conditions", default="lab,field")
+    ap.add_argument("--missions", default="circle-yaw,line-pitch")
+    ap.add_argument("--speed-factor", type=float, default=5.0, help="of the SITL vehicles and mlcs fly")
+    ap.add_argument("--duration", type=float, default=None, help="mission seconds (default: the whole mission)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the run folders here (default: a temp dir)")
+    a = ap.parse_args(argv)
+    work = a.keep or Path(tempfile.mkdtemp(prefix="fly-vs-sim-"))
+    rows, verdicts = [], []
+    try:
+        for cond in a.conditions.split(","):
+            flags = (*CONDITIONS[cond], "--seed", str(a.seed))
+            for mission in a.missions.split(","):
+                print(f"{cond} {mission}: mlcs sim, then mlcs fly against mlcs sitl at x{a.speed_factor:g} ...",
+                      file=sys.stderr, flush=True)
+                srep = sim(mission, flags, a.duration, work / f"{cond}-{mission}-sim")
+                frep = fly(mission, a.speed_factor, a.duration, work / f"{cond}-{mission}-fly",
+                           sitl_flags=flags, mission_s=float(srep.get("duration_s") or 200.0))
+                s_worst, f_worst = max(_peaks_mm(srep)), max(_peaks_mm(frep))
+                ratio = f_worst / s_worst
+                ok = ratio <= TARGET_RATIO and frep.get("errors_source") == "truth"
+                verdicts.append(f"{cond} {mission}: {ratio:.2f}× {'ok' if ok else 'MISSED'}")
+                rows += [_row(cond, mission, "mlcs sim", srep, "—"),
+                         _row(cond, mission, f"mlcs fly + mlcs sitl x{a.speed_factor:g}", frep,
+                              f"{ratio:.2f}× of sim")]
+                print("\n".join(rows[-2:]), file=sys.stderr, flush=True)
+    finally:
+        if a.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    flags_note = "; ".join(f"{c}: {' '.join(CONDITIONS[c])}" for c in a.conditions.split(","))
+    print(f"peak errors after T0, mm, seed {a.seed} ({flags_note})")
+    print(f"| cond  | mission    | {'run':<28} | {'x_F':>7} | {'y_F':>7} | {'z_F':>7} | {'worst':>7} "
+          f"| {'fly / sim':>13} | errors on | ended |")
+    print("|" + "|".join("-" * w for w in (7, 12, 30, 9, 9, 9, 9, 15, 11, 7)) + "|")
+    print("\n".join(rows))
+    print(f"\nTarget (issue 8): fly within {TARGET_RATIO:g}× of sim — " + "; ".join(verdicts))
+    if a.keep is not None:
+        print(f"run folders in {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

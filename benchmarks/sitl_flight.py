@@ -1,0 +1,61 @@
+"""One real flight for the benchmarks: three `mlcs sitl` vehicles on a free loopback port block
+and `mlcs fly` with its own zenoh router on a free TCP port (a flight on the default ports is
+not disturbed), ended within a time budget; returns the run folder's report.json."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+
+RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
+
+
+def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: tuple[str, ...] = (),
+        fly_flags: tuple[str, ...] = (), truth: bool = True, mission_s: float = 200.0) -> dict:
+    """Fly `mission` at speed factor k; the report.json dict plus `_wall_s`, `_exit`, `_run_dir`,
+    `_sitl_rtf` (each vehicle's real-time factor) and `_last_line` (fly_cli's last output line)."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    extra = [*sitl_flags, *(["--zenoh", endpoint] if truth else ["--no-truth"])]
+    fleet = Fleet(count=3, speed_factor=k, extra=extra).start()
+    runs.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
+           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
+           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), *fly_flags]
+    if duration is not None:
+        cmd += ["--duration", f"{duration:g}"]
+    budget = ((duration if duration is not None else mission_s) + 120.0) / k + 60.0  # + take-off ... landing
+    t0 = time.monotonic()
+    with open(runs / "fly_cli.stderr", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+                                start_new_session=True)
+        try:
+            out, _ = proc.communicate(timeout=budget)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)               # fly_cli lands the fleet on SIGINT
+            try:
+                out, _ = proc.communicate(timeout=30.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                out, _ = proc.communicate()
+    wall = time.monotonic() - t0
+    fleet.stop()
+    time.sleep(0.2)                                      # let the drain thread read the reports
+    (runs / "sitl.stderr").write_text("".join(fleet.lines))
+    run_dir = (runs / "latest").resolve()
+    report = json.loads((run_dir / "report.json").read_text())
+    report["_wall_s"] = wall
+    report["_exit"] = proc.returncode
+    report["_run_dir"] = str(run_dir)
+    report["_sitl_rtf"] = {m[1]: float(m[3]) for m in map(RTF_RE.search, fleet.lines) if m}
+    report["_last_line"] = (out or "").strip().splitlines()[-1:] or [""]
+    return report
