@@ -4,7 +4,8 @@ offboard setpoint streaming, MAVLink 2 signing and a .tlog of everything sent an
 Uses only what PX4 documents (MAVLink command protocol, PX4 custom modes, bytewise parameter
 encoding, SET_POSITION_TARGET_LOCAL_NED type_mask), so it flies a real PX4 exactly as it flies
 our SITL. Threads: one reader per link (parses every frame, feeds listeners and waiters, sends
-our GCS heartbeat at 1 Hz) and, while streaming, one keep-alive that re-sends the last setpoint.
+our GCS heartbeat at 1 Hz and TIMESYNC at 4 Hz) and, while streaming, one keep-alive that
+re-sends the last setpoint.
 Every wait is bounded in wall time; sending is serialized by one lock.
 
 The link itself knows the vehicle (sysid, heartbeat, latest messages) and routes each of its
@@ -34,6 +35,7 @@ from bridge.mavlink_url import parse_url
 from bridge.offboard import NedSetpoint, SetpointStream
 from bridge.params import ParamProtocol
 from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode
+from bridge.round_trip import RoundTrip
 from bridge.tlog import Tlog
 
 JOIN_TIMEOUT_S = 2.0               # longest close() and stop_streaming() wait for a thread
@@ -53,11 +55,12 @@ class VehicleLink:
         self._address = VehicleAddress(url, sysid)
         self.stats = LinkStats()
         self._stop = threading.Event()          # set by close(): ends the reader, keep-alive and waits
+        self.round_trip = RoundTrip()           # TIMESYNC: what the radio delays, both ways
         self._wire = MavlinkConnection(
             self._address, conn_str, source_system=source_system, source_component=source_component,
             signing_key=bytes(signing_key) if signing_key is not None else None,
             tlog=Tlog(tlog_path) if tlog_path is not None else None, stats=self.stats,
-            on_message=self._dispatch, stop=self._stop)
+            on_message=self._dispatch, stop=self._stop, round_trip=self.round_trip)
 
         self._state = threading.Condition()     # the vehicle's heartbeat
         self._heartbeat: MAVLinkMessage | None = None
@@ -217,6 +220,8 @@ class VehicleLink:
             self._params.note(m)
         elif kind == "COMMAND_ACK":
             self._commands.deliver(m)
+        elif kind == "TIMESYNC":
+            self.round_trip.note(m)
         if _is_heartbeat_of(m):
             with self._state:
                 self._heartbeat = m

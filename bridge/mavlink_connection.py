@@ -1,9 +1,11 @@
-"""The wire under a vehicle link: one pymavlink connection, its reader thread, our GCS heartbeat.
+"""The wire under a vehicle link: one pymavlink connection, its reader thread, our GCS heartbeat
+and TIMESYNC requests.
 
 pymavlink's sending is not thread-safe (sequence numbers, signing state), so every send goes
 through one lock. The reader parses frames in batches and hands each to the owner, sends our
-GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start talking to us) and
-flushes the tlog once a second. With a signing key every frame we send is signed and unsigned
+GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start talking to us), a
+TIMESYNC request at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlog once a
+second. With a signing key every frame we send is signed and unsigned
 ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
 """
 
@@ -16,6 +18,8 @@ from typing import Any, Callable
 from bridge.link_errors import VehicleAddress
 from bridge.link_stats import LinkStats
 from bridge.mavlink2 import MAVLinkMessage, mavlink, mavutil
+from bridge.round_trip import PERIOD_S as ROUND_TRIP_PERIOD_S
+from bridge.round_trip import RoundTrip
 from bridge.tlog import Tlog
 
 HEARTBEAT_PERIOD_S = 1.0           # our GCS heartbeat, wall time (MAVLink: 1 Hz)
@@ -35,8 +39,10 @@ class MavlinkConnection:
 
     def __init__(self, address: VehicleAddress, conn_str: str, *, source_system: int, source_component: int,
                  signing_key: bytes | None, tlog: Tlog | None, stats: LinkStats,
-                 on_message: Callable[[MAVLinkMessage], None], stop: threading.Event) -> None:
+                 on_message: Callable[[MAVLinkMessage], None], stop: threading.Event,
+                 round_trip: RoundTrip | None = None) -> None:
         self._address = address
+        self._round_trip = round_trip
         self._conn_str = conn_str
         self._source_system = source_system
         self._source_component = source_component
@@ -112,13 +118,16 @@ class MavlinkConnection:
 
     def _read_loop(self) -> None:
         conn = self._conn
-        next_hb = time.monotonic()
+        next_hb = next_sync = time.monotonic()
         next_flush = next_hb + TLOG_FLUSH_S
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_hb:
                 next_hb = now + HEARTBEAT_PERIOD_S
                 self._send_heartbeat()
+            if self._round_trip is not None and now >= next_sync:
+                next_sync = now + ROUND_TRIP_PERIOD_S
+                self._send_quietly(self._round_trip.request(self._address.sysid))
             if now >= next_flush:
                 next_flush = now + TLOG_FLUSH_S
                 if self._tlog is not None:
@@ -139,16 +148,20 @@ class MavlinkConnection:
             if self._signing_key is not None:
                 self._stats.unsigned_dropped = conn.mav.signing.reject_count
             if drained:
-                wait = min(READER_POLL_S, max(0.0, next_hb - time.monotonic()))
+                wait = min(READER_POLL_S, max(0.0, min(next_hb, next_sync) - time.monotonic()))
                 try:
                     conn.select(wait)
                 except Exception:  # noqa: BLE001
                     self._stop.wait(wait)
 
     def _send_heartbeat(self) -> None:
+        self._send_quietly(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+
+    def _send_quietly(self, msg: MAVLinkMessage) -> None:
+        """What the reader sends on its own: a failure is counted, never raised into the loop."""
         try:
-            self.send(mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+            self.send(msg)
         except Exception:  # noqa: BLE001 - e.g. udpout before the network is up
             self._stats.read_errors += 1
 

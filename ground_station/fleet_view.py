@@ -21,8 +21,14 @@ LOST_AFTER_S = 0.5   # wall seconds without state from a vehicle (state streams 
 # stalls then stops the fleet clock instead of letting it run ahead and jump back later.
 MAX_EXTRAPOLATION_S = 0.25
 CLOCK_LEAK = 0.002   # vehicle s per wall s the least-delay clock offset is allowed to drift
-CLOCK_RESET_S = 0.1  # apparent backlog (wall s) that, held for CLOCK_RESET_N states, re-seeds it
+# Apparent lateness (vehicle s) that, held for CLOCK_RESET_N states in a row, re-seeds the offset.
+# Small on purpose: after a vehicle's clock fell behind the wall clock (a SITL process that could
+# not keep up resumes where it was) its states would otherwise look that much older for a minute
+# (0.13 s behind cost 19 mm of prediction at x5); a re-seed on a backlog instead is undone by the
+# next fresh state, since the offset takes any higher one at once.
+CLOCK_RESET_S = 0.03
 CLOCK_RESET_N = 10
+MAX_DELAY_S = 0.5    # vehicle s: a longer measured one-way delay is not predicted across (held at this)
 
 
 @dataclass
@@ -43,6 +49,7 @@ class FleetView:
         self._ever_alive: set[int] = set()
         self._new = 0
         self._clock: dict[int, list] = {}    # sysid -> [offset, wall of offset, n over]
+        self._delay: dict[int, float] = {}    # sysid -> one-way delay of the least-delayed states, vehicle s
         self._subs = [
             session.declare_subscriber("mlcs/uav/*/state", self._on_state),
             session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
@@ -80,7 +87,7 @@ class FleetView:
             c[:] = [off, st.received, 0]
             return st.received
         arrival = (st.t - best) / k
-        c[2] = c[2] + 1 if st.received - arrival > CLOCK_RESET_S else 0
+        c[2] = c[2] + 1 if k * (st.received - arrival) > CLOCK_RESET_S else 0
         if c[2] >= CLOCK_RESET_N:
             c[:] = [off, st.received, 0]
             return st.received
@@ -121,13 +128,26 @@ class FleetView:
         s = self.state(sysid)
         return float("inf") if s is None else time.time() - s.state.received
 
+    def set_delay(self, sysid: int, seconds: float) -> None:
+        """The one-way delay (vehicle s) of this vehicle's least-delayed states, as measured by the
+        link (bridge.round_trip): a state arrives that much after its stamp, so the clock and the
+        prediction add it (docs/design.md §5.3). 0 until measured; clipped to [0, MAX_DELAY_S]."""
+        self._delay[sysid] = min(max(float(seconds), 0.0), MAX_DELAY_S) if seconds == seconds else 0.0
+
+    def delay(self, sysid: int) -> float:
+        return self._delay.get(sysid, 0.0)
+
+    def sample_time(self, s: Sample) -> float:
+        """The vehicle's clock when this sample arrived: its stamp plus the link's delay."""
+        return s.state.t + self._delay.get(s.state.sysid, 0.0)
+
     def vehicle_time(self, sysid: int) -> float:
-        """The vehicle's clock now: its last reported time advanced by the (scaled) wall time since,
-        at most MAX_EXTRAPOLATION_S."""
+        """The vehicle's clock now: its last sample's arrival time advanced by the (scaled) wall
+        time since, at most MAX_EXTRAPOLATION_S."""
         s = self.state(sysid)
         if s is None:
             raise KeyError(sysid)
-        return s.state.t + min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
+        return self.sample_time(s) + min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
 
     def predicted_position(self, sysid: int, predict: bool = True) -> np.ndarray:
         """Fleet-ENU position now: the delayed sample pushed forward by its velocity (docs/design.md §5)."""
@@ -137,11 +157,13 @@ class FleetView:
         return self.position_of(s, predict)
 
     def position_of(self, s: Sample, predict: bool = True) -> np.ndarray:
-        """A sample's fleet-ENU position, pushed forward to now by its velocity if `predict`."""
+        """A sample's fleet-ENU position, pushed forward to now by its velocity if `predict`: over
+        the link's delay and the (scaled) wall time since it arrived."""
         p = np.asarray(s.state.position, dtype=float)
         if not predict:
             return p
-        tau = min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
+        tau = self._delay.get(s.state.sysid, 0.0) + min(self.speed_factor * (time.time() - s.wall),
+                                                        MAX_EXTRAPOLATION_S)
         return p + np.asarray(s.state.velocity, dtype=float) * tau
 
     def lost(self) -> list[int]:

@@ -12,6 +12,7 @@ local NED frame in bridge.frames only. Simulated vehicles also publish their gro
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -39,6 +40,9 @@ KEEPALIVE_STALE_S = 1.0       # vehicle seconds a setpoint may be re-sent withou
 ALT_TOLERANCE_M = 0.15
 POLL_WALL_S = 0.02            # wall time between checks in the fleet's own waits
 WAIT_SLICE_WALL_S = 0.05      # wait_until returns after this much wall time without reaching t
+ROUND_TRIP_WAIT_WALL_S = 2.0  # wall time for TIMESYNC answers before the clock is set (else no delay known)
+ROUND_TRIPS_NEEDED = 3
+ESTIMATOR_STATUS_WAIT_S = 2.5  # vehicle time for every ESTIMATOR_STATUS (PX4 and mlcs sitl send it at >= 0.5 Hz)
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
 
 
@@ -110,8 +114,20 @@ class MavlinkFleet:
                     pass   # a vehicle that refuses just keeps streaming at its own rate
         self._wait_wall(lambda: all(self.view.has_state(s) for s in self.sysids), STATE_TIMEOUT_WALL_S,
                         "every vehicle's position on zenoh (HOME_POSITION needed)")
-        self._t0 = {s: self.view.state(s).state.t for s in self.sysids}
+        # A vehicle that never answers TIMESYNC is flown without a delay.
+        self._wait_wall_quietly(lambda: all(lk.round_trip.samples() >= ROUND_TRIPS_NEEDED for lk in self.links),
+                                ROUND_TRIP_WAIT_WALL_S)
+        self._measure_delays()
+        self._t0 = {s: self.view.sample_time(self.view.state(s)) for s in self.sysids}
         return reached
+
+    def _measure_delays(self) -> None:
+        """Each link's one-way delay, half its shortest recent round trip, into the fleet view
+        (vehicle seconds): what the least-delayed states took to arrive."""
+        for link in self.links:
+            rtt = link.round_trip.min_s()
+            if rtt is not None:
+                self.view.set_delay(link.sysid, self.speed_factor * rtt / 2.0)
 
     def _request_home(self, sysid: int) -> None:
         """The bridge asks for a vehicle's HOME_POSITION until it has one (bridge thread)."""
@@ -139,6 +155,18 @@ class MavlinkFleet:
                                HEALTH_TIMEOUT_S / self.speed_factor + 2.0)
             if ok is None:
                 raise FleetError(f"{link.name} never became healthy (pre-arm checks failing)")
+        # The separation check before take-off needs each estimate's accuracy: wait (bounded) for
+        # ESTIMATOR_STATUS; a vehicle that never sends it is flown on distances alone.
+        self._wait_wall_quietly(lambda: all(lk.latest("ESTIMATOR_STATUS") is not None for lk in self.links),
+                                ESTIMATOR_STATUS_WAIT_S / self.speed_factor + 1.0)
+
+    def _wait_wall_quietly(self, cond: Callable[[], bool], wall_s: float) -> bool:
+        deadline = time.monotonic() + wall_s
+        while not cond():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(POLL_WALL_S)
+        return True
 
     def arm(self) -> None:
         for s in self.sysids:
@@ -212,7 +240,7 @@ class MavlinkFleet:
             if ref is None:
                 return False
             sample = self.view.state(ref)
-            if sample.state.t - self._t0[ref] >= t - half:
+            if self.view.sample_time(sample) - self._t0[ref] >= t - half:
                 return True
             now = self.now()
             if now >= late:
@@ -227,6 +255,7 @@ class MavlinkFleet:
 
     # ----- control ------------------------------------------------------------------------------
     def observe(self) -> np.ndarray:
+        self._measure_delays()
         view = self.view
         samples = [view.state(s) for s in self.sysids]
         self._received = max(sample.state.received for sample in samples)   # true receipt
@@ -236,8 +265,14 @@ class MavlinkFleet:
     def velocities(self) -> np.ndarray:
         return self._velocities
 
-    def position_accuracy(self) -> None:
-        return None        # ESTIMATOR_STATUS is not bridged to zenoh yet
+    def position_accuracy(self) -> np.ndarray | None:
+        """(n,) σ of each vehicle's position estimate, m, as its EKF reports it in ESTIMATOR_STATUS:
+        hypot(pos_horiz_accuracy, pos_vert_accuracy); None until every vehicle has reported one."""
+        reports = [lk.latest("ESTIMATOR_STATUS") for lk in self.links]
+        if not reports or any(r is None for r in reports):
+            return None
+        acc = np.array([math.hypot(r.pos_horiz_accuracy, r.pos_vert_accuracy) for r in reports])
+        return acc if np.isfinite(acc).all() else None
 
     def truth(self) -> None:
         """None while flying: at a tick the truth of its own time has rarely reached the ground
@@ -267,8 +302,10 @@ class MavlinkFleet:
         return self._received
 
     def uplink_delay_s(self) -> float:
-        """Not measured yet on MAVLink (on loopback it is ~1 ms): no lead."""
-        return 0.0
+        """Half the links' median round trip (vehicle s; 0 before any TIMESYNC answer): what a
+        setpoint sent now takes, on average, to reach its vehicle."""
+        rtts = [rtt for rtt in (lk.round_trip.median_s() for lk in self.links) if rtt is not None]
+        return self.speed_factor * float(np.mean(rtts)) / 2.0 if rtts else 0.0
 
     def send(self, targets: Sequence[Target]) -> None:
         for link, tg in zip(self.links, targets):
@@ -325,7 +362,13 @@ class MavlinkFleet:
         return bool(self.links) and not any(lk.armed for lk in self._reachable(sysids))
 
     def performance(self) -> dict[str, object]:
-        return {}
+        """Each link's TIMESYNC round trip (wall ms, over its last WINDOW answers) and the one-way
+        delay the clock and the prediction used (ms of vehicle time)."""
+        def ms(x: float | None) -> float | None:
+            return None if x is None else round(1000.0 * x, 3)
+        return {"round_trip_ms": {str(lk.sysid): {"median": ms(lk.round_trip.median_s()), "min": ms(lk.round_trip.min_s()),
+                                                  "answers": lk.round_trip.answered} for lk in self.links},
+                "one_way_delay_ms": {str(s): ms(self.view.delay(s)) for s in self.sysids} if self.view else {}}
 
     def close(self) -> None:
         for lk in self.links:

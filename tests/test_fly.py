@@ -246,6 +246,20 @@ def test_vehicle_that_never_becomes_healthy_aborts_before_arming(fleet3, tmp_pat
     assert all(not s.get("armed", True) for s in gcs_states(fleet3).values())
 
 
+@pytest.mark.timeout(120)
+def test_gps_estimates_too_uncertain_refused_before_arming(fleet_factory, tmp_path):
+    """Standalone GPS (σ ≈ 2 m in ESTIMATOR_STATUS) cannot keep circle-yaw's vehicles apart: the
+    separation check, with its margin from the vehicles' own reported accuracy, refuses to arm."""
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--sensors", "gps"])
+    fleet.zenoh_port = port
+    r = subprocess.run(fly_cmd(fleet, tmp_path, "circle-yaw"), capture_output=True, text=True, timeout=90)
+    assert r.returncode != 0
+    last = r.stdout.strip().splitlines()[-1]
+    assert "position estimates too uncertain" in last, last
+    assert all(not s.get("armed", True) for s in gcs_states(fleet).values())
+
+
 MISSIONS = Path(__file__).resolve().parent.parent / "ground_station" / "missions"
 
 

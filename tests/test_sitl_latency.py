@@ -1,5 +1,6 @@
 """`mlcs sitl --latency/--jitter`: every MAVLink message is delayed both ways, in vehicle time,
-as `mlcs sim --latency` delays its radio."""
+as `mlcs sim --latency` delays its radio; the link's TIMESYNC round trip (bridge.round_trip)
+measures it."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from bridge.link import VehicleLink
+from bridge.mavlink2 import mavlink
+from bridge.round_trip import RoundTrip
 from sitl_fleet import MavClient
 
 
@@ -33,6 +37,32 @@ def test_latency_delays_commands_and_telemetry_both_ways(fleet_factory):
         assert 0.11 < np.median(slow_rtt) < 0.16, slow_rtt            # 2 x 60 ms, in and out (+ the loop)
         assert np.ptp(slow_rtt) > 0.005, slow_rtt                       # ±10 ms of jitter each way
         assert np.median(fast_rtt) < 0.03, fast_rtt
+        # The link's own TIMESYNC round trip (what mlcs fly predicts and leads by) sees the same.
+        links = [VehicleLink(f"udpin://127.0.0.1:{f.gcs_remote_port}") for f in (slow, fast)]
+        for link in links:
+            link.open(timeout=5.0)
+        time.sleep(2.5)                                                 # ~10 TIMESYNC requests at 4 Hz
+        slow_link, fast_link = (lk.round_trip for lk in links)
+        for link in links:
+            link.close()
+        assert slow_link.answered >= 5 and fast_link.answered >= 5
+        assert 0.11 < slow_link.median_s() < 0.16, slow_link.median_s()
+        assert 0.095 < slow_link.min_s() < slow_link.median_s()        # 2 x (60 - 10) ms at the least
+        assert fast_link.median_s() < 0.03, fast_link.median_s()
     finally:
         cs.close()
         cf.close()
+
+
+def test_round_trip_counts_only_answers_to_its_own_requests():
+    """The vehicle's own TIMESYNC requests (tc1 = 0), an echo of a time we never sent and a
+    repeated answer are not round trips."""
+    rt = RoundTrip()
+    req = rt.request(1)
+    assert req.tc1 == 0 and rt.samples() == 0
+    rt.note(mavlink.MAVLink_timesync_message(0, req.ts1))               # a request, not an answer
+    rt.note(mavlink.MAVLink_timesync_message(123, req.ts1 + 1))          # forged: never sent
+    assert rt.samples() == 0 and rt.median_s() is None
+    rt.note(mavlink.MAVLink_timesync_message(123, req.ts1))
+    rt.note(mavlink.MAVLink_timesync_message(123, req.ts1))              # replayed
+    assert rt.samples() == 1 and rt.answered == 1 and 0.0 <= rt.min_s() == rt.median_s() < 1.0
