@@ -165,8 +165,10 @@ class Truth(_Msg):
     A vehicle does not know the ground station's fleet frame, so positions are in its own local
     frame with that frame's origin beside them (fleet ENU: FleetFrame.local_enu_to_fleet).
     t: vehicle time, s (simulation time, the clock of its MAVLink time fields).
-    wall: time.time() when the vehicle reached t: lines up vehicles that run in separate
-    processes (each with its own clock) on one machine, or on NTP-synchronised ones.
+    wall: the time.time() instant t was due at by the vehicle's clock: lines up vehicles that
+    run in separate processes (each with its own clock) on one machine, or on NTP-synchronised
+    ones. It is the schedule, not when the step ran: a SITL catching up runs several steps at
+    once, and their states' arrival is judged by the same schedule (ground_station.fleet_view).
     origin: geodetic origin of the local frame (lat deg, lon deg, alt m AMSL), exactly as
     simulated (HOME_POSITION rounds it to 1e-7 deg and 1 mm).
     local_position: true position in the local ENU frame, m. velocity: ENU, m/s.

@@ -37,8 +37,8 @@ def _nearest(truth: list[tm.Truth], times: np.ndarray, t: float) -> tm.Truth | N
 def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
     """Climbing in AUTO.TAKEOFF: truth at the time of each LOCAL_POSITION_NED and ATTITUDE is
     what they report (to float32, their precision; the sensors are ideal), at 50 Hz of vehicle
-    time with no gap, stamped with the vehicle's simulation time, the wall time it was reached
-    at, and its home as origin."""
+    time with no gap, stamped with the vehicle's simulation time, the wall time it was due at,
+    and its home as origin."""
     router, ep = open_router()
     try:
         seen = Collector()
@@ -57,8 +57,8 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
     times = np.array([s.t for s in truth])
     gaps = np.diff(times)
     assert gaps.min() > 0.0199 and gaps.max() < 0.0201, (gaps.min(), gaps.max())   # 50 Hz, none lost
-    walls = np.diff([s.wall for s in truth])                     # wall stamps: reached at x2
-    assert walls.min() >= 0.0 and np.median(walls) == pytest.approx(0.01, rel=0.2)
+    walls = np.diff([s.wall for s in truth])                     # wall stamps: due at x2
+    assert walls.min() >= 0.0 and np.median(walls) == pytest.approx(0.01, rel=1e-3)
     assert truth[-1].origin == pytest.approx((home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3),
                                              abs=1e-6)
     moving = compared = 0
@@ -111,8 +111,9 @@ def test_truth_never_slows_the_vehicle(fleet_factory):
     finally:
         router.close()
     c.close()
-    # the vehicle's own pace, from the wall time each sample was reached at (what this process
-    # receives, it may read late: it hosts the router and decodes 500 samples a second)
+    # the vehicle's own pace, from the wall time each sample was due at (its clock's schedule,
+    # which restarts later whenever the vehicle falls behind; what this process receives, it
+    # may read late: it hosts the router and decodes 500 samples a second)
     span = truth[-1].t - truth[0].t
     with_router = span / (truth[-1].wall - truth[0].wall)
     print(f"speed factor {speed:g}: reached x{alone:.2f} without a router, x{with_router:.2f} with one")

@@ -18,12 +18,17 @@ class SimClock:
             raise ValueError(f"speed factor must be > 0, got {speed_factor}")
         self.speed_factor = speed_factor
         self._start = self._wall0 = time.monotonic()
+        self._epoch_offset = time.time() - self._start
         self._sim0 = 0.0
         self.resyncs = 0
 
     def wall_deadline(self, sim_t: float) -> float:
         """Monotonic wall time at which sim_t is due."""
         return self._wall0 + (sim_t - self._sim0) / self.speed_factor
+
+    def epoch_deadline(self, sim_t: float) -> float:
+        """wall_deadline on the time.time() scale (what other processes and hosts can compare)."""
+        return self.wall_deadline(sim_t) + self._epoch_offset
 
     def lag(self, sim_t: float) -> float:
         """How far (wall seconds) simulation time sim_t is behind schedule; negative = ahead."""

@@ -130,7 +130,7 @@ class VehicleProcess:
             for _, _, (link, streams, msg) in self._inbound.arrived(self._steps):
                 self._handle(link, streams, msg)
         if self.truth is not None and self._steps % TRUTH_EVERY == 0:
-            self.truth.offer(v.time, v.state, v.wind_now)
+            self.truth.offer(v.time, self.clock.epoch_deadline(v.time), v.state, v.wind_now)
         if self._steps % COMMANDER_EVERY == 0:
             commander.update()
         if commander.changed:

@@ -11,7 +11,6 @@ congestion control DROP; a zenoh client reconnects by itself when its router com
 from __future__ import annotations
 
 import threading
-import time
 from collections import deque
 
 import zenoh
@@ -49,12 +48,13 @@ class TruthPublisher:
         self._thread = threading.Thread(target=self._run, name=f"truth-{sysid}", daemon=True)
         self._thread.start()
 
-    def offer(self, t: float, state: State, wind: Vec3) -> None:
-        """Hand over the state reached now at vehicle time t (never blocks: a State is immutable,
-        so this keeps a reference, and a full queue drops its oldest sample)."""
+    def offer(self, t: float, wall: float, state: State, wind: Vec3) -> None:
+        """Hand over the state reached at vehicle time t, due at `wall` (time.time() scale) by the
+        vehicle's clock (never blocks: a State is immutable, so this keeps a reference, and a
+        full queue drops its oldest sample)."""
         if len(self._queue) == QUEUE_LEN:
             self.dropped += 1
-        self._queue.append((t, time.time(), state, wind))
+        self._queue.append((t, wall, state, wind))
         if not self._wake.is_set():
             self._wake.set()
 
