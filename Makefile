@@ -22,9 +22,13 @@ test: test-fast
 test-fast: .venv/stamp
 	$(PY) -m pytest -q -m "not sitl" -n 2
 
+# Every benchmark, one after the other (about an hour: fly_vs_sim flies 12 real flights).
 bench: .venv/stamp
 	$(PY) -m benchmarks.sitl_speed
 	$(PY) -m benchmarks.sim_speed
+	$(PY) -m benchmarks.fly_latency
+	$(PY) -m benchmarks.conditions
+	$(PY) -m benchmarks.fly_vs_sim
 
 clean:
 	rm -rf .venv runs .pytest_cache
