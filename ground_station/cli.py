@@ -14,6 +14,7 @@ commands:
   monitor   live table of every vehicle and the formation, from zenoh (--json for scripts)
   bridge    publish MAVLink vehicles' telemetry on zenoh (mlcs bridge udpin://0.0.0.0:14540)
   router    run the zenoh router the other processes connect to (tcp/127.0.0.1:7447)
+  relay     a UDP relay with a bad link between MAVLink peers (mlcs relay LISTEN_URL FORWARD_URL --link-loss 0.2)
   plot      redraw a run folder's figures (mlcs plot runs/latest)
   demo      3 SITL vehicles + mlcs fly circle-yaw: what `make demo` runs
 
@@ -27,6 +28,7 @@ COMMANDS = {   # subcommand -> (module, function taking argv); imported only whe
     "monitor": ("ground_station.monitor", "main"),
     "bridge": ("bridge.bridge_cli", "main"),
     "router": ("bridge.telemetry", "router_main"),
+    "relay": ("bridge.relay", "main"),
     "plot": ("ground_station.plot_cli", "main"),
     "demo": ("ground_station.demo", "main"),
 }

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from bridge.link_delay import DelayLine
+from bridge.link_impairment import ImpairedLine, Impairment
 from ground_station.fleet import FleetError, Target
 from ground_station.flight import Flight, FlightConfig
 from ground_station.formation.controller import Gains
@@ -207,8 +207,8 @@ class SimFleet:
         pdt = 1.0 / config.physics_hz
         self._telemetry = Telemetry(config.latency_s, config.jitter_s, pdt, config.noise_m, config.prediction,
                                     config.seed)
-        self._uplink: DelayLine[tuple[int, Setpoint]] = DelayLine(config.latency_s, config.jitter_s, pdt,
-                                                                   seed=f"uplink/{config.seed}")
+        self._uplink: ImpairedLine[tuple[int, Setpoint]] = ImpairedLine(
+            Impairment(delay_s=config.latency_s, jitter_s=config.jitter_s), pdt, seed=f"uplink/{config.seed}")
         self._tick = 0
         self._step = 0                       # physics steps done
         self._applied = [-1] * len(self.vehicles)   # send step of the setpoint each vehicle flies

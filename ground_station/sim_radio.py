@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bridge.link_delay import DelayLine
+from bridge.link_impairment import ImpairedLine, Impairment
 
 AGE_WINDOW = 50          # states (a quarter second at 200 Hz) in the delay estimate
 
@@ -26,7 +26,8 @@ class Telemetry:
 
     def __init__(self, latency_s: float, jitter_s: float, dt: float, noise_m: float, predict: bool,
                  seed: int) -> None:
-        self.line: DelayLine[tuple] = DelayLine(latency_s, jitter_s, dt, seed=f"downlink/{seed}")
+        self.line: ImpairedLine[tuple] = ImpairedLine(Impairment(delay_s=latency_s, jitter_s=jitter_s), dt,
+                                                      seed=f"downlink/{seed}")
         self.dt, self.noise, self.predict = dt, noise_m, predict
         self.rng = np.random.default_rng(seed)
         self._latest: tuple[int, tuple] | None = None

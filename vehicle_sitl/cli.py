@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from bridge.frames import ned_to_enu, ned_to_geodetic, yaw_ned_to_enu
+from bridge import link_impairment
 from .commander import Home
 from .params import ParamError
 from .turbulence import LEVELS
@@ -67,10 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seed of gusts and turbulence: each vehicle draws its own stream, as in mlcs sim")
     p.add_argument("--turbulence", choices=tuple(LEVELS), default="none",
                    help="Dryden turbulence (MIL-F-8785C low altitude), scaled from the mean --wind")
-    p.add_argument("--latency", metavar="MS", type=float, default=0.0,
-                   help="one-way delay of every MAVLink message, both ways, ms of vehicle time (a radio)")
-    p.add_argument("--jitter", metavar="MS", type=float, default=0.0,
-                   help="each message's delay varies uniformly within ±MS")
+    link_impairment.add_arguments(p, "vehicle time", delay_aliases=("--latency",), jitter_aliases=("--jitter",))
     p.add_argument("--no-observer", action="store_true",
                    help="no disturbance observer in the controller (as the paper's group wrote it)")
     p.add_argument("--shared-gusts", action="store_true",
@@ -118,8 +116,16 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
         gcs_remote_port=a.gcs_remote_port,
         wind_mean=ned_to_enu(mean * math.cos(heading), mean * math.sin(heading), 0.0), gust_sigma=gust,
         seed=a.seed, shared_gusts=a.shared_gusts, turbulence=a.turbulence, drag=a.drag, params_file=a.params,
-        signing_key=key, latency_s=a.latency / 1000.0, jitter_s=a.jitter / 1000.0, sensors=a.sensors,
+        signing_key=key, link=_impairment(a), sensors=a.sensors,
         observer=not a.no_observer, truth=not a.no_truth, zenoh_endpoint=a.zenoh)
+
+
+def _impairment(a: argparse.Namespace) -> link_impairment.Impairment:
+    """The --link-* flags (--latency and --jitter are other names of two of them)."""
+    try:
+        return link_impairment.from_arguments(a)
+    except ValueError as e:
+        _fail(f"mlcs sitl: {e}")
 
 
 def _validate(a: argparse.Namespace) -> None:
@@ -131,8 +137,7 @@ def _validate(a: argparse.Namespace) -> None:
         _fail("mlcs sitl: --speed-factor must be a positive number")
     if not a.drag >= 0:
         _fail("mlcs sitl: --drag must be >= 0")
-    if not (a.latency >= 0 and a.jitter >= 0 and math.isfinite(a.latency + a.jitter)):
-        _fail("mlcs sitl: --latency and --jitter must be >= 0")
+    _impairment(a)
     if a.turbulence != "none" and not a.wind[0] > 0:
         _fail("mlcs sitl: --turbulence needs --wind MEAN > 0 (Dryden's intensities scale with the mean wind)")
 

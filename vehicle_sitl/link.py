@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.link_delay import DelayLine
+from bridge.link_impairment import ImpairedLine
 
 PEER_TIMEOUT_S = 5.0
 MAX_PEERS = 8
@@ -40,7 +40,7 @@ class UdpLink:
     compid: int = 1
     signing_key: bytes | None = None
     stats: LinkStats = field(default_factory=LinkStats)
-    delay: DelayLine[bytes] | None = None     # outgoing datagrams wait for it (mlcs sitl --latency)
+    delay: ImpairedLine[bytes] | None = None  # outgoing datagrams go through it (mlcs sitl --link-*)
 
     def __post_init__(self) -> None:
         self._step = 0

@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from bridge.link_delay import DelayLine
+from bridge.link_impairment import ImpairedLine, Impairment
 
 from .clock import SimClock
 from .commander import Commander, Home
@@ -54,8 +54,7 @@ class VehicleConfig:
     gust_sigma: float = 0.0
     seed: int = 0                          # the fleet's seed: each vehicle draws its own stream from it
     observer: bool = True                  # the controller's disturbance observer (vehicle_sitl.disturbance)
-    latency_s: float = 0.0                 # one-way delay of every MAVLink message, both ways (vehicle time)
-    jitter_s: float = 0.0
+    link: Impairment = Impairment()        # every MAVLink message, both ways, in vehicle time (--link-*)
     shared_gusts: bool = False
     turbulence: str = "none"
     drag: float = 0.0
@@ -93,6 +92,7 @@ class VehicleProcess:
         self.commander = Commander(self.vehicle, params, cfg.home)
         self.telemetry = Telemetry(self.commander, cfg.sysid)
         self.server = MavlinkServer(self.commander, self.telemetry, cfg.sysid)
+        self.impaired: dict[str, ImpairedLine] = {}     # direction -> its line, for the report
         self.api = UdpLink("api", (cfg.host, cfg.api_port), (cfg.host, cfg.api_remote_port),
                            cfg.sysid, signing_key=cfg.signing_key, delay=self._delay_line("api-out"))
         self.gcs = UdpLink("gcs", (cfg.host, cfg.gcs_port), (cfg.host, cfg.gcs_remote_port),
@@ -107,12 +107,14 @@ class VehicleProcess:
         self._steps = 0
         self.handler_errors = 0
 
-    def _delay_line(self, name: str) -> DelayLine | None:
-        """A link delay of `--latency` ± `--jitter` in vehicle time, or None without one."""
+    def _delay_line(self, name: str) -> ImpairedLine | None:
+        """The `--link-*` impairment of one direction, in vehicle time, or None without one."""
         c = self.cfg
-        if c.latency_s == 0.0 and c.jitter_s == 0.0:
+        if c.link.none:
             return None
-        return DelayLine(c.latency_s, c.jitter_s, self.vehicle.rates.physics_dt, seed=f"{name}/{c.seed}/{c.sysid}")
+        line: ImpairedLine = ImpairedLine(c.link, self.vehicle.rates.physics_dt, seed=f"{name}/{c.seed}/{c.sysid}")
+        self.impaired[name] = line
+        return line
 
     def banner(self) -> str:
         c, h = self.cfg, self.cfg.home
@@ -200,7 +202,8 @@ class VehicleProcess:
                 f"setpoints rejected {c.setpoints_rejected} {c.setpoint_reasons or ''}, "
                 f"wrong target {c.wrong_target}, unknown {c.unknown_messages}, "
                 f"commands refused {c.commands_refused}, handler errors {self.handler_errors}"
-                + (f"; {self.truth.summary()}" if self.truth is not None else ""))
+                + (f"; {self.truth.summary()}" if self.truth is not None else "")
+                + "".join(f"; link {name}: {line.summary()}" for name, line in self.impaired.items()))
 
 
 def log(text: str) -> None:
