@@ -17,6 +17,11 @@ commands:
   relay     a UDP relay with a bad link between MAVLink peers (mlcs relay LISTEN_URL FORWARD_URL --link-loss 0.2)
   plot      redraw a run folder's figures (mlcs plot runs/latest)
   demo      3 SITL vehicles + mlcs fly circle-yaw: what `make demo` runs
+  land      land every vehicle and wait until each is down and disarmed (no ground station needed)
+  hold      put every vehicle in AUTO.LOITER (hold position)
+  rtl       send every vehicle home (AUTO.RTL)
+  disarm    disarm every vehicle (refused in the air)
+  kill      force-disarm every vehicle: motors off, in the air too (needs --yes)
 
 'mlcs COMMAND --help' describes each command."""
 
@@ -31,6 +36,11 @@ COMMANDS = {   # subcommand -> (module, function taking argv); imported only whe
     "relay": ("bridge.relay", "main"),
     "plot": ("ground_station.plot_cli", "main"),
     "demo": ("ground_station.demo", "main"),
+    "land": ("ground_station.fleet_commands", "land_main"),
+    "hold": ("ground_station.fleet_commands", "hold_main"),
+    "rtl": ("ground_station.fleet_commands", "rtl_main"),
+    "disarm": ("ground_station.fleet_commands", "disarm_main"),
+    "kill": ("ground_station.fleet_commands", "kill_main"),
 }
 
 
