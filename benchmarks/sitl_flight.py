@@ -18,12 +18,14 @@ sys.path.insert(0, str(ROOT / "tests"))
 from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
 RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
+OFFBOARD_RE = re.compile(r"vehicle (\d+): .*offboard \d+ setpoints in [\d.]+ s \(([\d.]+) Hz\)")
 
 
 def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: tuple[str, ...] = (),
         fly_flags: tuple[str, ...] = (), truth: bool = True, mission_s: float = 200.0) -> dict:
     """Fly `mission` at speed factor k; the report.json dict plus `_wall_s`, `_exit`, `_run_dir`,
-    `_sitl_rtf` (each vehicle's real-time factor) and `_last_line` (fly_cli's last output line)."""
+    `_sitl_rtf` (each vehicle's real-time factor), `_offboard_hz` (setpoints each vehicle received
+    a second of vehicle time in OFFBOARD) and `_last_line` (fly_cli's last output line)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     extra = [*sitl_flags, *(["--zenoh", endpoint] if truth else ["--no-truth"])]
     fleet = Fleet(count=3, speed_factor=k, extra=extra).start()
@@ -57,5 +59,6 @@ def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: 
     report["_exit"] = proc.returncode
     report["_run_dir"] = str(run_dir)
     report["_sitl_rtf"] = {m[1]: float(m[3]) for m in map(RTF_RE.search, fleet.lines) if m}
+    report["_offboard_hz"] = {m[1]: float(m[2]) for m in map(OFFBOARD_RE.search, fleet.lines) if m}
     report["_last_line"] = (out or "").strip().splitlines()[-1:] or [""]
     return report

@@ -39,6 +39,11 @@ from bridge.round_trip import RoundTrip
 from bridge.tlog import Tlog
 
 JOIN_TIMEOUT_S = 2.0               # longest close() and stop_streaming() wait for a thread
+# A command is re-sent every COMMAND_TIMEOUT_S for up to COMMAND_RETRIES more times (5 s in all):
+# over a radio that loses 30 % each way one attempt gets through both ways half the time, so
+# the four attempts of 1 s each we used to make failed 7 % of the commands; ten fail 0.1 %.
+COMMAND_TIMEOUT_S = 0.5
+COMMAND_RETRIES = 9
 
 
 class VehicleLink:
@@ -242,7 +247,8 @@ class VehicleLink:
             raise self._address.error(f"{what} called from a listener would deadlock the reader")
 
     # ----- commands ----------------------------------------------------------------------
-    def command(self, cmd: int, *params: float, timeout: float = 1.0, retries: int = 3) -> int:
+    def command(self, cmd: int, *params: float, timeout: float = COMMAND_TIMEOUT_S,
+                retries: int = COMMAND_RETRIES) -> int:
         """Send COMMAND_LONG to (sysid, 1) and wait for its COMMAND_ACK (MAVLink command protocol).
 
         Re-sent up to `retries` times, `timeout` wall seconds apart, with the confirmation

@@ -33,7 +33,7 @@ import os
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -45,6 +45,24 @@ from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+
+SEQ_REORDER = 128     # a sequence number this far "ahead" is an old message arriving late
+
+
+def _count_sequence(v: _Vehicle, msg: Any) -> None:
+    """Count the messages a gap in this component's MAVLink sequence numbers says were lost
+    (8-bit, wrapping; a late or repeated one is neither lost nor a new gap)."""
+    comp, seq = msg.get_srcComponent(), msg.get_seq()
+    last = v.seq.get(comp)
+    v.seq_received += 1
+    if last is None:
+        v.seq[comp] = seq
+        return
+    gap = (seq - last - 1) & 0xFF
+    if gap < SEQ_REORDER:
+        v.seq_missed += gap
+        v.seq[comp] = seq
 
 
 def _finite(*vals: float) -> bool:
@@ -59,6 +77,12 @@ class _Vehicle:
     rx_count: int = 0
     rx_mark: tuple[float, int] = (0.0, 0)
     rx_rate: float = 0.0
+    seq: dict[int, int] = field(default_factory=dict)   # component -> last MAVLink sequence number
+    seq_received: int = 0
+    seq_missed: int = 0                  # messages the sequence numbers say never arrived
+    loss_mark: tuple[int, int] = (0, 0)
+    loss: float | None = None
+    round_trip: Callable[[], float | None] | None = None   # the link's TIMESYNC median, s
     mode: str = "UNKNOWN"
     armed: bool = False
     landed: str = "UNDEFINED"
@@ -112,6 +136,7 @@ class TelemetryBridge:
         self.publish_events = publish_events
         self.states_published = 0
         self._vehicles: dict[int, _Vehicle] = {}
+        self._round_trips: dict[int, Callable[[], float | None]] = {}
         self._asking: set[int] = set()
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -120,9 +145,22 @@ class TelemetryBridge:
         self._watchdog.start()
 
     # ----- wiring -----
-    def attach(self, sysid: int | None, add_listener: Callable[[Callable[[Any], None]], Any]) -> None:
-        """Register with a link's add_listener(cb); cb(msg) is then fed to on_message(sysid, msg)."""
+    def attach(self, sysid: int | None, add_listener: Callable[[Callable[[Any], None]], Any],
+               round_trip: Callable[[], float | None] | None = None) -> None:
+        """Register with a link's add_listener(cb); cb(msg) is then fed to on_message(sysid, msg).
+        round_trip: the link's TIMESYNC round trip, s (Health.rtt_ms), if it measures one."""
+        if sysid is not None and round_trip is not None:
+            with self._lock:
+                self._round_trips[sysid] = round_trip
+                if sysid in self._vehicles:
+                    self._vehicles[sysid].round_trip = round_trip
         add_listener(self.listener(sysid))
+
+    def link_loss(self, sysid: int) -> tuple[int, int]:
+        """(received, missed) of the vehicle's messages over the whole link, by sequence number."""
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return (0, 0) if v is None else (v.seq_received, v.seq_missed)
 
     def listener(self, sysid: int | None = None) -> Callable[[Any], None]:
         """A callback msg -> on_message(sysid, msg) (sysid None: the message's source system)."""
@@ -191,9 +229,11 @@ class TelemetryBridge:
                 return
             v = self._vehicles.get(sysid)
             if v is None:
-                v = self._vehicles[sysid] = _Vehicle(sysid, now, rx_mark=(now, 0))
+                v = self._vehicles[sysid] = _Vehicle(sysid, now, rx_mark=(now, 0),
+                                                     round_trip=self._round_trips.get(sysid))
             v.last_rx = now
             v.rx_count += 1
+            _count_sequence(v, msg)
             if self.compid is not None and msg.get_srcComponent() != self.compid:
                 return
             handler = _HANDLERS.get(kind)
@@ -290,13 +330,20 @@ class TelemetryBridge:
         if now - t0 >= 0.25:
             v.rx_rate = (v.rx_count - n0) / (now - t0)
             v.rx_mark = (now, v.rx_count)
+            r0, m0 = v.loss_mark
+            got, missed = v.seq_received - r0, v.seq_missed - m0
+            if got + missed > 0:
+                v.loss = missed / (got + missed)
+            v.loss_mark = (v.seq_received, v.seq_missed)
         v.health_key = (v.mode, v.armed, v.landed, v.prearm_ok)
         v.next_health = now + self.health_period
         link_age = now - v.last_hb if v.last_hb is not None else now - v.last_rx
+        rtt = v.round_trip() if v.round_trip is not None else None
         out.append((tm.uav_health(v.sysid), tm.Health(
             sysid=v.sysid, t=v.t, mode=v.mode, armed=v.armed, landed_state=v.landed,
             battery_remaining=v.battery, link_age=link_age, rx_rate_hz=v.rx_rate,
-            prearm_ok=v.prearm_ok, origin_enu=v.offset)))
+            prearm_ok=v.prearm_ok, origin_enu=v.offset, loss=v.loss,
+            rtt_ms=None if rtt is None else 1000.0 * rtt)))
 
     # ----- watchdog: liveliness, periodic health, home requests -----
     def _watch(self) -> None:

@@ -87,6 +87,8 @@ class Health(_Msg):
     rx_rate_hz: MAVLink messages per second received from this vehicle.
     prearm_ok: SYS_STATUS PREARM_CHECK health bit (None before a SYS_STATUS arrived).
     origin_enu: the vehicle's local-frame origin in the fleet ENU frame, m (None before home).
+    loss: fraction of its messages lost since the last Health, by MAVLink sequence numbers.
+    rtt_ms: the link's TIMESYNC round trip, median of the last 16, wall ms (None: not measured).
     """
 
     schema: ClassVar[str] = "mlcs.Health/1"
@@ -100,6 +102,8 @@ class Health(_Msg):
     rx_rate_hz: float
     prearm_ok: bool | None = None
     origin_enu: Vec3 | None = None
+    loss: float | None = None
+    rtt_ms: float | None = None
 
 
 class SetpointMsg(_Msg):

@@ -104,7 +104,7 @@ class MavlinkFleet:
         self.truth_view = TruthView(self.session, self.sysids, lambda: bridge.fleet, bridge.origin_offset)
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
-            self.bridge.attach(link.sysid, link.add_listener)
+            self.bridge.attach(link.sysid, link.add_listener, link.round_trip.median_s)
             # The formation needs LOCAL_POSITION_NED and ATTITUDE at full rate, not the rest:
             # slowing what we never use halves the parsing and logging load (as MAVSDK does).
             for msg_id, hz in SLOW_STREAMS_HZ.items():
@@ -198,14 +198,20 @@ class MavlinkFleet:
             if time.monotonic() >= t_end:
                 break
             time.sleep(POLL_WALL_S)
-        # Keep-alive covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S
-        # of vehicle time stops it, so the vehicles' own offboard-loss failsafe takes over.
+        # While the switch is asked for and confirmed (commands re-sent over a lossy link take
+        # seconds) nothing fresh is sent: the keep-alive re-sends the first setpoints throughout,
+        # or a vehicle that already switched would lose its stream, fail safe to hold and refuse
+        # the retried command. Then it covers a stalled tick; a control loop hung for longer than
+        # KEEPALIVE_STALE_S of vehicle time stops it, so the vehicles' own offboard-loss failsafe
+        # takes over.
         for link in self.links:
-            link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor,
-                                max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
+            link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor, max_stale_s=None)
         self._all(VehicleLink.start_offboard, "entering offboard")
         self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self.links), OFFBOARD_CONFIRM_WALL_S,
                         "every vehicle to report OFFBOARD")
+        for link in self.links:
+            link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor,
+                                max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
 
     def _all(self, command: Callable[[VehicleLink], object], what: str) -> None:
         for link in self.links:
@@ -362,13 +368,21 @@ class MavlinkFleet:
         return bool(self.links) and not any(lk.armed for lk in self._reachable(sysids))
 
     def performance(self) -> dict[str, object]:
-        """Each link's TIMESYNC round trip (wall ms, over its last WINDOW answers) and the one-way
-        delay the clock and the prediction used (ms of vehicle time)."""
+        """Each link's TIMESYNC round trip (wall ms, over its last WINDOW answers), the one-way
+        delay the clock and the prediction used (ms of vehicle time), the command re-sends and
+        the fraction of the vehicle's messages lost on the way."""
         def ms(x: float | None) -> float | None:
             return None if x is None else round(1000.0 * x, 3)
         return {"round_trip_ms": {str(lk.sysid): {"median": ms(lk.round_trip.median_s()), "min": ms(lk.round_trip.min_s()),
                                                   "answers": lk.round_trip.answered} for lk in self.links},
-                "one_way_delay_ms": {str(s): ms(self.view.delay(s)) for s in self.sysids} if self.view else {}}
+                "one_way_delay_ms": {str(s): ms(self.view.delay(s)) for s in self.sysids} if self.view else {},
+                "commands_retried": {str(lk.sysid): lk.stats.commands_retried for lk in self.links},
+                "link_loss": {str(s): self._loss(s) for s in self.sysids} if self.bridge else {}}
+
+    def _loss(self, sysid: int) -> float | None:
+        """The fraction of a vehicle's messages that never arrived, by their sequence numbers."""
+        got, missed = self.bridge.link_loss(sysid)
+        return round(missed / (got + missed), 4) if got + missed else None
 
     def close(self) -> None:
         for lk in self.links:

@@ -147,7 +147,7 @@ class MonitorModel:
     def render(self) -> str:
         now = time.time()
         head = (f"{'id':>3} {'alive':5} {'mode':13} {'arm':3} {'landed':9} {'batt':>4} "
-                f"{'E':>8} {'N':>8} {'U':>7} {'|v|':>5} {'err':>6} {'link':>5} {'rx Hz':>5} {'lat ms':>6}")
+                f"{'E':>8} {'N':>8} {'U':>7} {'|v|':>5} {'err':>6} {'link':>5} {'rx Hz':>5} {'lat ms':>6} {'loss':>5} {'rtt ms':>6}")
         lines = [head]
         with self.lock:
             for sysid in sorted(self.rows):
@@ -169,8 +169,10 @@ class MonitorModel:
                 err_s = f"{err:6.3f}" if err is not None else f"{'-':>6}"
                 link = f"{h.link_age + (now - r.health_wall):5.1f}" if h else f"{'-':>5}"
                 rx = f"{h.rx_rate_hz:5.0f}" if h else f"{'-':>5}"
+                loss = f"{100 * h.loss:4.0f}%" if h and h.loss is not None else f"{'-':>5}"
+                rtt = f"{h.rtt_ms:6.1f}" if h and h.rtt_ms is not None else f"{'-':>6}"
                 lines.append(f"{sysid:>3} {alive:5} {mode:13.13} {armed:3} {landed:9.9} {batt:>4} "
-                             f"{pos} {speed} {err_s} {link} {rx} {lat}")
+                             f"{pos} {speed} {err_s} {link} {rx} {lat} {loss} {rtt}")
             if not self.rows:
                 lines.append("  (no vehicles yet)")
             fe, fs, ev = self.formation_error, self.formation_state, self.last_event

@@ -79,6 +79,9 @@ class Commander:
         self.statustexts: list[tuple[int, str]] = []
         self.gps_failed = False             # MAV_CMD_INJECT_FAILURE (SITL testing, like PX4)
         self._offboard_sp: Setpoint | None = None
+        self.offboard_setpoints = 0          # accepted while in OFFBOARD: what a lossy link let through
+        self.offboard_s = 0.0                # sim time spent in OFFBOARD
+        self._updated_at: float | None = None
         self._last_setpoint_at = -math.inf  # sim time of the newest accepted offboard setpoint
         self._hold: Setpoint | None = None  # where the current task holds (or starts from)
         self._task_t0 = 0.0
@@ -220,6 +223,8 @@ class Commander:
             return "outside geofence"
         self._offboard_sp = sp
         self._last_setpoint_at = self.now
+        if self.mode is Mode.OFFBOARD:
+            self.offboard_setpoints += 1
         return None
 
     def gcs_heartbeat(self) -> None:
@@ -237,6 +242,9 @@ class Commander:
     def update(self) -> None:
         """Run the mode logic and failsafes; called at the commander rate (50 Hz sim time)."""
         v = self.vehicle
+        if self.mode is Mode.OFFBOARD and self._updated_at is not None:
+            self.offboard_s += self.now - self._updated_at
+        self._updated_at = self.now
         if v.on_ground:
             if self._ground_since is None:
                 self._ground_since = self.now

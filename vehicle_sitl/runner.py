@@ -191,6 +191,11 @@ class VehicleProcess:
         if self.truth is not None:
             self.truth.close()
 
+    def _offboard_rate(self) -> str:
+        """How many setpoints reached the vehicle while it flew OFFBOARD (a lossy link shows here)."""
+        n, t = self.commander.offboard_setpoints, self.commander.offboard_s
+        return f"{n} setpoints in {t:.1f} s ({n / t:.1f} Hz)" if t > 0 else f"{n} setpoints"
+
     def report(self) -> str:
         c = self.server.counters
         a, g = self.api.stats, self.gcs.stats
@@ -201,7 +206,8 @@ class VehicleProcess:
                 f"gcs {g.rx_messages} ok/{g.rx_bad} bad/{g.rx_unsigned_dropped} unsigned; "
                 f"setpoints rejected {c.setpoints_rejected} {c.setpoint_reasons or ''}, "
                 f"wrong target {c.wrong_target}, unknown {c.unknown_messages}, "
-                f"commands refused {c.commands_refused}, handler errors {self.handler_errors}"
+                f"commands refused {c.commands_refused}, handler errors {self.handler_errors}; "
+                f"offboard {self._offboard_rate()}"
                 + (f"; {self.truth.summary()}" if self.truth is not None else "")
                 + "".join(f"; link {name}: {line.summary()}" for name, line in self.impaired.items()))
 

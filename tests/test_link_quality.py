@@ -1,0 +1,83 @@
+"""Link quality on mlcs/uav/<id>/health (issue 9): loss from the gaps in MAVLink sequence numbers,
+round trip from the link's TIMESYNC — synthetic sequences, then real `mlcs sitl --link-*`
+vehicles, a real VehicleLink and a real zenoh router."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import zenoh
+from pymavlink.dialects.v20 import common as mav
+
+from bridge import telemetry as tm
+from bridge.link import VehicleLink
+from bridge.mav2zenoh import TelemetryBridge
+from zenoh_helpers import Collector, open_router
+
+
+def _numbered(seq: int, sysid: int = 1, compid: int = 1):
+    m = mav.MAVLink_attitude_message(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    m._header = mav.MAVLink_header(m.id, seq=seq, srcSystem=sysid, srcComponent=compid)
+    m._timestamp = time.time()
+    return m
+
+
+def test_sequence_gaps_count_as_losses_across_the_wrap_and_late_ones_do_not(clients):
+    b = TelemetryBridge(clients())
+    try:
+        seqs = [250, 251, 252, 254, 255, 0, 3, 2, 4, 5]       # lost: 253, 1 and 2 (2 comes late: not again)
+        for s in seqs:
+            b.on_message(1, _numbered(s))
+        b.on_message(1, _numbered(17, compid=2))                # another component keeps its own count
+        b.on_message(1, _numbered(18, compid=2))
+        assert b.link_loss(1) == (len(seqs) + 2, 3)
+        assert b.link_loss(9) == (0, 0)
+    finally:
+        b.close()
+
+
+def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
+    """The last Health a bridge on a VehicleLink to the fleet's vehicle published after `seconds`."""
+    router, ep = open_router()
+    session = zenoh.open(tm.client_config(ep))
+    seen = Collector()
+    sub = session.declare_subscriber(tm.UAV_HEALTH_ALL, seen)
+    link = VehicleLink(f"udpin://127.0.0.1:{fleet.api_remote_port(0)}")
+    bridge = TelemetryBridge(session)
+    try:
+        link.open(timeout=10.0)
+        bridge.attach(link.sysid, link.add_listener, link.round_trip.median_s)
+        time.sleep(seconds)
+        health = [h for h in seen.decoded("health") if isinstance(h, tm.Health)]
+        assert health, "no Health published"
+        return health[-1], bridge.link_loss(1)
+    finally:
+        link.close()
+        bridge.close()
+        sub.undeclare()
+        session.close()
+        router.close()
+
+
+def test_health_reports_the_loss_and_round_trip_of_a_bad_link(fleet_factory):
+    lossy = fleet_factory(1, extra=["--link-loss", "0.3", "--link-delay", "40", "--seed", "2"])
+    h, (got, missed) = _health_of(lossy, 3.0)
+    assert 0.2 < h.loss < 0.4, h
+    assert 0.25 < missed / (got + missed) < 0.35
+    assert 70.0 < h.rtt_ms < 130.0, h                          # 2 x 40 ms, each way
+    clean = fleet_factory(1)
+    h, (got, missed) = _health_of(clean, 2.0)
+    assert h.loss == 0.0 and missed == 0 and got > 100
+    assert h.rtt_ms < 30.0
+
+
+def test_health_without_link_quality_still_decodes():
+    """A Health from an older publisher has no loss or rtt_ms: it decodes, with them None."""
+    h = tm.Health(sysid=1, t=0.0, mode="AUTO.LOITER", armed=False, landed_state="ON_GROUND",
+                  battery_remaining=1.0, link_age=0.1, rx_rate_hz=50.0, loss=0.25, rtt_ms=12.0)
+    payload, enc = tm.encode(h)
+    assert (tm.decode(payload, enc).loss, tm.decode(payload, enc).rtt_ms) == (0.25, 12.0)
+    old = {k: v for k, v in json.loads(payload).items() if k not in ("loss", "rtt_ms")}
+    back = tm.decode(json.dumps(old).encode(), enc)
+    assert back.loss is None and back.rtt_ms is None and back.rx_rate_hz == 50.0
