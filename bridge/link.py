@@ -150,7 +150,10 @@ class VehicleLink:
         if not got:
             self.close()
             who = f"sysid {self._address.sysid}" if self._address.sysid is not None else "any autopilot"
-            raise self._address.error(f"no heartbeat from {who} within {timeout:g}s")
+            refused = self.stats.unsigned_dropped
+            why = (f": {refused} frames failed our signature check (the vehicle signs with another key, "
+                   "or not at all)" if refused else "")
+            raise self._address.error(f"no heartbeat from {who} within {timeout:g}s{why}")
 
     def close(self) -> None:
         """Stop the threads (bounded joins), close the connection and the tlog. Idempotent."""

@@ -15,6 +15,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from bridge import signature_check
 from bridge.link_errors import VehicleAddress
 from bridge.link_stats import LinkStats
 from bridge.mavlink2 import MAVLinkMessage, mavlink, mavutil
@@ -78,6 +79,7 @@ class MavlinkConnection:
         if self._signing_key is not None:
             self._conn.setup_signing(self._signing_key, sign_outgoing=True,
                                      allow_unsigned_callback=_allow_unsigned)
+            signature_check.install(self._conn.mav)   # forged frames must not move the replay window
         if self._tlog is not None:
             self._tlog.open()
         self._stop.clear()

@@ -24,7 +24,8 @@ from bridge.link_errors import LinkError, VehicleAddress
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_url import parse_url
 from bridge.px4 import Mode
-from ground_station.fly_cli import DEFAULT_VEHICLES, EXIT_FAILED, EXIT_USAGE, _signing_key
+from bridge import signing_key
+from ground_station.fly_cli import DEFAULT_VEHICLES, EXIT_FAILED, EXIT_USAGE
 
 OPEN_TIMEOUT_S = 5.0    # wall s for a vehicle's first heartbeat (PX4 sends one a second)
 
@@ -177,7 +178,7 @@ def _parser(cmd: FleetCommand) -> argparse.ArgumentParser:
                         "there are; default the PX4-SITL API ports 14540-14542 (as mlcs fly)")
     p.add_argument("--timeout", type=float, default=cmd.timeout_s, metavar="S",
                    help=f"wall seconds for the whole command (default {cmd.timeout_s:g})")
-    p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing key (64 hex digits)")
+    signing_key.add_arguments(p)
     if cmd.name == "kill":
         p.add_argument("--yes", action="store_true", help="yes, stop the motors even in the air")
     return p
@@ -201,7 +202,7 @@ def main(name: str, argv: list[str] | None = None) -> int:
         print(f"{prog}: a vehicle URL is given twice: {urls}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        key = _signing_key(a.signing_key)
+        key = signing_key.from_arguments(a)
         for url in urls:
             parse_url(url)
     except ValueError as e:

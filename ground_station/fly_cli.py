@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from bridge import telemetry
+from bridge import signing_key, telemetry
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.flight import Flight, FlightConfig
 from ground_station.formation.layer import FormationLayer
@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default=None, help="join an existing zenoh router at ENDPOINT instead")
     p.add_argument("--duration", type=float, default=None, help="fly only the first S seconds of the mission")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="seconds to wait for each vehicle")
-    p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing key (64 hex digits)")
+    signing_key.add_arguments(p)
     p.add_argument("--compensation", choices=("none", "adaptive"), default="none",
                    help="the adaptive dynamic compensation of each vehicle's tracking bias and lag")
     p.add_argument("--no-predict", action="store_true",
@@ -97,18 +97,6 @@ def _mission(a: argparse.Namespace):
     return mission if a.duration is None else mission.shortened(a.duration)
 
 
-def _signing_key(text: str | None) -> bytes | None:
-    if text is None:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise ValueError("--signing-key must be 64 hex digits")
-    return key
-
-
 def _open_session(a: argparse.Namespace):
     if a.connect:
         return telemetry.open_session("client", a.zenoh_config, a.connect)
@@ -139,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         print("mlcs fly: --speed-factor must be > 0", file=sys.stderr)
         return EXIT_USAGE
     try:
-        key = _signing_key(a.signing_key)
+        key = signing_key.from_arguments(a)
     except ValueError as e:
         print(f"mlcs fly: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from bridge.frames import ned_to_enu, ned_to_geodetic, yaw_ned_to_enu
-from bridge import link_impairment
+from bridge import link_impairment, signing_key
 from .commander import Home
 from .params import ParamError
 from .turbulence import LEVELS
@@ -82,8 +82,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--api-remote-port", type=int, default=14540, help="API link remote port of instance 0")
     p.add_argument("--gcs-port", type=int, default=18570, help="GCS link local port of instance 0")
     p.add_argument("--gcs-remote-port", type=int, default=14550, help="GCS link remote port (all instances)")
-    p.add_argument("--signing-key", default=None, metavar="HEX",
-                   help="MAVLink 2 signing key (64 hex digits); unsigned input is then dropped")
+    signing_key.add_arguments(p, "MAVLink 2 signing key: unsigned, wrongly signed and replayed input is dropped")
     p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                    help="zenoh router to publish the ground truth (mlcs/sim/<id>/truth) to "
                         "(default $MLCS_ZENOH_ENDPOINT or tcp/127.0.0.1:7447; retried until one answers)")
@@ -101,14 +100,10 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
     mean = a.wind[0]
     gust = a.wind[1] if len(a.wind) > 1 else 0.0
     heading = math.radians(a.wind_dir)
-    key = None
-    if a.signing_key is not None:
-        try:
-            key = bytes.fromhex(a.signing_key)
-        except ValueError:
-            _fail("mlcs sitl: --signing-key must be 64 hex digits")
-        if len(key) != 32:
-            _fail("mlcs sitl: --signing-key must be 64 hex digits (32 bytes)")
+    try:
+        key = signing_key.from_arguments(a)
+    except ValueError as e:
+        _fail(f"mlcs sitl: {e}")
     return VehicleConfig(
         instance=instance, home=Home(lat, lon, alt), yaw_enu=yaw_ned_to_enu(math.radians(a.yaw)),
         speed_factor=a.speed_factor, host=a.host, api_port=a.api_port + instance,

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mav
 
+from bridge import signature_check
 from bridge.link_impairment import ImpairedLine
 
 PEER_TIMEOUT_S = 5.0
@@ -62,6 +63,7 @@ class UdpLink:
         s.link_id = 0
         s.timestamp = int((time.time() - 1420070400) * 100000)  # 10 us units since 2015
         s.allow_unsigned_callback = None
+        signature_check.install(self.mav)     # forged frames must not move the replay window
 
     def fileno(self) -> int:
         return self.sock.fileno()
