@@ -29,6 +29,7 @@ bench: .venv/stamp
 	$(PY) -m benchmarks.fly_latency
 	$(PY) -m benchmarks.conditions
 	$(PY) -m benchmarks.fly_vs_sim
+	$(PY) -m benchmarks.lossy_links
 
 clean:
 	rm -rf .venv runs .pytest_cache

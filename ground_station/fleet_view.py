@@ -16,7 +16,10 @@ import numpy as np
 
 from bridge import telemetry
 
-LOST_AFTER_S = 0.5   # wall seconds without state from a vehicle (state streams at >= 50 Hz)
+# Vehicle seconds without state before a vehicle counts as lost: PX4's default COM_OF_LOSS_T,
+# when the vehicle itself gives up on our setpoints and fails safe. A shorter gap (a radio's
+# burst of losses, a short outage) is ridden through on the predicted state.
+LOST_AFTER_S = 1.0
 # Vehicle seconds a clock or position may be projected past its last sample: a vehicle that
 # stalls then stops the fleet clock instead of letting it run ahead and jump back later.
 MAX_EXTRAPOLATION_S = 0.25
@@ -170,7 +173,8 @@ class FleetView:
         """Vehicles that went silent or whose liveliness token was deleted."""
         with self._lock:
             gone = {i for i in self._ever_alive if i not in self._alive}
-        return sorted(gone | {i for i in self.sysids if self.has_state(i) and self.age(i) > LOST_AFTER_S})
+        return sorted(gone | {i for i in self.sysids
+                              if self.has_state(i) and self.age(i) * self.speed_factor > LOST_AFTER_S})
 
     def close(self) -> None:
         for s in self._subs:

@@ -43,6 +43,7 @@ LAND_TIMEOUT_S = 60.0        # vehicle time to land and disarm
 SETTLE_S = 1.0               # hold after take-off, after assembly and before landing
 SAFE_HOLD_S = 2.0            # safe state: vehicle time holding before landing
 SAFE_POLL_S = 0.1            # safe state: vehicle time between checks that all have landed
+LINK_RETURN_WAIT_S = 20.0    # safe state: vehicle time a lost vehicle is waited for, to land it too
 COMPENSATIONS = ("none", "adaptive")
 SEPARATION_CONFIDENCE = 2.0  # margin, in σ of two vehicles' position estimates, kept beyond the safety radius
 
@@ -90,6 +91,7 @@ class Flight:
         self._k_takeoff = 0                     # the tick the take-off ended at
         self._pads = np.zeros((0, 2))
         self._lost: list[dict] = []
+        self._restored: set[int] = set()        # lost vehicles heard again (and landed) in the safe state
         self._obs_tick: int | None = None       # the tick of the last observation (one per tick)
         self._xi = np.zeros((0, 3))
         self._mission_start: float | None = None
@@ -116,7 +118,8 @@ class Flight:
             ended = str(e)
             self._event("abort", f"aborting: {ended}; bringing every vehicle to a safe state")
             self._safe_state()
-        landed = not self._lost and self.fleet.landed(self.fleet.sysids)
+        landed = (all(d["sysid"] in self._restored for d in self._lost)
+                  and self.fleet.landed(self.fleet.sysids))
         if ended == "completed" and self.config.land and not landed:
             ended = "mission flown but not every vehicle landed and disarmed"
         self._performance.update(self.fleet.performance())
@@ -412,6 +415,31 @@ class Flight:
             self._event("command_failed", f"land: {why}", sysid)
         waited = 0.0
         while waited < LAND_TIMEOUT_S and not self.fleet.landed(alive):
+            self.fleet.wait(SAFE_POLL_S)
+            waited += SAFE_POLL_S
+        self._land_returning(lost, alive)
+
+    def _land_returning(self, lost: set[int], alive: list[int]) -> None:
+        """A lost vehicle holds on its own failsafe; if its link comes back (bounded wait) it is
+        landed too, so an outage never leaves a vehicle hovering with nobody to bring it down."""
+        waiting, waited = set(lost), 0.0
+        while waiting and waited < LINK_RETURN_WAIT_S + LAND_TIMEOUT_S:
+            heard = [s for s in sorted(waiting) if s not in self.fleet.lost()]
+            if heard:
+                for s in heard:
+                    self._event("link_restored", f"vehicle {s} heard again: landing it", s)
+                for sysid, why in self.fleet.land(heard):
+                    self._event("command_failed", f"land: {why}", sysid)
+                waiting -= set(heard)
+                self._restored.update(heard)
+                alive.extend(heard)
+            elif waited >= LINK_RETURN_WAIT_S:
+                break
+            if not waiting and self.fleet.landed(alive):
+                break
+            self.fleet.wait(SAFE_POLL_S)
+            waited += SAFE_POLL_S
+        while waited < LINK_RETURN_WAIT_S + LAND_TIMEOUT_S and not self.fleet.landed(alive):
             self.fleet.wait(SAFE_POLL_S)
             waited += SAFE_POLL_S
 
