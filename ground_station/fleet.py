@@ -118,10 +118,12 @@ class Fleet(Protocol):
 
     # ----- ending --------------------------------------------------------------------------------------
     def hold(self, sysids: Sequence[int]) -> list[tuple[int, str]]:
-        """Hold position where they are (PX4: AUTO.LOITER); the refusals, as (sysid, reason)."""
+        """Hold position where they are (PX4: AUTO.LOITER), those of them the fleet can still
+        reach (others are skipped); the refusals, as (sysid, reason)."""
 
     def land(self, sysids: Sequence[int]) -> list[tuple[int, str]]:
-        """Land where they are and disarm (PX4: AUTO.LAND); the refusals, as (sysid, reason)."""
+        """Land where they are and disarm (PX4: AUTO.LAND), those of them the fleet can still
+        reach (others are skipped); the refusals, as (sysid, reason)."""
 
     def landed(self, sysids: Sequence[int]) -> bool:
         """Every one of these vehicles that can still be heard is disarmed."""

@@ -403,15 +403,17 @@ class Flight:
             raise Abort(str(e)) from None
 
     def _safe_state(self) -> None:
-        """Every vehicle still with us: hold, then land and disarm (bounded in vehicle time)."""
+        """Every vehicle still with us: hold, then land and disarm (bounded in vehicle time).
+        The fleet commands every vehicle it can still reach, the lost ones too: a vehicle whose
+        state stopped arriving (a zenoh router gone) may still hear its MAVLink link."""
         self._offboard = False
         self._enter("safe-state")
         lost = {d["sysid"] for d in self._lost}
         alive = [s for s in self.fleet.sysids if s not in lost]
-        for sysid, why in self.fleet.hold(alive):
+        for sysid, why in self.fleet.hold(self.fleet.sysids):
             self._event("command_failed", f"hold: {why}", sysid)
         self.fleet.wait(SAFE_HOLD_S)
-        for sysid, why in self.fleet.land(alive):
+        for sysid, why in self.fleet.land(self.fleet.sysids):
             self._event("command_failed", f"land: {why}", sysid)
         waited = 0.0
         while waited < LAND_TIMEOUT_S and not self.fleet.landed(alive):

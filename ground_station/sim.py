@@ -384,7 +384,7 @@ class SimFleet:
         for s in sysids:
             i = self.sysids.index(s)
             v = self.vehicles[i]
-            if not v.armed:
+            if not v.armed or s in self._lost:          # a vehicle not heard hears nothing either
                 continue
             here = (v.estimate.x, v.estimate.y, v.estimate.z)   # where it believes it is, as PX4's hold
             self._mode[i] = "hold"
