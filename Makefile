@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 SPEED ?= 5
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo test test-fast test-slow bench clean
 
 .venv/stamp: pyproject.toml
 	python3 -m venv .venv
@@ -17,10 +17,15 @@ demo: .venv/stamp
 # The fast tests on both cores (pytest-xdist), then the real-process tests one at a time: their
 # vehicles keep real time, and two tests' fleets sharing two cores would slow each other down.
 test: test-fast
-	$(PY) -m pytest -q -m sitl
+	$(PY) -m pytest -q -m "sitl and not slow"
 
 test-fast: .venv/stamp
 	$(PY) -m pytest -q -m "not sitl" -n 2
+
+# The rest of the crash matrix (the ground station killed in every airborne phase, the router
+# killed): minutes more than the suite's 10 on two cores.
+test-slow: .venv/stamp
+	$(PY) -m pytest -q -m slow
 
 # Every benchmark, one after the other (about an hour: fly_vs_sim flies 12 real flights).
 bench: .venv/stamp

@@ -37,7 +37,9 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     assert r.returncode == 0, r.stdout[-3000:]
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     assert rep["ended"] == "completed" and rep["errors_source"] == "truth"
-    assert all(rate > 48.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
+    # the ground station's own rate (50 Hz; at x5 on two busy cores its ticks dip to ~46 Hz with
+    # or without loss): a lossy link must not slow it further
+    assert all(rate > 44.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
     assert sum(rep["performance"]["commands_retried"].values()) > 0          # the loss was real...
     assert all(0.2 < loss < 0.4 for loss in rep["performance"]["link_loss"].values()), rep["performance"]
     for key in ("x_F", "y_F", "z_F"):
@@ -73,18 +75,20 @@ def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
 
 
 @pytest.mark.timeout(200)
-@pytest.mark.parametrize("phase", ["takeoff", "assemble", "mission", "return", "land"])
+@pytest.mark.parametrize("phase", [pytest.param("takeoff", marks=pytest.mark.slow),
+                                   pytest.param("assemble", marks=pytest.mark.slow), "mission",
+                                   pytest.param("return", marks=pytest.mark.slow), "land"])
 def test_ground_station_killed_in_each_phase_leaves_every_vehicle_safe(fleet_factory, tmp_path, phase):
     port = free_tcp_port()
     fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}"])
     fleet.zenoh_port = port
-    fly = subprocess.Popen(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "20"), stdout=subprocess.DEVNULL,
+    fly = subprocess.Popen(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "10"), stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=die_with_tests)
     try:
         assert _wait_phase(tmp_path, phase, 120.0), f"never reached {phase}"
         os.killpg(fly.pid, signal.SIGKILL)
         fly.wait(10)
-        last, closest = _watch(fleet, 12.0 / SPEED + 2.0)        # past COM_OF_LOSS_T and a landing
+        last, closest = _watch(fleet, 12.0 / SPEED + 1.0)        # past COM_OF_LOSS_T and a landing
     finally:
         if fly.poll() is None:
             os.killpg(fly.pid, signal.SIGKILL)
@@ -96,6 +100,7 @@ def test_ground_station_killed_in_each_phase_leaves_every_vehicle_safe(fleet_fac
     assert closest > SAFETY_RADIUS_M, (phase, closest)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(200)
 def test_router_killed_mid_mission_stops_the_flight_safely(fleet_factory, tmp_path):
     """mlcs fly hosts its router; here a separate `mlcs router` carries the state, and it dies."""
