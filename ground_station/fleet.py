@@ -113,6 +113,9 @@ class Fleet(Protocol):
     def lost(self) -> list[int]:
         """Vehicles the ground station no longer hears (no state, or their liveliness is gone)."""
 
+    def why_lost(self, sysid: int) -> str:
+        """Why lost() names this vehicle, for the operator (e.g. it went silent, it rebooted)."""
+
     def out_of_offboard(self) -> list[tuple[int, str]]:
         """(sysid, mode label) of vehicles not flying the flight's setpoints."""
 

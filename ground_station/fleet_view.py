@@ -32,6 +32,9 @@ CLOCK_LEAK = 0.002   # vehicle s per wall s the least-delay clock offset is allo
 CLOCK_RESET_S = 0.03
 CLOCK_RESET_N = 10
 MAX_DELAY_S = 0.5    # vehicle s: a longer measured one-way delay is not predicted across (held at this)
+# A state stamped this much before the vehicle's newest is from a new boot (PX4's time_boot_ms
+# restarts at 0): jitter reorders states by milliseconds, never by a second.
+RESTART_BACKSTEP_S = 1.0
 
 
 @dataclass
@@ -53,6 +56,7 @@ class FleetView:
         self._new = 0
         self._clock: dict[int, list] = {}    # sysid -> [offset, wall of offset, n over]
         self._delay: dict[int, float] = {}    # sysid -> one-way delay of the least-delayed states, vehicle s
+        self._restarted: dict[int, str] = {}  # sysid -> what showed it rebooted (never flown again)
         self._subs = [
             session.declare_subscriber("mlcs/uav/*/state", self._on_state),
             session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
@@ -67,6 +71,14 @@ class FleetView:
         if st.sysid not in self.sysids:
             return
         with self._lock:
+            if st.sysid in self._restarted:
+                return                       # a rebooted vehicle is not the one we were flying
+            prev = self._state.get(st.sysid)
+            if prev is not None and st.t < prev.state.t - RESTART_BACKSTEP_S:
+                self._restarted[st.sysid] = (f"restarted: its clock went back from {prev.state.t:.1f} s "
+                                             f"to {st.t:.1f} s")
+                self._lock.notify_all()
+                return
             self._state[st.sysid] = Sample(st, self._arrival(st))
             self._new += 1
             self._lock.notify_all()
@@ -169,10 +181,15 @@ class FleetView:
                                                         MAX_EXTRAPOLATION_S)
         return p + np.asarray(s.state.velocity, dtype=float) * tau
 
-    def lost(self) -> list[int]:
-        """Vehicles that went silent or whose liveliness token was deleted."""
+    def why_lost(self, sysid: int) -> str:
+        """Why lost() names this vehicle, in words."""
         with self._lock:
-            gone = {i for i in self._ever_alive if i not in self._alive}
+            return self._restarted.get(sysid, "no state / liveliness")
+
+    def lost(self) -> list[int]:
+        """Vehicles that went silent, whose liveliness token was deleted, or that rebooted."""
+        with self._lock:
+            gone = {i for i in self._ever_alive if i not in self._alive} | set(self._restarted)
         return sorted(gone | {i for i in self.sysids
                               if self.has_state(i) and self.age(i) * self.speed_factor > LOST_AFTER_S})
 

@@ -384,8 +384,10 @@ class Flight:
                 self._lost.append({"sysid": s, "phase": self.phase, "t_s": round(t, 3),
                                    "mission_time_s": None if self._mission_start is None or self.phase != "mission"
                                    else round(t - self._mission_start, 3), "wall": time.time()})
-                self._event("vehicle_lost", f"vehicle {s} lost (no state / liveliness)", s)
-            raise Abort(f"vehicle {', '.join(map(str, gone))} lost during {self.phase}")
+                self._event("vehicle_lost", f"vehicle {s} lost ({self.fleet.why_lost(s)})", s)
+            why = self.fleet.why_lost(gone[0])
+            raise Abort(f"vehicle {', '.join(map(str, gone))} lost during {self.phase}"
+                        + (f" ({why})" if why.startswith("restarted") else ""))
         if self._offboard:
             left = self.fleet.out_of_offboard()
             if left:

@@ -340,6 +340,9 @@ class MavlinkFleet:
         self._gone.update(gone)
         return gone
 
+    def why_lost(self, sysid: int) -> str:
+        return self.view.why_lost(sysid) if self.view is not None else "never connected"
+
     def out_of_offboard(self) -> list[tuple[int, str]]:
         return [(lk.sysid, lk.mode.label if lk.mode else "unknown mode") for lk in self.links
                 if lk.mode is not Mode.OFFBOARD]

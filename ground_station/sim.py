@@ -376,6 +376,9 @@ class SimFleet:
         now = self.now()
         return sorted(s for s, t_loss in self._losses.items() if now >= t_loss)
 
+    def why_lost(self, sysid: int) -> str:
+        return f"not heard since t = {self._losses[sysid]:g} s" if sysid in self._losses else "not lost"
+
     def out_of_offboard(self) -> list[tuple[int, str]]:
         return []                       # nothing takes a simulated vehicle out of offboard
 

@@ -5,6 +5,7 @@ clock and to the prediction."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -86,3 +87,21 @@ def test_the_link_delay_is_added_to_the_clock_and_the_prediction(view):
     assert fv.delay(1) == 0.0
     fv.set_delay(1, -1.0)
     assert fv.delay(1) == 0.0
+
+
+def test_a_vehicle_whose_clock_goes_back_rebooted_and_is_never_flown_again(view):
+    """PX4's time_boot_ms restarts at 0 with a reboot: a state a second or more older than the
+    newest is a new boot, not the vehicle we were flying, even if it keeps talking."""
+    fv, pubs = view
+    _feed(fv, pubs, 500, 20)                                    # t = 10.0 .. 10.38 s
+    assert "restarted" not in fv.why_lost(1)
+    newest = fv.state(1).state.t
+    for i in (10, 11, 12):                                      # the new boot: t = 0.2 .. 0.24 s
+        st = tm.State(sysid=1, t=i * PERIOD, position=(9.0, 9.0, 0.0), velocity=(0.0, 0.0, 0.0),
+                      attitude=(0.0, 0.0, 0.0), local_ned=(0.0, 0.0, 0.0), received=W0 + 30.0)
+        pubs.put(tm.uav_state(1), st)
+    deadline = time.monotonic() + 2.0
+    while "restarted" not in fv.why_lost(1) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert fv.lost() == [1] and "restarted" in fv.why_lost(1)
+    assert fv.state(1).state.t == newest                        # its new states are never used

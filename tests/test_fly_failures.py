@@ -21,7 +21,7 @@ import pytest
 
 from bridge.px4 import Mode
 from sitl_fleet import MavClient, die_with_tests, free_tcp_port
-from test_fly import SPEED, _wait_phase, fly_cmd, gcs_states, run_folder
+from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, run_folder
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
 
@@ -129,3 +129,37 @@ def test_router_killed_mid_mission_stops_the_flight_safely(fleet_factory, tmp_pa
     last, closest = _watch(fleet, 2.0)
     assert all((d["armed"] and d["mode"] is Mode.LOITER) or not d["armed"] for d in last.values()), last
     assert closest > SAFETY_RADIUS_M
+
+
+@pytest.mark.timeout(200)
+def test_a_vehicle_restarted_mid_mission_is_never_flown_as_the_old_one(fleet_factory, tmp_path):
+    """Vehicle 2's process killed and started again on its ports (same sysid, a new boot on its
+    pad): lost (at x5 its silence shows before its new clock does), never commanded again, the
+    others landed. The clock check itself is tests/test_fleet_view.py's."""
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--no-truth"])
+    fleet.zenoh_port = port
+    fly = subprocess.Popen(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "40"), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=die_with_tests)
+    again = None
+    try:
+        assert _wait_phase(tmp_path, "mission", 120.0)
+        victim = _children(fleet.proc.pid)[1]                    # instance 1 = sysid 2
+        os.kill(victim, signal.SIGKILL)
+        again = subprocess.Popen([sys.executable, "-m", "vehicle_sitl", "--instance", "1",
+                                  "--api-port", str(fleet.api_port(0)), "--api-remote-port", str(fleet.api_remote_port(0)),
+                                  "--gcs-port", str(fleet.gcs_port(0)), "--gcs-remote-port", str(fleet.gcs_remote_port),
+                                  "--speed-factor", str(SPEED), "--no-truth"], stderr=subprocess.DEVNULL,
+                                 start_new_session=True, preexec_fn=die_with_tests)
+        out, _ = fly.communicate(timeout=120)
+    finally:
+        for p in (fly, again):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+    assert fly.returncode != 0
+    rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
+    assert rep["ended"].startswith("vehicle 2 lost during mission"), rep["ended"]
+    lost = [e["message"] for e in rep["events"] if e["kind"] == "vehicle_lost"]
+    assert len(lost) == 1 and "vehicle 2" in lost[0], lost
+    states = gcs_states(fleet)
+    assert all(not s["armed"] and s["alt"] < 0.1 for s in states.values()), states   # 2 never armed again
