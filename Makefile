@@ -22,8 +22,8 @@ test: test-fast
 test-fast: .venv/stamp
 	$(PY) -m pytest -q -m "not sitl" -n 2
 
-# The rest of the crash matrix (the ground station killed in every airborne phase, the router
-# killed): minutes more than the suite's 10 on two cores.
+# The rest of the crash matrix and the outages (docs/design.md §11): minutes more than the
+# suite's 10 on two cores.
 test-slow: .venv/stamp
 	$(PY) -m pytest -q -m slow
 

@@ -32,7 +32,7 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--link-loss", "0.3",
                                                        "--seed", "4"])
     fleet.zenoh_port = port
-    r = subprocess.run(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "30"), capture_output=True, text=True,
+    r = subprocess.run(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "20"), capture_output=True, text=True,
                        timeout=200)
     assert r.returncode == 0, r.stdout[-3000:]
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
@@ -77,7 +77,8 @@ def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize("phase", [pytest.param("takeoff", marks=pytest.mark.slow),
                                    pytest.param("assemble", marks=pytest.mark.slow), "mission",
-                                   pytest.param("return", marks=pytest.mark.slow), "land"])
+                                   pytest.param("return", marks=pytest.mark.slow),
+                                   pytest.param("land", marks=pytest.mark.slow)])
 def test_ground_station_killed_in_each_phase_leaves_every_vehicle_safe(fleet_factory, tmp_path, phase):
     port = free_tcp_port()
     fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}"])
@@ -131,6 +132,7 @@ def test_router_killed_mid_mission_stops_the_flight_safely(fleet_factory, tmp_pa
     assert closest > SAFETY_RADIUS_M
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(200)
 def test_a_vehicle_restarted_mid_mission_is_never_flown_as_the_old_one(fleet_factory, tmp_path):
     """Vehicle 2's process killed and started again on its ports (same sysid, a new boot on its

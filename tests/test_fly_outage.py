@@ -56,6 +56,7 @@ def _fly_with_outage(relayed, tmp_path, outage_wall_s: float) -> tuple[subproces
     return subprocess.CompletedProcess(fly.args, fly.returncode, out, err), stopped_at
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_a_gap_shorter_than_the_offboard_timeout_is_ridden_through(relayed, tmp_path):
     r, _ = _fly_with_outage(relayed, tmp_path, 0.5 / SPEED)            # 0.5 s of vehicle time
