@@ -51,7 +51,11 @@ class VehicleLink:
 
     def __init__(self, url: str, sysid: int | None = None, *, source_system: int = 255,
                  source_component: int = 190, signing_key: bytes | None = None,
-                 tlog_path: Path | None = None) -> None:
+                 tlog_path: Path | None = None, command_timeout_s: float = COMMAND_TIMEOUT_S,
+                 command_retries: int = COMMAND_RETRIES) -> None:
+        """command_timeout_s: wall seconds between re-sends of a command (a SITL at speed factor K
+        needs COMMAND_TIMEOUT_S / K: PX4's timers, e.g. the pre-flight auto-disarm, run K times
+        faster); command_retries: how many re-sends before giving up."""
         conn_str = parse_url(url)
         if sysid is not None and not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be 1..255, got {sysid}")
@@ -59,6 +63,8 @@ class VehicleLink:
             raise ValueError("MAVLink 2 signing key must be 32 bytes")
         self._address = VehicleAddress(url, sysid)
         self.stats = LinkStats()
+        self.command_timeout_s = command_timeout_s
+        self.command_retries = command_retries
         self._stop = threading.Event()          # set by close(): ends the reader, keep-alive and waits
         self.round_trip = RoundTrip()           # TIMESYNC: what the radio delays, both ways
         self._wire = MavlinkConnection(
@@ -250,8 +256,8 @@ class VehicleLink:
             raise self._address.error(f"{what} called from a listener would deadlock the reader")
 
     # ----- commands ----------------------------------------------------------------------
-    def command(self, cmd: int, *params: float, timeout: float = COMMAND_TIMEOUT_S,
-                retries: int = COMMAND_RETRIES) -> int:
+    def command(self, cmd: int, *params: float, timeout: float | None = None,
+                retries: int | None = None) -> int:
         """Send COMMAND_LONG to (sysid, 1) and wait for its COMMAND_ACK (MAVLink command protocol).
 
         Re-sent up to `retries` times, `timeout` wall seconds apart, with the confirmation
@@ -261,6 +267,8 @@ class VehicleLink:
         Thread-safe: concurrent commands with the same id are serialized (an ACK names only
         the command id), different ids run in parallel.
         """
+        timeout = self.command_timeout_s if timeout is None else timeout
+        retries = self.command_retries if retries is None else retries
         p = command_params(params, timeout, retries)
         self._require_open()
         self._not_on_reader(f"{command_name(cmd)} (a blocking command)")

@@ -13,6 +13,7 @@ local NED frame in bridge.frames only. Simulated vehicles also publish their gro
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -21,7 +22,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from bridge.frames import FleetFrame, yaw_enu_to_ned
-from bridge.link import VehicleLink
+from bridge.link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, VehicleLink
 from bridge.link_errors import CommandError, LinkError
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.offboard import NedSetpoint
@@ -40,6 +41,12 @@ KEEPALIVE_STALE_S = 1.0       # vehicle seconds a setpoint may be re-sent withou
 ALT_TOLERANCE_M = 0.15
 POLL_WALL_S = 0.02            # wall time between checks in the fleet's own waits
 WAIT_SLICE_WALL_S = 0.05      # wait_until returns after this much wall time without reaching t
+# Commands are re-sent every COMMAND_TIMEOUT_S of vehicle time (PX4's timers run K times faster
+# in a SITL at speed factor K), no faster than MIN_COMMAND_TIMEOUT_WALL_S, for at least
+# COMMAND_BUDGET_WALL_S of wall time (a loaded machine can hold a reader up for most of a second).
+MIN_COMMAND_TIMEOUT_WALL_S = 0.1
+REACHABLE_WALL_S = 3.0        # a vehicle heard within this is commanded (the bridge's heartbeat rule)
+COMMAND_BUDGET_WALL_S = 5.0
 ROUND_TRIP_WAIT_WALL_S = 2.0  # wall time for TIMESYNC answers before the clock is set (else no delay known)
 ROUND_TRIPS_NEEDED = 3
 ESTIMATOR_STATUS_WAIT_S = 2.5  # vehicle time for every ESTIMATOR_STATUS (PX4 and mlcs sitl send it at >= 0.5 Hz)
@@ -88,7 +95,10 @@ class MavlinkFleet:
                                       defer_origin=frame is None)
         reached = []
         for k, url in enumerate(self.urls):
-            link = VehicleLink(url, signing_key=self.signing_key, tlog_path=self.run_dir / f"vehicle{k + 1}.tlog")
+            resend = max(MIN_COMMAND_TIMEOUT_WALL_S, COMMAND_TIMEOUT_S / self.speed_factor)
+            link = VehicleLink(url, signing_key=self.signing_key, tlog_path=self.run_dir / f"vehicle{k + 1}.tlog",
+                               command_timeout_s=resend,
+                               command_retries=max(COMMAND_RETRIES, math.ceil(COMMAND_BUDGET_WALL_S / resend) - 1))
             try:
                 link.open(timeout=self.connect_timeout_s)
             except (LinkError, OSError, ValueError) as e:
@@ -214,11 +224,12 @@ class MavlinkFleet:
                                 max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
 
     def _all(self, command: Callable[[VehicleLink], object], what: str) -> None:
-        for link in self.links:
-            try:
-                command(link)
-            except (CommandError, LinkError) as e:
-                raise FleetError(f"{what}: {e}") from None
+        """The command to every vehicle at once (over a lossy link each may need several re-sends:
+        one after the other, the first armed could auto-disarm before the last was), then the
+        first refusal, in formation order."""
+        errors = _in_parallel(self.links, command, what)
+        if errors:
+            raise FleetError(f"{what}: {errors[min(errors)]}") from None
 
     # ----- the clock ----------------------------------------------------------------------------
     def _ref(self) -> int | None:
@@ -349,17 +360,15 @@ class MavlinkFleet:
 
     # ----- ending -------------------------------------------------------------------------------
     def _reachable(self, sysids: Sequence[int]) -> list[VehicleLink]:
-        return [lk for lk in self.links if lk.sysid in sysids and lk.alive()]
+        """Links whose vehicle was heard within REACHABLE_WALL_S (a 1 Hz heartbeat through 30 %
+        loss misses 1.5 s now and then: a vehicle skipped then was never told to land)."""
+        return [lk for lk in self.links if lk.sysid in sysids and lk.alive(REACHABLE_WALL_S)]
 
     def _each_armed(self, sysids: Sequence[int], command: Callable[[VehicleLink], object]) -> list[tuple[int, str]]:
-        refused = []
-        for lk in self._reachable(sysids):
-            if lk.armed:
-                try:
-                    command(lk)
-                except (CommandError, LinkError) as e:
-                    refused.append((lk.sysid, str(e)))
-        return refused
+        """In parallel: a vehicle that died a moment ago must not hold up the others' landing."""
+        links = [lk for lk in self._reachable(sysids) if lk.armed]
+        errors = _in_parallel(links, command, "command")
+        return [(links[k].sysid, str(e)) for k, e in sorted(errors.items())]
 
     def hold(self, sysids: Sequence[int]) -> list[tuple[int, str]]:
         return self._each_armed(sysids, VehicleLink.hold)
@@ -396,3 +405,23 @@ class MavlinkFleet:
             self.truth_view.close()
         if self.bridge is not None:
             self.bridge.close()
+
+
+def _in_parallel(links: Sequence[VehicleLink], command: Callable[[VehicleLink], object],
+                 what: str) -> dict[int, Exception]:
+    """Run command(link) for every link at once; the failures by index (bounded: every command
+    gives up after its re-sends)."""
+    errors: dict[int, Exception] = {}
+
+    def one(k: int, link: VehicleLink) -> None:
+        try:
+            command(link)
+        except (CommandError, LinkError) as e:
+            errors[k] = e
+    threads = [threading.Thread(target=one, args=(k, lk), name=f"{what} {lk.name}", daemon=True)
+               for k, lk in enumerate(links)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return errors

@@ -24,27 +24,31 @@ from sitl_fleet import MavClient, die_with_tests, free_tcp_port
 from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, run_folder
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
+# The lossy flight at x2: at x5 on two cores the ground station's threads and three vehicles leave
+# PX4's 1 s offboard timeout 0.2 wall s, which a busy machine misses with or without loss.
+LOSSY_SPEED = 2.0
 
 
 @pytest.mark.timeout(240)
 def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path):
     port = free_tcp_port()
-    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--link-loss", "0.3",
-                                                       "--seed", "4"])
+    fleet = fleet_factory(3, speed_factor=LOSSY_SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--link-loss",
+                                                             "0.3", "--seed", "4"])
     fleet.zenoh_port = port
-    r = subprocess.run(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "20"), capture_output=True, text=True,
-                       timeout=200)
+    cmd = fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "12")
+    cmd[cmd.index("--speed-factor") + 1] = str(LOSSY_SPEED)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=200)
     assert r.returncode == 0, r.stdout[-3000:]
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     assert rep["ended"] == "completed" and rep["errors_source"] == "truth"
-    # the ground station's own rate (50 Hz; at x5 on two busy cores its ticks dip to ~46 Hz with
-    # or without loss): a lossy link must not slow it further
-    assert all(rate > 44.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
+    assert all(rate > 47.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
     assert sum(rep["performance"]["commands_retried"].values()) > 0          # the loss was real...
     assert all(0.2 < loss < 0.4 for loss in rep["performance"]["link_loss"].values()), rep["performance"]
     for key in ("x_F", "y_F", "z_F"):
         assert rep["errors"][key]["peak"] < 0.05, rep["errors"]            # ...and the formation held
-    assert all(not s["armed"] and s["alt"] < 0.1 for s in gcs_states(fleet).values())
+    states = gcs_states(fleet, seconds=3.0)                   # long enough for a heartbeat through 30 % loss
+    assert len(states) == 3 and all(s.get("armed") is False and s.get("alt", 1.0) < 0.1
+                                    for s in states.values()), states
 
 
 def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
