@@ -46,8 +46,9 @@ def run(mission: str, cond: str, compensation: str, work: Path, extra: tuple[str
     return {"mission": mission, "cond": cond, "compensation": compensation, "cmd": " ".join(cmd), "report": rep}
 
 
-def _mm(rep: dict, key: str) -> float:
-    v = rep["errors"][key]["peak"]
+def peak_mm(rep: dict, key: str) -> float:
+    """A report's peak error after T0 of one formation variable, mm (NaN when it has none)."""
+    v = (rep.get("errors") or {}).get(key, {}).get("peak")
     return float("nan") if v is None else 1000.0 * v
 
 
@@ -70,13 +71,13 @@ def main(argv: list[str] | None = None) -> int:
     print("|" + "|".join("-" * w for w in (9, 12, 14, 9, 9, 9, 8, 9, 9, 8, 17)) + "|")
     for r in rows:
         rep = r["report"]
-        peaks = [_mm(rep, k) for k in ("x_F", "y_F", "z_F")]
+        peaks = [peak_mm(rep, k) for k in ("x_F", "y_F", "z_F")]
         target = _target(r["cond"], r["mission"])
         verdict = "—" if target is None else ("ok" if max(peaks) < target else "MISSED")
         rot = rep["errors"]["rot"]["peak"]
         print(f"| {r['cond']:<7} | {r['mission']:<10} | {r['compensation']:<12} | {peaks[0]:7.1f} | {peaks[1]:7.1f} "
-              f"| {peaks[2]:7.1f} | {('< %g' % target) if target else '':>6} | {_mm(rep, 'p_F'):7.1f} "
-              f"| {_mm(rep, 'q_F'):7.1f} | {math.degrees(rot) if rot is not None else float('nan'):6.2f} "
+              f"| {peaks[2]:7.1f} | {('< %g' % target) if target else '':>6} | {peak_mm(rep, 'p_F'):7.1f} "
+              f"| {peak_mm(rep, 'q_F'):7.1f} | {math.degrees(rot) if rot is not None else float('nan'):6.2f} "
               f"| {verdict} {rep['ended'][:40]} / `{r['cmd']}` |", flush=True)
     return 0
 

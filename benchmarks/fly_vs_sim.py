@@ -33,7 +33,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.conditions import CONDITIONS
+from benchmarks.conditions import CONDITIONS, peak_mm
 from benchmarks.sitl_flight import ROOT, fly
 
 AXES = ("x_F", "y_F", "z_F")
@@ -50,11 +50,7 @@ def sim(mission: str, flags: tuple[str, ...], duration: float | None, out: Path)
 
 
 def _peaks_mm(rep: dict) -> list[float]:
-    out = []
-    for k in AXES:
-        v = (rep.get("errors") or {}).get(k, {}).get("peak")
-        out.append(float("nan") if v is None else 1000.0 * v)
-    return out
+    return [peak_mm(rep, k) for k in AXES]
 
 
 def _row(cond: str, mission: str, seed: int, source: str, rep: dict, ratio: str) -> str:

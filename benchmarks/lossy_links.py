@@ -19,6 +19,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from benchmarks.conditions import peak_mm
 from benchmarks.sitl_flight import fly
 
 ROWS: dict[str, tuple[str, ...]] = {
@@ -31,7 +32,7 @@ PAPER_BOUND_MM = 250.0      # circle-yaw's bound on x/y/z_F (docs/design.md §5.
 
 
 def _peaks(rep: dict) -> list[float]:
-    return [1000.0 * ((rep.get("errors") or {}).get(k, {}).get("peak") or float("nan")) for k in AXES]
+    return [peak_mm(rep, k) for k in AXES]
 
 
 def _time_to_land(rep: dict) -> float | None:

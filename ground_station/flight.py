@@ -417,11 +417,14 @@ class Flight:
         self.fleet.wait(SAFE_HOLD_S)
         for sysid, why in self.fleet.land(self.fleet.sysids):
             self._event("command_failed", f"land: {why}", sysid)
-        waited = 0.0
-        while waited < LAND_TIMEOUT_S and not self.fleet.landed(alive):
+        self._wait_landed(alive, LAND_TIMEOUT_S)
+        self._land_returning(lost, alive)
+
+    def _wait_landed(self, sysids: list[int], until_s: float, waited: float = 0.0) -> None:
+        """Poll (bounded: until `until_s` of vehicle time counted from `waited`) for them to land."""
+        while waited < until_s and not self.fleet.landed(sysids):
             self.fleet.wait(SAFE_POLL_S)
             waited += SAFE_POLL_S
-        self._land_returning(lost, alive)
 
     def _land_returning(self, lost: set[int], alive: list[int]) -> None:
         """A lost vehicle holds on its own failsafe; if its link comes back (bounded wait) it is
@@ -439,13 +442,9 @@ class Flight:
                 alive.extend(heard)
             elif waited >= LINK_RETURN_WAIT_S:
                 break
-            if not waiting and self.fleet.landed(alive):
-                break
             self.fleet.wait(SAFE_POLL_S)
             waited += SAFE_POLL_S
-        while waited < LINK_RETURN_WAIT_S + LAND_TIMEOUT_S and not self.fleet.landed(alive):
-            self.fleet.wait(SAFE_POLL_S)
-            waited += SAFE_POLL_S
+        self._wait_landed(alive, LINK_RETURN_WAIT_S + LAND_TIMEOUT_S, waited)
 
     # ----- events ---------------------------------------------------------------------------------
     def _enter(self, phase: str) -> None:

@@ -149,14 +149,9 @@ class MavlinkFleet:
                 pass   # asked again at the bridge's next round
 
     def _wait_wall(self, cond: Callable[[], bool], wall_s: float, what: str) -> None:
-        deadline = time.monotonic() + wall_s
-        while not cond():
-            gone = self.lost()
-            if gone:
-                raise FleetError(f"vehicle {', '.join(map(str, gone))} lost")
-            if time.monotonic() > deadline:
-                raise FleetError(f"timed out waiting for {what}")
-            time.sleep(POLL_WALL_S)
+        """Until cond(); FleetError when a vehicle is lost meanwhile or wall_s passes."""
+        if not self._wait_wall_quietly(cond, wall_s, stop_if_lost=True):
+            raise FleetError(f"timed out waiting for {what}")
 
     def wait_healthy(self) -> None:
         for link in self.links:
@@ -170,9 +165,13 @@ class MavlinkFleet:
         self._wait_wall_quietly(lambda: all(lk.latest("ESTIMATOR_STATUS") is not None for lk in self.links),
                                 ESTIMATOR_STATUS_WAIT_S / self.speed_factor + 1.0)
 
-    def _wait_wall_quietly(self, cond: Callable[[], bool], wall_s: float) -> bool:
+    def _wait_wall_quietly(self, cond: Callable[[], bool], wall_s: float, stop_if_lost: bool = False) -> bool:
+        """Until cond() (True) or wall_s passes (False); with stop_if_lost, FleetError on a lost vehicle."""
         deadline = time.monotonic() + wall_s
         while not cond():
+            gone = self.lost() if stop_if_lost else []
+            if gone:
+                raise FleetError(f"vehicle {', '.join(map(str, gone))} lost")
             if time.monotonic() > deadline:
                 return False
             time.sleep(POLL_WALL_S)

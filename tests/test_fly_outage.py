@@ -15,12 +15,12 @@ import time
 
 import pytest
 
-from sitl_fleet import die_with_tests
-from test_fly import SPEED, _wait_phase, fleet3, fly_cmd, free_udp_port, gcs_states, run_folder  # noqa: F401
+from sitl_fleet import die_with_tests, free_udp_port
+from test_fly import SPEED, _wait_phase, fleet3, fly_cmd, gcs_states, run_folder  # noqa: F401
 
 
 @pytest.fixture
-def relayed(fleet3):
+def relayed(fleet3):  # noqa: F811 - the fixture imported from test_fly
     """Vehicle 2's API link through a relay: (fleet, relay process, vehicle URLs for mlcs fly)."""
     port = free_udp_port()
     relay = subprocess.Popen([sys.executable, "-m", "bridge.relay", f"udpin://127.0.0.1:{fleet3.api_remote_port(1)}",

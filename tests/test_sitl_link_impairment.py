@@ -5,7 +5,6 @@ pymavlink ground station on loopback UDP."""
 from __future__ import annotations
 
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from sitl_fleet import MavClient, die_with_tests
+from sitl_fleet import MavClient, die_with_tests, free_udp_port
 
 SPEED = 4.0
 
@@ -30,12 +29,6 @@ def _positions(c: MavClient, wall_s: float) -> np.ndarray:
         if m is not None:
             out.append(m.time_boot_ms / 1000.0)
     return np.array(out)
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_sitl_loses_its_share_of_messages_and_says_so(fleet_factory):
@@ -79,7 +72,7 @@ def test_relay_carries_both_ways_and_loses_what_it_is_told(fleet_factory):
     """PX4's layout: the vehicle sends to 14540+i; the relay listens there and forwards to where
     the ground station listens; the ground station's commands go back through it."""
     fleet = fleet_factory(1, speed_factor=SPEED)
-    gs_port = _free_udp_port()
+    gs_port = free_udp_port()
     relay = subprocess.Popen(
         [sys.executable, "-m", "bridge.relay", f"udpin://127.0.0.1:{fleet.api_remote_port(0)}",
          f"udpout://127.0.0.1:{gs_port}", "--link-loss", "0.5", "--link-delay", "20", "--seed", "3"],
