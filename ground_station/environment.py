@@ -87,6 +87,38 @@ def min_separation(xi: ArrayLike) -> tuple[float, tuple[int, int]]:
     return best
 
 
+
+SEPARATION_CONFIDENCE = 2.0
+"""The margin, in σ of two vehicles' position estimates, kept beyond the safety radius."""
+
+
+def closest_pair(xi: ArrayLike, accuracy: np.ndarray | None) -> tuple[float, tuple[int, int], float]:
+    """(distance, pair, margin) of the pair nearest the safety radius: by distance, or where the
+    vehicles report their estimates' σ (`accuracy`, (n,)), by distance less
+    SEPARATION_CONFIDENCE·σ of the pair (the margin)."""
+    if accuracy is None:
+        return (*min_separation(xi), 0.0)
+    pts = _positions(xi).tolist()
+    n = len(pts)
+    _, d, pair, margin = min(
+        (math.dist(pts[i], pts[j]) - m, math.dist(pts[i], pts[j]), (i + 1, j + 1), m)
+        for i in range(n) for j in range(i + 1, n)
+        for m in (SEPARATION_CONFIDENCE * math.hypot(accuracy[i], accuracy[j]),))
+    return d, pair, margin
+
+
+def uncertainty_refusal(closest_m: float, accuracy: np.ndarray, min_separation_m: float) -> str | None:
+    """Why a formation whose commanded positions come `closest_m` close cannot be flown on
+    estimates this uncertain (its two worst σ, at SEPARATION_CONFIDENCE, eat the safety radius),
+    or None."""
+    worst = np.sort(np.asarray(accuracy, dtype=float))[-2:]
+    margin = SEPARATION_CONFIDENCE * float(np.sqrt(worst @ worst))
+    if closest_m - margin >= min_separation_m:
+        return None
+    return (f"position estimates too uncertain for this formation (σ up to {worst.max():.3g} m): "
+            f"its vehicles come {closest_m:.2f} m close, which leaves less than the safety radius "
+            f"{min_separation_m:g} m beyond a {SEPARATION_CONFIDENCE:g}σ margin of {margin:.2f} m")
+
 def check_separation(xi: ArrayLike, radius: float, t: float | None = None) -> tuple[float, tuple[int, int]]:
     """Raise SeparationError if any two vehicles are closer than `radius` (m); else return min_separation."""
     if not (math.isfinite(radius) and radius > 0.0):

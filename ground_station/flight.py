@@ -6,7 +6,9 @@ file and the status line):
     connect → health → arm → takeoff → assemble → mission → return → land → landed
 
 and, on any failure or a stop request, `safe-state`: every vehicle still heard holds, then
-lands. Control ticks run on one grid of flight time, t_k = k·dt (dt = 1 / the formation layer's
+lands. A vehicle lost in the mission under the mission's `on_link_loss = "wait:S"` instead
+makes everyone `hold` until its link returns (at most S s), then `reassemble` on q_d(now) and
+go on with the `mission`. Control ticks run on one grid of flight time, t_k = k·dt (dt = 1 / the formation layer's
 rate); at every tick of every airborne phase:
 
     wait for the fleet clock → faults (stop request, lost vehicle, out of offboard)
@@ -29,12 +31,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from ground_station.compensation import AdaptiveCompensation, lead
-from ground_station.environment import SeparationError, check_commanded, min_separation
+from ground_station.environment import (
+    SEPARATION_CONFIDENCE,
+    SeparationError,
+    check_commanded,
+    closest_pair,
+    uncertainty_refusal,
+)
 from ground_station.fleet import Fleet, FleetError, Target
 from ground_station.formation.controller import FormationCommand
 from ground_station.formation.layer import FormationLayer
+from ground_station.mission_meter import MissionMeter
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
-from ground_station.planner.assembly import Leg, active_leg, plan_assembly, plan_return
+from ground_station.planner.assembly import Leg, MergeLeg, active_leg, plan_assembly, plan_reassembly, plan_return
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome, FlightRecorder
 
@@ -44,12 +53,22 @@ SETTLE_S = 1.0               # hold after take-off, after assembly and before la
 SAFE_HOLD_S = 2.0            # safe state: vehicle time holding before landing
 SAFE_POLL_S = 0.1            # safe state: vehicle time between checks that all have landed
 LINK_RETURN_WAIT_S = 20.0    # safe state: vehicle time a lost vehicle is waited for, to land it too
+RETURN_CONFIRM_S = 0.5       # on_link_loss = wait: vehicle time a returned link must stay up before re-assembly
+REASSEMBLY_MIN_S = 8.0       # the shortest re-assembly leg (s)
+REASSEMBLY_SPEED_M_S = 0.3   # its peak speed relative to the moving formation (m/s)
 COMPENSATIONS = ("none", "adaptive")
-SEPARATION_CONFIDENCE = 2.0  # margin, in σ of two vehicles' position estimates, kept beyond the safety radius
 
 
 class Abort(Exception):
     """Ends the flight early; the message is the reason the run folder and the CLI show."""
+
+
+class VehicleLost(Abort):
+    """An Abort because vehicles stopped being heard; the mission's on_link_loss may ride it out."""
+
+    def __init__(self, message: str, sysids: list[int]) -> None:
+        super().__init__(message)
+        self.sysids = sysids
 
 
 @dataclass(frozen=True)
@@ -86,12 +105,13 @@ class Flight:
         self._dt = layer.dt
         self._clearance = config.clearance_m if config.clearance_m is not None else mission.min_separation_m
         self._stop_reason: str | None = None
+        self._connected = False                 # every vehicle answered: from here on we may have armed some
         self._offboard = False                  # every vehicle must fly our setpoints while True
         self._headings: list[float] = []
         self._k_takeoff = 0                     # the tick the take-off ended at
         self._pads = np.zeros((0, 2))
-        self._lost: list[dict] = []
-        self._restored: set[int] = set()        # lost vehicles heard again (and landed) in the safe state
+        self._lost: list[dict] = []             # every loss, in order (report.json's vehicles_lost)
+        self._missing: set[int] = set()         # vehicles lost and not heard again since
         self._obs_tick: int | None = None       # the tick of the last observation (one per tick)
         self._xi = np.zeros((0, 3))
         self._mission_start: float | None = None
@@ -118,8 +138,7 @@ class Flight:
             ended = str(e)
             self._event("abort", f"aborting: {ended}; bringing every vehicle to a safe state")
             self._safe_state()
-        landed = (all(d["sysid"] in self._restored for d in self._lost)
-                  and self.fleet.landed(self.fleet.sysids))
+        landed = not self._missing and self.fleet.landed(self.fleet.sysids)
         if ended == "completed" and self.config.land and not landed:
             ended = "mission flown but not every vehicle landed and disarmed"
         self._performance.update(self.fleet.performance())
@@ -132,6 +151,7 @@ class Flight:
         self._enter("connect")
         reached: list[tuple[int, str]] = []
         self._fleet(lambda: reached.extend(self.fleet.connect()))
+        self._connected = True
         for sysid, what in reached:
             self._event("connected", what, sysid)
         self._enter("health")
@@ -147,17 +167,11 @@ class Flight:
 
     def _check_uncertainty_margin(self) -> None:
         """Refuse to take off when the vehicles do not know where they are well enough for this
-        formation: at its closest the mission must leave the safety radius plus the margin."""
+        formation (environment.uncertainty_refusal)."""
         acc = self.fleet.position_accuracy()
-        if acc is None:
-            return
-        closest = self._closest_commanded
-        margin = SEPARATION_CONFIDENCE * float(np.sqrt(np.sort(acc)[-2:] @ np.sort(acc)[-2:]))
-        if closest - margin < self.mission.min_separation_m:
-            raise Abort(f"position estimates too uncertain for this formation (σ up to {acc.max():.3g} m): "
-                        f"its vehicles come {closest:.2f} m close, which leaves less than the safety radius "
-                        f"{self.mission.min_separation_m:g} m beyond a {SEPARATION_CONFIDENCE:g}σ margin "
-                        f"of {margin:.2f} m")
+        refusal = None if acc is None else uncertainty_refusal(self._closest_commanded, acc, self.mission.min_separation_m)
+        if refusal:
+            raise Abort(refusal)
 
     def _assemble(self) -> int:
         """Offboard from the hover points: hold, assemble ξ_d(0), settle; the mission's first tick."""
@@ -184,15 +198,18 @@ class Flight:
         layer = self.layer
         self._mission_start = k0 * self._dt
         n = layer.n_ticks
-        sent0 = self.fleet.setpoints_sent()
-        cpu0, wall0, tv0 = time.process_time(), time.monotonic(), self.fleet.now()
-        latencies: list[float] = []
-        formation_wall = 0.0
+        meter = MissionMeter(self.fleet)
         adaptive = (AdaptiveCompensation(len(self.fleet.sysids), self._dt)
                     if self.config.compensation == "adaptive" else None)
         j = 0
         while j < n:
-            j = self._tick(k0 + j, last=k0 + n - 1) - k0
+            try:
+                j = self._tick(k0 + j, last=k0 + n - 1) - k0
+            except VehicleLost as e:
+                if self.mission.on_link_loss.action != "wait":
+                    raise
+                j = self._ride_out(e.sysids, k0) - k0
+                continue
             w0 = time.perf_counter()
             xi = self._xi.reshape(-1)
             try:
@@ -204,17 +221,81 @@ class Flight:
                 adaptive.update(cmd.xi_d.reshape(-1, 3), cmd.xi_dot_r.reshape(-1, 3), cmd.xi_ddot_ff.reshape(-1, 3),
                                 self._xi, self.fleet.velocities())
                 targets = adaptive.correct(targets)
-            formation_wall += time.perf_counter() - w0
+            meter.formation_wall_s += time.perf_counter() - w0
             self._send(targets)
-            received = self.fleet.state_received_at()
-            if received is not None:
-                latencies.append(time.time() - received)
+            meter.setpoints_sent()
             self._notify_mission_tick(j, q, xi, cmd)
             j += 1
-        self._performance = self._mission_performance(sent0, cpu0, wall0, tv0, latencies, formation_wall)
+        self._performance = meter.summary()
         if adaptive is not None:
             self._performance["compensation"] = adaptive.state()
         return k0 + n
+
+    def _ride_out(self, gone: list[int], k0: int) -> int:
+        """on_link_loss = "wait:S": the lost vehicles hold on their own failsafe and the others are
+        told to hold; once every lost link is back (heard for RETURN_CONFIRM_S, within S s of the
+        loss) the formation re-assembles on ξ_d of the tick it resumes at, so the mission keeps
+        its clock (q_d(now)). Returns that tick (k0 + n: the mission's time ran out meanwhile)."""
+        policy = self.mission.on_link_loss
+        names = ", ".join(map(str, gone))
+        restarted = [s for s in gone if self.fleet.why_lost(s).startswith("restarted")]
+        if restarted:
+            raise Abort(f"vehicle {restarted[0]} restarted during the mission: it cannot rejoin "
+                        f"({self.fleet.why_lost(restarted[0])})")
+        self._offboard = False
+        self._enter("hold")
+        self._event("holding", f"vehicle {names} lost: holding every vehicle up to {policy.wait_s:g} s "
+                    f"for its link (on_link_loss = {policy})")
+        refused = self.fleet.hold(self.fleet.sysids)
+        if refused:
+            raise Abort(f"hold while waiting for vehicle {names}: vehicle {refused[0][0]}: {refused[0][1]}")
+        t_lost = max(d["t_s"] for d in self._lost if d["sysid"] in gone)
+        k = self._tick_of(self.fleet.now())
+        heard_since: float | None = None
+        while heard_since is None or k * self._dt - heard_since < RETURN_CONFIRM_S:
+            k = self._tick(k)
+            back = not set(gone) & set(self.fleet.lost())
+            heard_since = (heard_since if heard_since is not None else k * self._dt) if back else None
+            if k * self._dt - t_lost > policy.wait_s:
+                raise Abort(f"vehicle {names} not heard again within {policy.wait_s:g} s (on_link_loss = {policy})")
+            k += 1
+        if self.fleet.landed(gone):
+            raise Abort(f"vehicle {names} heard again but landed and disarmed: the mission cannot resume")
+        self._missing -= set(gone)
+        t = self.fleet.now()
+        for d in self._lost:
+            if d["sysid"] in gone and "restored_t_s" not in d:
+                d["restored_t_s"] = round(t, 3)
+        self._event("link_restored", f"vehicle {names} heard again after {t - t_lost:.1f} s: "
+                    "re-assembling on q_d(now)", gone[0])
+        k_resume = self._reassemble(k0)
+        for d in self._lost:
+            if d["sysid"] in gone and "resumed_mission_time_s" not in d:
+                d["resumed_mission_time_s"] = round((k_resume - k0) * self._dt, 3)
+        return k_resume
+
+    def _reassemble(self, k0: int) -> int:
+        """Offboard again from where everyone holds, hold SETTLE_S, then merge onto the moving ξ_d
+        (planner.assembly.MergeLeg, checked at every tick); returns the mission tick it ends at
+        (k0 + n if the mission's time is up: return from here)."""
+        hover = self.fleet.hold_positions()
+        self._enter("reassemble")
+        self._fleet(lambda: self.fleet.start_offboard(self._targets_of(
+            [(tuple(p), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)) for p in hover.tolist()])))
+        self._offboard = True
+        k = self._tick_of(self.fleet.now())
+        try:
+            legs = plan_reassembly(hover, k * self._dt, lambda t: self.layer.desired_motion(round(t / self._dt) - k0),
+                                   self._clearance, self._dt, SETTLE_S, REASSEMBLY_MIN_S, REASSEMBLY_SPEED_M_S)
+        except SeparationError as e:
+            raise Abort(f"no collision-free re-assembly from where the vehicles held: {e}") from None
+        k_resume = self._tick_of(legs[-1].t1)
+        if k_resume - k0 >= self.layer.n_ticks:
+            self._event("mission_time_up", "the mission's time ran out while waiting: returning from here")
+            return k0 + self.layer.n_ticks
+        self._follow(legs, k, k_resume)
+        self._enter("mission")
+        return k_resume
 
     def _return_and_land(self, k: int) -> None:
         self._reach(k)
@@ -263,7 +344,7 @@ class Flight:
         self._xi = self.fleet.observe()
         if self.fleet.airborne():
             try:
-                d, pair, margin = self._closest_pair()
+                d, pair, margin = closest_pair(self._xi, self.fleet.position_accuracy())
             except ValueError as e:
                 raise Abort(f"unusable vehicle positions at t = {t:.2f} s: {e}") from None
             self.recorder.separation(t, self.phase, d, pair)
@@ -279,21 +360,6 @@ class Flight:
         for o in self._observers:
             o.on_tick(self.phase, t)
 
-    def _closest_pair(self) -> tuple[float, tuple[int, int], float]:
-        """(distance, pair, margin) of the pair nearest the safety radius: by distance, or where
-        the vehicles report their estimates' σ, by distance less SEPARATION_CONFIDENCE·σ of the
-        pair (the margin)."""
-        acc = self.fleet.position_accuracy()
-        if acc is None:
-            return (*min_separation(self._xi), 0.0)
-        pts = self._xi.tolist()
-        n = len(pts)
-        _, d, pair, margin = min(
-            (math.dist(pts[i], pts[j]) - m, math.dist(pts[i], pts[j]), (i + 1, j + 1), m)
-            for i in range(n) for j in range(i + 1, n)
-            for m in (SEPARATION_CONFIDENCE * math.hypot(acc[i], acc[j]),))
-        return d, pair, margin
-
     def _wait_ticks(self, done: Callable[[], bool], timeout_s: float, what: str) -> int:
         """Tick until done(), at most timeout_s of vehicle time; returns the tick it held at."""
         k = self._tick_of(self.fleet.now())
@@ -306,7 +372,7 @@ class Flight:
                 raise Abort(f"timed out waiting for {what}")
             k += 1
 
-    def _follow(self, legs: list[Leg], k_from: int, k_to: int) -> None:
+    def _follow(self, legs: list[Leg] | list[Leg | MergeLeg], k_from: int, k_to: int) -> None:
         """Fly planned legs at ticks k_from … k_to − 1 (past the last leg: hold its end)."""
         k = k_from
         while k < k_to:
@@ -339,46 +405,18 @@ class Flight:
             o.on_setpoints(t, self.fleet.sysids, targets)
 
     def _notify_mission_tick(self, j: int, q: np.ndarray, xi: np.ndarray, cmd: FormationCommand) -> None:
-        truth = self.fleet.truth()
-        q_true = None
-        if truth is not None:
-            truth = truth.reshape(-1)
-            if np.array_equal(truth, xi):
-                q_true = q
-            else:
-                try:
-                    q_true = self.layer.formation(j, truth)
-                except ValueError:
-                    q_true = None      # the measured formation drives the flight; truth is only kept
-        tick = MissionTick(t=float(self.layer.ts[j]), j=j, q_d=self.layer.q_d[j], q=q, xi=xi, command=cmd,
-                           truth=truth, q_true=q_true)
+        tick = MissionTick.judged(self.layer, j, q, xi, cmd, self.fleet.truth())
         for o in self._observers:
             o.on_mission_tick(tick)
-
-    def _mission_performance(self, sent0: dict[int, int], cpu0: float, wall0: float, tv0: float,
-                             latencies: list[float], formation_wall: float) -> dict[str, object]:
-        wall, tv = time.monotonic() - wall0, self.fleet.now() - tv0
-        sent = self.fleet.setpoints_sent()
-        perf: dict[str, object] = {
-            "setpoint_rate_hz": {str(s): round((sent[s] - sent0.get(s, 0)) / tv, 2) if tv > 0 else None
-                                 for s in self.fleet.sysids},
-            "cpu_percent_of_one_core": round(100 * (time.process_time() - cpu0) / wall, 1) if wall > 0 else None,
-            "vehicle_time_per_wall_s": round(tv / wall, 3) if wall > 0 else None,
-            "formation_layer_wall_s": round(formation_wall, 3),
-        }
-        if latencies:
-            perf["latency_ms_median"] = round(1000 * float(np.median(latencies)), 3)
-            perf["latency_ms_p99"] = round(1000 * float(np.percentile(latencies, 99)), 3)
-        return perf
 
     # ----- faults ---------------------------------------------------------------------------------
     def _check(self) -> None:
         """Abort on a stop request, a lost vehicle or one that left offboard."""
         if self._stop_reason is not None:
             raise Abort(self._stop_reason)
-        known = {d["sysid"] for d in self._lost}
-        gone = [s for s in self.fleet.lost() if s not in known]
+        gone = [s for s in self.fleet.lost() if s not in self._missing]
         if gone:
+            self._missing.update(gone)
             t = self.fleet.now()
             for s in gone:
                 self._lost.append({"sysid": s, "phase": self.phase, "t_s": round(t, 3),
@@ -386,8 +424,8 @@ class Flight:
                                    else round(t - self._mission_start, 3), "wall": time.time()})
                 self._event("vehicle_lost", f"vehicle {s} lost ({self.fleet.why_lost(s)})", s)
             why = self.fleet.why_lost(gone[0])
-            raise Abort(f"vehicle {', '.join(map(str, gone))} lost during {self.phase}"
-                        + (f" ({why})" if why.startswith("restarted") else ""))
+            raise VehicleLost(f"vehicle {', '.join(map(str, gone))} lost during {self.phase}"
+                              + (f" ({why})" if why.startswith("restarted") else ""), gone)
         if self._offboard:
             left = self.fleet.out_of_offboard()
             if left:
@@ -410,7 +448,9 @@ class Flight:
         state stopped arriving (a zenoh router gone) may still hear its MAVLink link."""
         self._offboard = False
         self._enter("safe-state")
-        lost = {d["sysid"] for d in self._lost}
+        if not self._connected:
+            return                              # never connected: nothing was armed, nothing to wait for
+        lost = set(self._missing)
         alive = [s for s in self.fleet.sysids if s not in lost]
         for sysid, why in self.fleet.hold(self.fleet.sysids):
             self._event("command_failed", f"hold: {why}", sysid)
@@ -438,7 +478,7 @@ class Flight:
                 for sysid, why in self.fleet.land(heard):
                     self._event("command_failed", f"land: {why}", sysid)
                 waiting -= set(heard)
-                self._restored.update(heard)
+                self._missing -= set(heard)
                 alive.extend(heard)
             elif waited >= LINK_RETURN_WAIT_S:
                 break

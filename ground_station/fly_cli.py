@@ -11,6 +11,7 @@ run ended, also after Ctrl-C or SIGTERM.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import signal
 import sys
@@ -23,7 +24,7 @@ from ground_station.flight import Flight, FlightConfig
 from ground_station.formation.layer import FormationLayer
 from ground_station.mavlink_fleet import MavlinkFleet
 from ground_station.observer import FlightObserver
-from ground_station.planner.mission import MissionError, load_mission
+from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission
 from ground_station.publisher import FlightPublisher
 from ground_station.recorder import with_truth
 from ground_station.run_folder import write_run
@@ -50,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     signing_key.add_arguments(p)
     p.add_argument("--compensation", choices=("none", "adaptive"), default="none",
                    help="the adaptive dynamic compensation of each vehicle's tracking bias and lag")
+    p.add_argument("--on-link-loss", default=None, metavar="POLICY",
+                   help='a vehicle lost in the mission: "land" everyone, or "wait:S" (hold everyone up to '
+                        "S s, then re-assemble on q_d(now) and resume); default the mission's on_link_loss")
     p.add_argument("--no-predict", action="store_true",
                    help="feed delayed states to the formation layer as they are (no prediction)")
 
@@ -94,6 +98,12 @@ class _PhaseFile(FlightObserver):
 def _mission(a: argparse.Namespace):
     """The mission, shortened by --duration (Mission.shortened keeps T0 honest)."""
     mission = load_mission(a.mission)
+    if a.on_link_loss is not None:
+        try:
+            policy = LinkLossPolicy.parse(a.on_link_loss)
+        except ValueError as e:
+            raise ValueError(f"--on-link-loss: {e}") from None
+        mission = dataclasses.replace(mission, on_link_loss=policy)
     return mission if a.duration is None else mission.shortened(a.duration)
 
 

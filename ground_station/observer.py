@@ -14,6 +14,7 @@ import numpy as np
 
 from ground_station.fleet import Target
 from ground_station.formation.controller import FormationCommand
+from ground_station.formation.layer import FormationLayer
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,23 @@ class MissionTick:
     command: FormationCommand
     truth: np.ndarray | None = None
     q_true: np.ndarray | None = None
+
+    @classmethod
+    def judged(cls, layer: FormationLayer, j: int, q: np.ndarray, xi: np.ndarray, command: FormationCommand,
+               truth: np.ndarray | None) -> "MissionTick":
+        """The tick with its true formation, where the fleet knows the truth (n, 3)."""
+        q_true = None
+        if truth is not None:
+            truth = truth.reshape(-1)
+            if np.array_equal(truth, xi):
+                q_true = q
+            else:
+                try:
+                    q_true = layer.formation(j, truth)
+                except ValueError:
+                    q_true = None      # the measured formation drives the flight; truth is only kept
+        return cls(t=float(layer.ts[j]), j=j, q_d=layer.q_d[j], q=q, xi=xi, command=command,
+                   truth=truth, q_true=q_true)
 
 
 class FlightObserver:

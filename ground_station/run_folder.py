@@ -39,6 +39,8 @@ def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, cond
             "min_separation": {"limit_m": mission.min_separation_m, **outcome.min_separation},
             "phases": outcome.phases,
             "events": [{"t_s": e["t"], **{k: v for k, v in e.items() if k != "t"}} for e in outcome.events],
+            "landed": outcome.landed,
+            "on_link_loss": str(mission.on_link_loss),
             "vehicles_lost": outcome.lost,
             "pads": outcome.pads,
             "mission_start_s": outcome.mission_start_s,

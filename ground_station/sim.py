@@ -85,6 +85,8 @@ class SimConfig:
                      the controller as the paper's group wrote it
     link_losses      ((sysid, t_s), ...): from flight time t_s on, the ground station hears nothing
                      from that vehicle, which holds where it is (PX4's offboard-loss failsafe)
+    link_outages     ((sysid, t_s, duration_s), ...): as link_losses, but heard again (holding)
+                     after duration_s
     sensors          sensor preset of every vehicle (vehicle_sitl.sensors: ideal, mocap, rtk, gps):
                      each flies on its estimate and telemetry is that estimate; vehicle i is seeded
                      with seed + i, as `mlcs sitl --seed` seeds instance i
@@ -113,6 +115,7 @@ class SimConfig:
     pads: tuple[tuple[float, float], ...] | None = None
     clearance_m: float | None = None
     link_losses: tuple[tuple[int, float], ...] = ()
+    link_outages: tuple[tuple[int, float, float], ...] = ()
     compensation: str = "none"
     vehicle_observer: bool = True
     sensors: str = "ideal"
@@ -216,8 +219,9 @@ class SimFleet:
         self._commanded: list[tuple[float, float, float] | None] = [None] * n
         self._takeoff: list[Leg] = []
         self._descents: list[tuple[list[int], Leg]] = []
-        self._losses = {int(s): float(t) for s, t in config.link_losses}
-        self._lost: set[int] = set()
+        self._losses = {int(s): (float(t), math.inf) for s, t in config.link_losses}
+        self._losses.update({int(s): (float(t), float(t) + float(d)) for s, t, d in config.link_outages})
+        self._lost: set[int] = set()         # not heard now
         self._sent = {s: 0 for s in self.sysids}
 
     @property
@@ -256,10 +260,12 @@ class SimFleet:
         self._tick += 1
 
     def _auto(self, t: float) -> None:
-        for s, t_loss in self._losses.items():
-            if t >= t_loss and s not in self._lost:
+        for s, (t_loss, t_back) in self._losses.items():
+            if t_loss <= t < t_back and s not in self._lost:
+                self.hold([s])                  # its failsafe, before it stops hearing us
                 self._lost.add(s)
-                self.hold([s])
+            elif t >= t_back:
+                self._lost.discard(s)
         if any(m == "takeoff" for m in self._mode):
             idle = t < self._takeoff[0].t1
             sps = active_leg(self._takeoff, t).setpoints(t)
@@ -374,10 +380,10 @@ class SimFleet:
 
     def lost(self) -> list[int]:
         now = self.now()
-        return sorted(s for s, t_loss in self._losses.items() if now >= t_loss)
+        return sorted(s for s, (t_loss, t_back) in self._losses.items() if t_loss <= now < t_back)
 
     def why_lost(self, sysid: int) -> str:
-        return f"not heard since t = {self._losses[sysid]:g} s" if sysid in self._losses else "not lost"
+        return f"not heard since t = {self._losses[sysid][0]:g} s" if sysid in self._losses else "not lost"
 
     def out_of_offboard(self) -> list[tuple[int, str]]:
         return []                       # nothing takes a simulated vehicle out of offboard

@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ground_station.environment import move_clearance
+from ground_station.environment import SeparationError, move_clearance
 from ground_station.formation.kinematics import inverse
-from ground_station.planner.assembly import (Leg, active_leg, descent_leg, plan_assembly, plan_return, plan_transfer,
-                                             quintic, takeoff_legs, takeoff_pads)
+from ground_station.planner.assembly import (Leg, MergeLeg, active_leg, descent_leg, plan_assembly, plan_reassembly,
+                                             plan_return, plan_transfer, quintic, takeoff_legs, takeoff_pads)
 
 
 def test_quintic_profile():
@@ -106,3 +106,38 @@ def test_takeoff_idles_then_climbs_and_descent_touches_down():
     down = descent_leg(climb.end, 10.0, 0.5)
     np.testing.assert_allclose(down.end[:, :2], pads)
     assert np.all(down.end[:, 2] < 0) and down.t1 - down.t0 == pytest.approx(1.875 * 2.2 / 0.5)
+
+
+def _moving_target(t: float):
+    """A triangle moving at 0.4 m/s along x from t = 10 s, accelerating at 0.02 m/s² along y."""
+    base, tau = np.array([[0.0, 0.0, 2.0], [2.0, 0.0, 2.0], [1.0, 1.7, 2.0]]), t - 10.0
+    p = base + np.array([0.4 * tau, 0.01 * tau * tau, 0.0])
+    return p, np.tile([0.4, 0.02 * tau, 0.0], (3, 1)), np.tile([0.0, 0.02, 0.0], (3, 1))
+
+
+def test_a_merge_leaves_rest_and_arrives_on_the_moving_target_with_its_velocity():
+    hover = np.array([[-1.0, -1.0, 2.5], [1.5, -1.0, 2.5], [0.5, 1.0, 2.5]])
+    leg = MergeLeg("reassemble", 10.0, 15.0, hover, _moving_target)
+    p0, v0, _ = leg.motion(10.0)
+    np.testing.assert_allclose(p0, hover) and np.testing.assert_allclose(v0, 0.0, atol=1e-12)
+    for a, b in zip(leg.motion(15.0), _moving_target(15.0)):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    ts = np.linspace(10.0, 15.0, 2001)
+    motion = [leg.motion(t) for t in ts]
+    p, v, acc = (np.array([m[i] for m in motion]) for i in range(3))
+    h = ts[1] - ts[0]
+    np.testing.assert_allclose(np.gradient(p, h, axis=0)[1:-1], v[1:-1], atol=1e-4)   # v is p's derivative
+    np.testing.assert_allclose(np.gradient(v, h, axis=0)[1:-1], acc[1:-1], atol=1e-3)  # a is v's
+
+
+def test_plan_reassembly_ends_on_the_tick_grid_and_refuses_a_crossing():
+    dt = 0.02
+    hover = np.array([[-1.0, -1.0, 2.5], [1.5, -1.0, 2.5], [0.5, 1.0, 2.5]])
+    legs = plan_reassembly(hover, 10.0, _moving_target, 0.5, dt, 1.0, 5.0, 1.0)
+    assert [leg.name for leg in legs] == ["hover", "reassemble"]
+    assert legs[1].t1 / dt == pytest.approx(round(legs[1].t1 / dt), abs=1e-9) and legs[1].t1 >= 16.0 - 1e-9
+    swapped = _moving_target(10.0)[0][[1, 0, 2]]                  # vehicles 1 and 2 must pass through each other
+    with pytest.raises(SeparationError, match="robots 1 and 2"):
+        plan_reassembly(swapped, 10.0, _moving_target, 0.5, dt, 1.0, 5.0, 1.0)
+    far = plan_reassembly(hover + [-2.0, 0.0, 0.0], 10.0, _moving_target, 0.5, dt, 1.0, 5.0, 1.0)
+    assert far[1].t1 > legs[1].t1                                  # farther out of formation: a longer merge

@@ -1,8 +1,10 @@
 """Outages mid-mission (issue 9): vehicle 2 flies behind an `mlcs relay` that the test freezes
 (SIGSTOP: nothing gets through either way, as when a radio drops out). A gap shorter than the
-vehicle's COM_OF_LOSS_T is ridden through; a longer one makes the vehicle fail safe to hold, the
-ground station mark it lost within a second and land the others — and land vehicle 2 too once its
-link is back. Real `mlcs sitl`, `mlcs relay` and `mlcs fly` processes on loopback."""
+vehicle's COM_OF_LOSS_T is ridden through; a longer one makes the vehicle fail safe to hold and the
+ground station mark it lost within a second. Then, per on_link_loss: "land" lands the others — and
+vehicle 2 too once its link is back; "wait:10" holds everyone, re-assembles on q_d(now) when the
+link is back and completes the mission. Real `mlcs sitl`, `mlcs relay` and `mlcs fly` processes
+on loopback."""
 
 from __future__ import annotations
 
@@ -36,9 +38,10 @@ def relayed(fleet3):  # noqa: F811 - the fixture imported from test_fly
         relay.wait(10)
 
 
-def _fly_with_outage(relayed, tmp_path, outage_wall_s: float) -> tuple[subprocess.CompletedProcess, float]:
+def _fly_with_outage(relayed, tmp_path, outage_wall_s: float, *extra: str
+                     ) -> tuple[subprocess.CompletedProcess, float]:
     fleet, relay, urls = relayed
-    fly = subprocess.Popen(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "40", urls=urls),
+    fly = subprocess.Popen(fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "40", *extra, urls=urls),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                            preexec_fn=die_with_tests)
     try:
@@ -66,8 +69,8 @@ def test_a_gap_shorter_than_the_offboard_timeout_is_ridden_through(relayed, tmp_
 
 
 @pytest.mark.timeout(180)
-def test_a_long_outage_lands_everyone_and_the_lost_vehicle_once_it_is_back(relayed, tmp_path):
-    r, stopped_at = _fly_with_outage(relayed, tmp_path, 8.0 / SPEED)   # 8 s of vehicle time
+def test_a_2s_outage_lands_everyone_and_the_lost_vehicle_once_it_is_back(relayed, tmp_path):
+    r, stopped_at = _fly_with_outage(relayed, tmp_path, 2.0 / SPEED)   # 2 s of vehicle time
     assert r.returncode != 0
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     assert rep["ended"].startswith("vehicle 2 lost during mission"), rep["ended"]
@@ -75,6 +78,30 @@ def test_a_long_outage_lands_everyone_and_the_lost_vehicle_once_it_is_back(relay
     assert [e["sysid"] for e in lost] == [2]
     assert lost[0]["wall"] - stopped_at < 1.0                          # marked lost within a second
     back = [e for e in rep["events"] if e["kind"] == "link_restored"]
-    assert [e["sysid"] for e in back] == [2] and back[0]["wall"] > stopped_at + 8.0 / SPEED
+    assert [e["sysid"] for e in back] == [2] and back[0]["wall"] > stopped_at + 2.0 / SPEED
+    assert rep["on_link_loss"] == "land" and rep["landed"] is True
+    states = gcs_states(relayed[0])
+    assert len(states) == 3 and all(not s["armed"] and s["alt"] < 0.1 for s in states.values()), states
+
+
+@pytest.mark.timeout(180)
+def test_with_wait_a_2s_outage_holds_everyone_then_the_mission_resumes_and_completes(relayed, tmp_path):
+    r, stopped_at = _fly_with_outage(relayed, tmp_path, 2.0 / SPEED, "--on-link-loss", "wait:10")
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
+    assert rep["ended"] == "completed" and rep["landed"] is True and rep["on_link_loss"] == "wait:10"
+    kinds = [(e["kind"], e.get("sysid")) for e in rep["events"] if e["kind"] != "phase"]
+    assert ("vehicle_lost", 2) in kinds and ("link_restored", 2) in kinds and "abort" not in dict(kinds)
+    lost = next(e for e in rep["events"] if e["kind"] == "vehicle_lost")
+    assert lost["wall"] - stopped_at < 1.0                             # marked lost within a second
+    phases = [p["name"] for p in rep["phases"]]
+    assert phases[phases.index("mission"):] == ["mission", "hold", "reassemble", "mission", "return", "land",
+                                                "landed"], phases
+    [entry] = rep["vehicles_lost"]
+    assert entry["sysid"] == 2 and entry["restored_t_s"] > entry["t_s"]
+    assert entry["mission_time_s"] < entry["resumed_mission_time_s"] < 40.0
+    assert rep["errors_source"] == "truth"
+    for key in ("x_F", "y_F", "z_F"):                                  # the resumed formation held
+        assert rep["errors"][key]["peak"] < 0.05, rep["errors"]
     states = gcs_states(relayed[0])
     assert len(states) == 3 and all(not s["armed"] and s["alt"] < 0.1 for s in states.values()), states

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ground_station.planner.mission import MissionError, load_mission, shipped_missions
+from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission, shipped_missions
 from ground_station.planner.trajectory import VARIABLES
 
 SHIPPED = ["breathing-triangle", "circle-yaw", "figure-eight", "line-pitch", "positioning"]
@@ -278,3 +278,21 @@ def test_shortened_keeps_the_transient_honest():
     assert m.shortened(500.0).duration_s == 200.0 and m.shortened(500.0).transient_s == 10.0
     with pytest.raises(ValueError, match="duration must be > 0"):
         m.shortened(0.0)
+
+
+@pytest.mark.parametrize("text, policy", [('"land"', "land"), ('"wait:10"', "wait:10"), ('"wait:0.5"', "wait:0.5")])
+def test_on_link_loss_policy(tmp_path, text, policy):
+    m = load_mission(write(tmp_path, mutate("min_separation_m = 0.5\n", f"min_separation_m = 0.5\non_link_loss = {text}\n")))
+    assert str(m.on_link_loss) == policy
+    assert m.on_link_loss.action == policy.split(":")[0]
+
+
+def test_on_link_loss_defaults_to_land(tmp_path):
+    assert load_mission(write(tmp_path, BASE)).on_link_loss == LinkLossPolicy("land", 0.0)
+
+
+@pytest.mark.parametrize("text", ['"wait"', '"wait:0"', '"wait:-3"', '"wait:nan"', '"wait:1e9"', '"hover"',
+                                  '"wait:10s"', "10"])
+def test_bad_on_link_loss_is_refused_naming_the_field(tmp_path, text):
+    msg = load_bad(tmp_path, mutate("min_separation_m = 0.5\n", f"min_separation_m = 0.5\non_link_loss = {text}\n"))
+    assert ": on_link_loss: " in msg and ("wait:S" in msg or "expected a string" in msg), msg

@@ -85,6 +85,15 @@ class FormationLayer:
         """q = fk(ξ) in the branch nearest q_d at tick j (for evaluation from other positions)."""
         return measure(xi, self.q_d[j])
 
+    def desired_motion(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ξ_d, ξ̇_d, ξ̈_d), each (n, 3), at tick j (clamped to the mission; zero rates past its
+        end): where each vehicle should be and how it should move, to join the mission there."""
+        j_c = min(max(j, 0), self.n_ticks - 1)
+        inside = 0 <= j < self.n_ticks
+        xi_dot = jacobian_inverse(self.q_d[j_c]) @ self.qd_dot[j_c] if inside else np.zeros_like(self.xi_d[j_c])
+        acc = self.xi_ddot_ff[j_c] if inside else np.zeros_like(self.xi_d[j_c])
+        return self.xi_d[j_c].reshape(-1, 3), xi_dot.reshape(-1, 3), acc.reshape(-1, 3)
+
     def step(self, j: int, xi: np.ndarray) -> tuple[np.ndarray, FormationCommand]:
         """(q, command) at tick j from measured positions ξ (9,); ValueError if ξ is degenerate."""
         q_d = self.q_d[j]

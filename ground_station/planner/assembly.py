@@ -17,6 +17,9 @@ Assembly from hover-above-pads to the formation's first positions ξ_d(0):
    altitudes: vertical moves keep horizontal distances, layers are `clearance` apart in height,
    and in the last leg the height differences never change sign.
 Landing is the same plan reversed (formation → above pads), then a vertical descent.
+Re-assembly after an outage (`MergeLeg`) blends from the holding points onto the *moving*
+desired positions, so the mission resumes on q_d(now) with its velocity and no step; having no
+straight lines, it is checked pair by pair at every control tick (`merge_violation`).
 
 World ENU, metres, seconds. Vehicles numbered from 1 in messages.
 """
@@ -24,6 +27,7 @@ World ENU, metres, seconds. Vehicles numbered from 1 in messages.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +76,57 @@ class Leg:
         return out
 
 
+Motion = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""Positions, velocities and accelerations (each (n, 3)) of every vehicle at one time."""
+
+
+@dataclass(frozen=True)
+class MergeLeg:
+    """From `start` (n, 3), at rest, onto the moving `target(t)` during [t0, t1]:
+    p = start + σ(t)·(target(t) − start) with the quintic σ, so at t1 it is on the target with
+    the target's velocity and acceleration (continuous setpoints, no step when a mission resumes)."""
+
+    name: str
+    t0: float
+    t1: float
+    start: np.ndarray
+    target: Callable[[float], Motion]
+
+    def motion(self, t: float) -> Motion:
+        dur = self.t1 - self.t0
+        p, v, a = self.target(max(t, self.t0))
+        if t >= self.t1 or dur <= 0.0:
+            return p, v, a
+        sg, ds, dds = quintic((t - self.t0) / dur)
+        if t <= self.t0:
+            ds = dds = 0.0
+        d = p - self.start
+        return (self.start + sg * d, ds / dur * d + sg * v,
+                dds / (dur * dur) * d + 2.0 * ds / dur * v + sg * a)
+
+    def setpoints(self, t: float) -> list[tuple[tuple[float, float, float], ...]]:
+        """Per vehicle ((x, y, z), (vx, vy, vz), (ax, ay, az)) at time t."""
+        p, v, a = self.motion(t)
+        return [(tuple(pi), tuple(vi), tuple(ai)) for pi, vi, ai in zip(p.tolist(), v.tolist(), a.tolist())]
+
+
+def merge_violation(leg: MergeLeg, clearance: float, dt: float) -> SeparationError | None:
+    """As leg_violation for a merge, checked at every tick of dt from t0 to t1: the first pair
+    closer than min(clearance, its distance at the start, at the end)."""
+    ends = (leg.start, leg.motion(leg.t1)[0])
+    n = len(leg.start)
+    need = {(i, j): min(clearance, *(float(np.linalg.norm(e[i] - e[j])) for e in ends))
+            for i in range(n) for j in range(i + 1, n)}
+    for k in range(int(math.ceil((leg.t1 - leg.t0) / dt)) + 1):
+        t = min(leg.t1, leg.t0 + k * dt)
+        p = leg.motion(t)[0]
+        for (i, j), limit in need.items():
+            d = float(np.linalg.norm(p[i] - p[j]))
+            if d < limit - 1e-9:
+                return SeparationError((i + 1, j + 1), d, limit, t)
+    return None
+
+
 def leg_violation(leg: "Leg", clearance: float) -> SeparationError | None:
     """The first pair that comes closer during the leg than min(clearance, its distance at the
     start, at the end) (environment.move_violation), with the time it happens."""
@@ -111,7 +166,7 @@ def leg_duration(start: np.ndarray, end: np.ndarray, min_time: float, speed: flo
     return max(min_time, QUINTIC_PEAK_SPEED * dist / speed)
 
 
-def active_leg(legs: list[Leg], t: float) -> Leg:
+def active_leg(legs: list[Leg] | list[Leg | MergeLeg], t: float) -> Leg | MergeLeg:
     """The leg flown at time t: the first not yet finished (the last one holds its end)."""
     for leg in legs:
         if t < leg.t1:
@@ -216,3 +271,22 @@ def descent_leg(hover: np.ndarray, t0: float, descend_speed: float) -> Leg:
     hover = np.asarray(hover, dtype=float).reshape(-1, 3)
     ground = np.column_stack((hover[:, :2], np.full(len(hover), TOUCHDOWN_Z_M)))
     return Leg("land", t0, t0 + leg_duration(hover, ground, 3.0, descend_speed), hover, ground)
+
+
+def plan_reassembly(hover: np.ndarray, t0: float, target: Callable[[float], Motion], clearance: float,
+                    dt: float, settle_s: float, min_s: float, speed: float) -> list[Leg | MergeLeg]:
+    """From the holding points (n, 3) at t0: hold `settle_s`, then merge onto the moving target
+    (MergeLeg), ending on the tick grid of dt. Relative to the target the merge is a straight
+    quintic leg, p − target = (1 − σ)(start − target): it lasts at least `min_s` and long enough
+    to peak at `speed` relative to the formation for the offset at its start (the vehicles' own
+    speed adds at most 2.875 × the formation's). Raises SeparationError if a pair comes closer
+    than merge_violation allows."""
+    hover = np.asarray(hover, dtype=float).reshape(-1, 3)
+    t_merge = t0 + settle_s
+    duration = leg_duration(hover, target(t_merge)[0], min_s, speed)
+    t_end = math.ceil((t_merge + duration) / dt - 1e-9) * dt
+    merge = MergeLeg("reassemble", t_merge, t_end, hover, target)
+    err = merge_violation(merge, clearance, dt)
+    if err is not None:
+        raise err
+    return [Leg("hover", t0, t_merge, hover, hover), merge]

@@ -65,6 +65,38 @@ class Landing:
     descend_speed_m_s: float
 
 
+MAX_LINK_LOSS_WAIT_S = 120.0
+"""The longest `on_link_loss = "wait:S"` a mission may ask for: everyone hovers meanwhile."""
+
+
+@dataclass(frozen=True)
+class LinkLossPolicy:
+    """What the flight does when a vehicle's link is lost in the mission phase: "land" (everyone,
+    the lost vehicle too once heard again) or "wait" (hold everyone up to wait_s of vehicle time;
+    when the link returns, re-assemble on q_d(now) and resume). docs/design.md §10."""
+
+    action: str = "land"
+    wait_s: float = 0.0
+
+    def __str__(self) -> str:
+        return "land" if self.action == "land" else f"wait:{self.wait_s:g}"
+
+    @classmethod
+    def parse(cls, text: str) -> "LinkLossPolicy":
+        """"land" or "wait:S" (0 < S <= MAX_LINK_LOSS_WAIT_S); ValueError saying what is allowed."""
+        if text == "land":
+            return cls()
+        head, _, tail = text.partition(":")
+        try:
+            wait_s = float(tail) if head == "wait" else math.nan
+        except ValueError:
+            wait_s = math.nan
+        if not 0.0 < wait_s <= MAX_LINK_LOSS_WAIT_S:
+            raise ValueError(f'expected "land" or "wait:S" with 0 < S <= {MAX_LINK_LOSS_WAIT_S:g} seconds, '
+                             f"got {text!r}")
+        return cls("wait", wait_s)
+
+
 @dataclass(frozen=True)
 class Origin:
     """Geodetic position of the ENU origin, for real flights (WGS-84, degrees and metres AMSL)."""
@@ -95,6 +127,7 @@ class Mission:
     origin: Origin | None = None
     min_altitude_m: float = DEFAULT_MIN_ALTITUDE_M
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M
+    on_link_loss: LinkLossPolicy = LinkLossPolicy()
 
     def shortened(self, duration_s: float) -> "Mission":
         """The first `duration_s` of the mission, with T0 at most MAX_TRANSIENT_FRACTION of it
@@ -166,7 +199,7 @@ def parse_mission(text: str, source: str, default_name: str) -> Mission:
 _TOP_KEYS = {
     "name", "description", "duration_s", "takeoff_altitude_m", "assembly_s", "transient_s",
     "min_separation_m", "control_rate_hz", "setpoint_rate_hz", "gains", "landing",
-    "paper_peak_error_m", "origin", "formation", "min_altitude_m", "max_distance_m",
+    "paper_peak_error_m", "origin", "formation", "min_altitude_m", "max_distance_m", "on_link_loss",
 }
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
@@ -277,6 +310,7 @@ class _Parser:
             origin=self.origin(doc["origin"]) if "origin" in doc else None,
             min_altitude_m=self.positive(doc.get("min_altitude_m", DEFAULT_MIN_ALTITUDE_M), "min_altitude_m"),
             max_distance_m=self.positive(doc.get("max_distance_m", DEFAULT_MAX_DISTANCE_M), "max_distance_m"),
+            on_link_loss=self.link_loss_policy(doc.get("on_link_loss", "land")),
             **rates,
         )
         if mission.takeoff_altitude_m < mission.min_altitude_m:
@@ -316,6 +350,13 @@ class _Parser:
     def landing(self, value: Any) -> Landing:
         t = self.table(value, "landing", {"descend_speed_m_s"}, {"descend_speed_m_s"})
         return Landing(self.positive(t["descend_speed_m_s"], "landing.descend_speed_m_s"))
+
+    def link_loss_policy(self, value: Any) -> LinkLossPolicy:
+        text = self.string(value, "on_link_loss")
+        try:
+            return LinkLossPolicy.parse(text)
+        except ValueError as e:
+            raise self.fail("on_link_loss", str(e)) from None
 
     def bounds(self, value: Any) -> dict[str, float]:
         t = self.table(value, "paper_peak_error_m", set(VARIABLES))
