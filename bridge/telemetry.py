@@ -33,14 +33,11 @@ QoS: telemetry (state, health, setpoint, formation, truth) uses congestion contr
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
-import signal
-import sys
 import threading
-import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -329,12 +326,15 @@ def _quiet(cfg: zenoh.Config) -> zenoh.Config:
     return cfg
 
 
-def router_config(listen: str | None = None) -> zenoh.Config:
-    """Router mode listening on `listen` only (default: default_endpoint(), loopback), no scouting."""
+def router_config(listen: str | Sequence[str] | None = None, connect: Sequence[str] = ()) -> zenoh.Config:
+    """Router mode listening on `listen` only (one endpoint or several; default:
+    default_endpoint(), loopback), joined to the routers at `connect` (router to router: a
+    router retries them until they answer and again after they restart), no scouting."""
+    endpoints = [listen] if isinstance(listen, str) else list(listen or [default_endpoint()])
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps("router"))
-    cfg.insert_json5("listen/endpoints", json.dumps([listen or default_endpoint()]))
-    cfg.insert_json5("connect/endpoints", "[]")
+    cfg.insert_json5("listen/endpoints", json.dumps(endpoints))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return _quiet(cfg)
 
 
@@ -392,7 +392,13 @@ def load_config(role: Role, path: str | None = None, endpoint: str | None = None
 
 def open_session(role: Role, path: str | None = None, endpoint: str | None = None) -> zenoh.Session:
     """A zenoh session from load_config(role, path, endpoint); ConfigError if it cannot open."""
-    cfg = load_config(role, path, endpoint)
+    return open_session_with(load_config(role, path, endpoint), role, path, endpoint)
+
+
+def open_session_with(cfg: zenoh.Config, role: Role, path: str | None = None,
+                      endpoint: str | None = None) -> zenoh.Session:
+    """A zenoh session from a config built by hand (router_config with peers); ConfigError if it
+    cannot open."""
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
@@ -456,45 +462,3 @@ class Publishers:
 
 
 # ----- `mlcs router` ----------------------------------------------------------------------------
-def _stop_on_signals(stop: threading.Event) -> None:
-    def handler(signum, _frame):
-        stop.set()
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
-def router_main(argv: list[str] | None = None) -> int:
-    """`mlcs router [--listen ENDPOINT] [--zenoh-config F]`: a zenoh router until Ctrl-C/SIGTERM."""
-    p = argparse.ArgumentParser(prog="mlcs router", description=(
-        "Run the zenoh router every mlcs process connects to (loopback only, no scouting). "
-        f"Default endpoint: ${ENDPOINT_ENV} or {DEFAULT_ROUTER_ENDPOINT}; a JSON5 config from "
-        f"--zenoh-config or ${CONFIG_ENV} replaces the defaults."))
-    p.add_argument("--listen", default=None, metavar="ENDPOINT",
-                   help=f"endpoint to listen on (default {default_endpoint()})")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
-    a = p.parse_args(argv)
-    stop = threading.Event()
-    _stop_on_signals(stop)
-    try:
-        session = open_session("router", a.zenoh_config, a.listen)
-    except ConfigError as exc:
-        print(f"mlcs router: {exc}", file=sys.stderr)
-        return 1
-    where = config_source(a.zenoh_config)
-    if where == "defaults":
-        where = a.listen or default_endpoint()
-    print(f"mlcs router: zenoh router {session.zid()} listening ({where}); Ctrl-C to stop",
-          file=sys.stderr, flush=True)
-    deadline = None if a.duration is None else time.monotonic() + a.duration
-    try:
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.2)
-    finally:
-        session.close()
-    print("mlcs router: stopped", file=sys.stderr, flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(router_main())

@@ -32,7 +32,7 @@ COMMANDS = {   # subcommand -> (module, function taking argv); imported only whe
     "sim": ("ground_station.sim_cli", "main"),
     "monitor": ("ground_station.monitor", "main"),
     "bridge": ("bridge.bridge_cli", "main"),
-    "router": ("bridge.telemetry", "router_main"),
+    "router": ("bridge.router_cli", "router_main"),
     "relay": ("bridge.relay", "main"),
     "plot": ("ground_station.plot_cli", "main"),
     "demo": ("ground_station.demo", "main"),

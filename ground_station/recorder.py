@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,14 +42,21 @@ class FlightOutcome:
         return self.ended == "completed"
 
 
-_COLUMNS = ("t", "q_d", "q", "xi_d", "xi", "q_meas", "xi_meas", "sp_vel", "sp_acc")
+_BLOCKS = ("q_d", "q", "xi_d", "xi", "q_meas", "xi_meas", "sp_vel", "sp_acc")   # 9 floats each, after t
+_ROW = 1 + 9 * len(_BLOCKS)
+_NO_VALUES = np.full(9, np.nan)
 
 
 class FlightRecorder(FlightObserver):
-    """Collects a flight as it happens (the flight sequence feeds it)."""
+    """Collects a flight as it happens (the flight sequence feeds it).
+
+    The time series goes to an anonymous temporary file, one float64 row per mission tick, not
+    into memory: a half-hour flight would otherwise grow the ground station by ~2 KB a tick
+    (benchmarks/soak.py); it is read back once, by series()."""
 
     def __init__(self) -> None:
-        self._rows: dict[str, list] = {k: [] for k in _COLUMNS}
+        self._file = tempfile.TemporaryFile(prefix="mlcs-series-")
+        self._ticks = 0
         self._has_truth = False
         self.events: list[FlightEvent] = []
         self.phases: list[dict] = []
@@ -72,34 +80,26 @@ class FlightRecorder(FlightObserver):
     def on_mission_tick(self, tick: MissionTick) -> None:
         """With truth, the series' q and ξ are the true ones and what the layer saw is kept
         beside (q_meas, xi_meas); without, q and ξ are what the layer saw."""
-        r = self._rows
         cmd = tick.command
-        r["t"].append(tick.t)
-        r["q_d"].append(tick.q_d)
-        r["xi_d"].append(cmd.xi_d)
-        r["sp_vel"].append(cmd.xi_dot_r)
-        r["sp_acc"].append(cmd.xi_ddot_ff)
         if tick.truth is not None:
             self._has_truth = True
-            r["q"].append(tick.q_true if tick.q_true is not None else np.full(9, np.nan))
-            r["xi"].append(tick.truth)
-            r["q_meas"].append(tick.q)
-            r["xi_meas"].append(tick.xi)
+            q = tick.q_true if tick.q_true is not None else _NO_VALUES
+            blocks = (tick.q_d, q, cmd.xi_d, tick.truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
         else:
-            r["q"].append(tick.q)
-            r["xi"].append(tick.xi)
+            blocks = (tick.q_d, tick.q, cmd.xi_d, tick.xi, _NO_VALUES, _NO_VALUES, cmd.xi_dot_r, cmd.xi_ddot_ff)
+        row = np.concatenate(([tick.t], *(np.asarray(b, dtype=float).reshape(9) for b in blocks)))
+        self._file.write(row.tobytes())
+        self._ticks += 1
 
     def series(self) -> FormationSeries:
-        n = len(self._rows["t"])
-
-        def rows(key: str) -> np.ndarray | None:
-            vals = self._rows[key]
-            if not vals:
-                return None if key in ("q_meas", "xi_meas") else np.zeros((0, 9))
-            return np.array(vals, dtype=float).reshape(n, 9)
-        return FormationSeries(t=np.array(self._rows["t"], dtype=float), q_d=rows("q_d"), q=rows("q"),
-                               xi_d=rows("xi_d"), xi=rows("xi"), q_meas=rows("q_meas"),
-                               xi_meas=rows("xi_meas"), sp_vel=rows("sp_vel"), sp_acc=rows("sp_acc"))
+        self._file.flush()
+        self._file.seek(0)
+        data = np.frombuffer(self._file.read(), dtype=float).reshape(self._ticks, _ROW)
+        self._file.seek(0, 2)
+        cols = {name: data[:, 1 + 9 * k:10 + 9 * k].copy() for k, name in enumerate(_BLOCKS)}
+        if not self._has_truth:
+            cols["q_meas"] = cols["xi_meas"] = None
+        return FormationSeries(t=data[:, 0].copy(), **cols)
 
     def outcome(self, ended: str, landed: bool, t_end: float, **extra: object) -> FlightOutcome:
         self._close_phase(t_end)

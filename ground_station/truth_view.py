@@ -22,6 +22,8 @@ curve through both positions and velocities (exact for cubic motion).
 from __future__ import annotations
 
 import math
+import struct
+import tempfile
 import threading
 from collections.abc import Callable, Sequence
 
@@ -31,6 +33,7 @@ from bridge import telemetry as tm
 from bridge.frames import FleetFrame
 
 MAX_SAMPLES = 200_000         # per vehicle: over an hour of vehicle time at 50 Hz
+_HEADER = struct.Struct("<IH")   # a kept payload's length, then its encoding's
 MAX_GAP_S = 0.25              # vehicle s: samples further apart do not bracket a time (DROP lost many)
 ORIGIN_TOLERANCE_M = 1.0      # HOME_POSITION rounds the origin to ~1 cm; another vehicle is metres away
 Vec3 = tuple[float, float, float]
@@ -51,22 +54,37 @@ class TruthView:
         self._origin_offset = origin_offset
         self._lock = threading.Lock()
         self._rows: dict[int, list[tuple[float, ...]]] = {s: [] for s in self.sysids}   # t, wall, p, v
-        self._raw: list[tuple[bytes, str]] = []         # payloads not decoded yet
+        # Payloads not decoded yet, length-prefixed in an anonymous temporary file: 150 a second
+        # at x1 would grow a half-hour flight's ground station by ~150 MB (benchmarks/soak.py).
+        self._raw = tempfile.TemporaryFile(prefix="mlcs-truth-")
+        self._raw_count = 0
         self.refused = 0                                  # samples of a frame or vehicle not ours
         self._sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, self._on_sample) if session is not None else None
 
     def _on_sample(self, sample) -> None:
         """zenoh's thread, at 50 Hz of vehicle time per vehicle: keep the payload, nothing more."""
-        item = (sample.payload.to_bytes(), str(sample.encoding))
+        payload, encoding = sample.payload.to_bytes(), str(sample.encoding).encode()
         with self._lock:
-            if len(self._raw) < MAX_SAMPLES * len(self.sysids):
-                self._raw.append(item)
+            if not self._raw.closed and self._raw_count < MAX_SAMPLES * len(self.sysids):
+                self._raw.write(_HEADER.pack(len(payload), len(encoding)) + payload + encoding)
+                self._raw_count += 1
 
     def _decode(self) -> None:
         """Decode the payloads kept so far, in their order of arrival."""
         with self._lock:
-            raw, self._raw = self._raw, []
-        for payload, encoding in raw:
+            if self._raw.closed:
+                return
+            self._raw.seek(0)
+            raw = self._raw.read()
+            self._raw.seek(0)
+            self._raw.truncate()
+            self._raw_count = 0
+        at = 0
+        while at + _HEADER.size <= len(raw):
+            n_payload, n_encoding = _HEADER.unpack_from(raw, at)
+            at += _HEADER.size
+            payload, encoding = raw[at:at + n_payload], raw[at + n_payload:at + n_payload + n_encoding].decode()
+            at += n_payload + n_encoding
             try:
                 msg = tm.decode(payload, encoding)
             except tm.SchemaError:
@@ -125,6 +143,8 @@ class TruthView:
                 self._sub.undeclare()
             except Exception:  # noqa: BLE001 - a closed session at shutdown
                 pass
+        with self._lock:
+            self._raw.close()
 
 
 def _interp(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:

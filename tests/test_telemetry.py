@@ -190,7 +190,7 @@ def test_pubsub_through_router(clients):
 @pytest.mark.sitl
 def test_router_cli_relays_between_clients():
     ep = zenoh_endpoint()
-    p = py(f"import sys; from bridge.telemetry import router_main; sys.exit(router_main(['--listen', {ep!r}]))")
+    p = py(f"import sys; from bridge.router_cli import router_main; sys.exit(router_main(['--listen', {ep!r}]))")
     try:
         # client sessions wait (up to 5 s) for the router to come up
         a, b = zenoh.open(tm.client_config(ep)), zenoh.open(tm.client_config(ep))

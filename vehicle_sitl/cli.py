@@ -77,7 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the vehicle measures its position with; PX4 flies and reports its estimate "
                         "(default ideal: the true state)")
     p.add_argument("--params", type=Path, default=None, help="parameter file (NAME VALUE or QGC .params)")
-    p.add_argument("--host", default="127.0.0.1", help="address the links bind and send to")
+    p.add_argument("--host", default="127.0.0.1", help="address the links bind to (and send to, without --partner)")
+    p.add_argument("--partner", default=None, metavar="HOST",
+                   help="address the links send to: the ground station's host (PX4's `mavlink start -t`; "
+                        "default --host)")
     p.add_argument("--api-port", type=int, default=14580, help="API link local port of instance 0")
     p.add_argument("--api-remote-port", type=int, default=14540, help="API link remote port of instance 0")
     p.add_argument("--gcs-port", type=int, default=18570, help="GCS link local port of instance 0")
@@ -106,7 +109,7 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
         _fail(f"mlcs sitl: {e}")
     return VehicleConfig(
         instance=instance, home=Home(lat, lon, alt), yaw_enu=yaw_ned_to_enu(math.radians(a.yaw)),
-        speed_factor=a.speed_factor, host=a.host, api_port=a.api_port + instance,
+        speed_factor=a.speed_factor, host=a.host, partner=a.partner or a.host, api_port=a.api_port + instance,
         api_remote_port=a.api_remote_port + instance, gcs_port=a.gcs_port + instance,
         gcs_remote_port=a.gcs_remote_port,
         wind_mean=ned_to_enu(mean * math.cos(heading), mean * math.sin(heading), 0.0), gust_sigma=gust,

@@ -45,7 +45,8 @@ class VehicleConfig:
     home: Home
     yaw_enu: float = 1.5707963267948966   # facing north, like PX4 SITL
     speed_factor: float = 1.0
-    host: str = "127.0.0.1"
+    host: str = "127.0.0.1"                # the links bind here ...
+    partner: str = "127.0.0.1"             # ... and send here (the ground station's host)
     api_port: int = 14580
     api_remote_port: int = 14540
     gcs_port: int = 18570
@@ -93,9 +94,9 @@ class VehicleProcess:
         self.telemetry = Telemetry(self.commander, cfg.sysid)
         self.server = MavlinkServer(self.commander, self.telemetry, cfg.sysid)
         self.impaired: dict[str, ImpairedLine] = {}     # direction -> its line, for the report
-        self.api = UdpLink("api", (cfg.host, cfg.api_port), (cfg.host, cfg.api_remote_port),
+        self.api = UdpLink("api", (cfg.host, cfg.api_port), (cfg.partner, cfg.api_remote_port),
                            cfg.sysid, signing_key=cfg.signing_key, delay=self._delay_line("api-out"))
-        self.gcs = UdpLink("gcs", (cfg.host, cfg.gcs_port), (cfg.host, cfg.gcs_remote_port),
+        self.gcs = UdpLink("gcs", (cfg.host, cfg.gcs_port), (cfg.partner, cfg.gcs_remote_port),
                            cfg.sysid, signing_key=cfg.signing_key, delay=self._delay_line("gcs-out"))
         self.links = [(self.api, StreamSchedule(self.telemetry, ONBOARD_RATES_HZ)),
                       (self.gcs, StreamSchedule(self.telemetry, NORMAL_RATES_HZ))]
@@ -118,7 +119,7 @@ class VehicleProcess:
 
     def banner(self) -> str:
         c, h = self.cfg, self.cfg.home
-        return (f"vehicle {c.sysid}: API udp {c.host}:{c.api_port} -> {c.api_remote_port}, "
+        return (f"vehicle {c.sysid}: API udp {c.host}:{c.api_port} -> {c.partner}:{c.api_remote_port}, "
                 f"GCS {c.gcs_port} -> {c.gcs_remote_port}, home {h.lat_deg:.7f},{h.lon_deg:.7f},"
                 f"{h.alt_m:.2f}, speed x{c.speed_factor:g}, sensors {c.sensors}")
 

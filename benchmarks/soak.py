@@ -1,0 +1,169 @@
+"""Soak: one long `mlcs fly figure-eight` over lossy links, watching memory and open files.
+
+    .venv/bin/python -m benchmarks.soak [--minutes 30] [--speed-factor 5] [--loss 0.1]
+        [--every 5] [--keep DIR]
+
+Three `mlcs sitl` vehicles with `--link-loss` on every link (both ways) flown by `mlcs fly` for
+`--minutes` of vehicle time of the figure-eight (its 60 s lap repeated: the shipped mission with
+a longer duration_s). Every `--every` wall seconds it reads each process's resident memory and
+open file descriptors from /proc: the ground station (`mlcs fly` and its children) and every
+vehicle process, with the flight's phase (the run folder's `phase` file). The table gives them
+after the first minute of the mission and at its last sample (writing the run folder at the
+end, plots included, is not the flight); issue 9's target is < 10 % growth, and the flight
+must complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from benchmarks.conditions import peak_mm
+from benchmarks.sitl_flight import ROOT, Fleet, free_tcp_port
+
+MISSION = ROOT / "ground_station" / "missions" / "figure-eight.toml"
+FIRST_MINUTE_S = 60.0
+
+
+def _long_mission(minutes: float, folder: Path) -> Path:
+    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {60.0 * minutes:g}", MISSION.read_text())
+    path = folder / "figure-eight-soak.toml"
+    path.write_text(text.replace('name = "figure-eight"', 'name = "figure-eight-soak"'))
+    return path
+
+
+def _group(pgid: int) -> list[int]:
+    """The live processes of a process group (a session leader started with start_new_session)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if os.getpgid(int(d.name)) == pgid:
+                    out.append(int(d.name))
+            except ProcessLookupError:
+                continue
+    return sorted(out)
+
+
+def _usage(pid: int) -> tuple[float, int] | None:
+    """(resident MB, open file descriptors) of one process, None once it is gone."""
+    try:
+        rss_kb = next(int(ln.split()[1]) for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
+                      if ln.startswith("VmRSS:"))
+        return rss_kb / 1024.0, len(os.listdir(f"/proc/{pid}/fd"))
+    except (FileNotFoundError, ProcessLookupError, StopIteration):
+        return None
+
+
+class _Sampler(threading.Thread):
+    """Samples every process of the given groups every `every` s until stopped."""
+
+    def __init__(self, groups: dict[str, int], every: float, phase_file: Path) -> None:
+        super().__init__(daemon=True)
+        self.groups, self.every, self.phase_file = groups, every, phase_file
+        self.samples: list[tuple[float, str, int, float, int]] = []   # (wall since mission, group, pid, MB, fds)
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        mission_at = None
+        while not self.stop.wait(self.every):
+            try:
+                phase = self.phase_file.read_text().strip()
+            except OSError:
+                phase = ""
+            if phase == "mission" and mission_at is None:
+                mission_at = time.monotonic()
+            if phase != "mission" or mission_at is None:
+                continue
+            t = time.monotonic() - mission_at
+            for name, pgid in self.groups.items():
+                for pid in _group(pgid):
+                    u = _usage(pid)
+                    if u is not None:
+                        self.samples.append((t, name, pid, *u))
+
+
+def _growth_rows(samples: list, first_wall_s: float) -> list[tuple[str, int, float, float, int, int]]:
+    """Per process: (group, pid, MB after the first minute, MB at the end, fds then, fds at the end)."""
+    rows = []
+    for name, pid in sorted({(s[1], s[2]) for s in samples}):
+        mine = [s for s in samples if s[2] == pid]
+        base = next((s for s in mine if s[0] >= first_wall_s), mine[0])
+        rows.append((name, pid, base[3], mine[-1][3], base[4], mine[-1][4]))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.soak", description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, default=30.0, help="vehicle minutes of mission (default 30)")
+    ap.add_argument("--speed-factor", type=float, default=5.0)
+    ap.add_argument("--loss", type=float, default=0.1)
+    ap.add_argument("--every", type=float, default=5.0, help="wall seconds between samples")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--keep", type=Path, default=None)
+    a = ap.parse_args(argv)
+    k = a.speed_factor
+    work = a.keep or Path(tempfile.mkdtemp(prefix="soak-"))
+    work.mkdir(parents=True, exist_ok=True)
+    mission = _long_mission(a.minutes, work)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    print(f"soak: {a.minutes:g} min of figure-eight at x{k:g}, --link-loss {a.loss:g} on every link ...",
+          file=sys.stderr, flush=True)
+    fleet = Fleet(count=3, speed_factor=k, extra=["--link-loss", f"{a.loss:g}", "--seed", str(a.seed),
+                                                   "--zenoh", endpoint]).start()
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", str(mission),
+           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
+           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(work / "runs")]
+    budget = (60.0 * a.minutes + 120.0) / k + 120.0
+    with open(work / "fly_cli.stderr", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+                                start_new_session=True)
+        sampler = _Sampler({"ground station": proc.pid, "vehicles": fleet.proc.pid}, a.every,
+                           work / "runs" / "latest" / "phase")
+        sampler.start()
+        try:
+            proc.communicate(timeout=budget)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=60.0)
+        finally:
+            sampler.stop.set()
+            sampler.join()
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+    fleet.stop()
+    (work / "sitl.stderr").write_text("".join(fleet.lines))
+    rep = json.loads(((work / "runs" / "latest").resolve() / "report.json").read_text())
+    rows = _growth_rows(sampler.samples, FIRST_MINUTE_S / k)
+    print(f"\nSoak: {a.minutes:g} min of figure-eight (vehicle time) at x{k:g}, {100 * a.loss:g} % loss on every "
+          f"link both ways; ended: {rep['ended']} (exit {proc.returncode}); x/y/z_F peaks on "
+          f"{rep.get('errors_source')}: " + " / ".join(f"{peak_mm(rep, ax):.1f}" for ax in ("x_F", "y_F", "z_F"))
+          + " mm; link loss measured " + json.dumps(rep.get("performance", {}).get("link_loss")) + "\n")
+    print("| process | pid | RSS after 1 min of mission (MB) | at its end (MB) | growth | open files after 1 min "
+          "| at the end |")
+    print("|---|---|---|---|---|---|---|")
+    worst = 0.0
+    for name, pid, mb0, mb1, fd0, fd1 in rows:
+        growth = 100.0 * (mb1 - mb0) / mb0 if mb0 else 0.0
+        worst = max(worst, growth, 100.0 * (fd1 - fd0) / fd0 if fd0 else 0.0)
+        print(f"| {name} | {pid} | {mb0:.1f} | {mb1:.1f} | {growth:+.1f} % | {fd0} | {fd1} |")
+    print(f"\nworst growth {worst:+.1f} % (target < 10 %); samples: {len(sampler.samples)}, every {a.every:g} s; "
+          f"folder {work}")
+    if a.keep is None:
+        shutil.rmtree(work, ignore_errors=True)
+    ok = rep["ended"] == "completed" and worst < 10.0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

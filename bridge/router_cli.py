@@ -1,0 +1,71 @@
+"""`mlcs router`: the zenoh router every mlcs process connects to, alone or joined to the
+routers of other hosts (router to router: vehicles and their router on one host, the ground
+station and monitoring on another; README "Two hosts", docs/design.md §8)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+
+from bridge import telemetry as tm
+
+
+def _stop_on(stop: threading.Event) -> None:
+    def handler(signum, _frame):
+        stop.set()
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def router_main(argv: list[str] | None = None) -> int:
+    """`mlcs router [--listen ENDPOINT…] [--connect ENDPOINT…] [--zenoh-config F]`: a zenoh
+    router until Ctrl-C/SIGTERM; --connect joins it to other routers (one per host)."""
+    p = argparse.ArgumentParser(prog="mlcs router", description=(
+        "Run the zenoh router every mlcs process connects to (loopback only, no scouting). "
+        f"Default endpoint: ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT}; a JSON5 config from "
+        f"--zenoh-config or ${tm.CONFIG_ENV} replaces the defaults. With --connect, the router joins "
+        "the routers of other hosts (router to router), retrying until they answer."))
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (default {tm.default_endpoint()})")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another host's router to join, repeatable (e.g. tcp/192.168.1.10:7447)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
+    a = p.parse_args(argv)
+    stop = threading.Event()
+    _stop_on(stop)
+    if (a.zenoh_config or os.environ.get(tm.CONFIG_ENV, "").strip()) and (a.listen or a.connect):
+        print("mlcs router: --listen/--connect and a zenoh config file exclude each other "
+              "(put the endpoints in the file)", file=sys.stderr)
+        return 2
+    try:
+        if a.zenoh_config or os.environ.get(tm.CONFIG_ENV, "").strip():
+            session = tm.open_session("router", a.zenoh_config)
+        else:
+            session = tm.open_session_with(tm.router_config(a.listen, a.connect), "router",
+                                           endpoint=", ".join(a.listen or []))
+    except tm.ConfigError as exc:
+        print(f"mlcs router: {exc}", file=sys.stderr)
+        return 1
+    where = tm.config_source(a.zenoh_config)
+    if where == "defaults":
+        where = ", ".join(a.listen or [tm.default_endpoint()]) + \
+            (f"; joined to {', '.join(a.connect)}" if a.connect else "")
+    print(f"mlcs router: zenoh router {session.zid()} listening ({where}); Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    deadline = None if a.duration is None else time.monotonic() + a.duration
+    try:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+    finally:
+        session.close()
+    print("mlcs router: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(router_main())
