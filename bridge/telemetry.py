@@ -190,8 +190,29 @@ class Truth(_Msg):
     motor_speeds: tuple[float, float, float, float]
 
 
+class SimConditions(_Msg):
+    """What a simulated vehicle simulates (mlcs/sim/<id>/conditions, every few seconds from the
+    SITL process), so a ground station's run folder can record the conditions it flew in.
+    wind_mean: ENU, m/s; link: the `--link-*` impairment of each of its MAVLink links (both
+    ways, vehicle time: loss, burst, delay_ms, jitter_ms, duplicate, outages_s)."""
+
+    schema: ClassVar[str] = "mlcs.SimConditions/1"
+    sysid: int
+    speed_factor: float
+    sensors: str
+    wind_mean: Vec3
+    gust_sigma: float
+    turbulence: str
+    shared_gusts: bool
+    drag_kg_s: float
+    observer: bool
+    seed: int
+    link: dict[str, Any]
+
+
 SCHEMAS: dict[str, type[_Msg]] = {cls.schema: cls for cls in
-                                  (State, Health, SetpointMsg, FormationState, FormationError, Event, Truth)}
+                                  (State, Health, SetpointMsg, FormationState, FormationError, Event, Truth,
+                                   SimConditions)}
 def _enc_hook(obj: Any) -> Any:
     """numpy scalars and arrays (what the formation code computes with) as plain numbers/lists."""
     if hasattr(obj, "tolist"):
@@ -266,6 +287,7 @@ FORMATION_ERROR = "mlcs/formation/error"
 EVENTS = "mlcs/events"
 SIM_ALL = "mlcs/sim/**"
 SIM_TRUTH_ALL = "mlcs/sim/*/truth"
+SIM_CONDITIONS_ALL = "mlcs/sim/*/conditions"
 
 
 def uav_state(sysid: int) -> str:
@@ -286,6 +308,10 @@ def uav_alive(sysid: int) -> str:
 
 def sim_truth(sysid: int) -> str:
     return f"mlcs/sim/{int(sysid)}/truth"
+
+
+def sim_conditions(sysid: int) -> str:
+    return f"mlcs/sim/{int(sysid)}/conditions"
 
 
 _VEHICLE_KEY = re.compile(r"^mlcs/(uav|sim)/(\d+)/([^/]+)$")

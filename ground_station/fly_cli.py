@@ -176,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         outcome = _judged_on_truth(flight.run(), fleet, layer)
         write_run(run_dir, mission, outcome,
                   {"source": "mlcs fly", "speed_factor": a.speed_factor, "predict": not a.no_predict,
-                   "compensation": a.compensation},
+                   "compensation": a.compensation, "on_link_loss": str(mission.on_link_loss),
+                   "vehicles": {str(k): v for k, v in sorted(fleet.sim_conditions().items())}},
                   {"urls": urls, "wall_time_s": round(time.time() - started, 2)})
     except (SeparationError, AirspaceError) as e:
         print(f"mlcs fly: mission refused before anything was armed: {e}", file=sys.stderr)

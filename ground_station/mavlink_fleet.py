@@ -353,6 +353,11 @@ class MavlinkFleet:
     def why_lost(self, sysid: int) -> str:
         return self.view.why_lost(sysid) if self.view is not None else "never connected"
 
+    def sim_conditions(self) -> dict[int, dict]:
+        """What each SITL vehicle says it simulates (mlcs/sim/<id>/conditions: sensors, wind,
+        its links' impairment); empty for real drones."""
+        return self.truth_view.conditions() if self.truth_view is not None else {}
+
     def out_of_offboard(self) -> list[tuple[int, str]]:
         return [(lk.sysid, lk.mode.label if lk.mode else "unknown mode") for lk in self.links
                 if lk.mode is not Mode.OFFBOARD]

@@ -59,7 +59,10 @@ class TruthView:
         self._raw = tempfile.TemporaryFile(prefix="mlcs-truth-")
         self._raw_count = 0
         self.refused = 0                                  # samples of a frame or vehicle not ours
+        self._conditions: dict[int, dict] = {}            # sysid -> what that SITL vehicle simulates
         self._sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, self._on_sample) if session is not None else None
+        self._sub_conditions = (session.declare_subscriber(tm.SIM_CONDITIONS_ALL, self._on_conditions)
+                                if session is not None else None)
 
     def _on_sample(self, sample) -> None:
         """zenoh's thread, at 50 Hz of vehicle time per vehicle: keep the payload, nothing more."""
@@ -68,6 +71,20 @@ class TruthView:
             if not self._raw.closed and self._raw_count < MAX_SAMPLES * len(self.sysids):
                 self._raw.write(_HEADER.pack(len(payload), len(encoding)) + payload + encoding)
                 self._raw_count += 1
+
+    def _on_conditions(self, sample) -> None:
+        try:
+            msg = tm.decode(sample.payload.to_bytes(), str(sample.encoding))
+        except tm.SchemaError:
+            return
+        if isinstance(msg, tm.SimConditions) and msg.sysid in self._rows:
+            with self._lock:
+                self._conditions[msg.sysid] = tm.to_builtins(msg)
+
+    def conditions(self) -> dict[int, dict]:
+        """The simulated conditions each of our SITL vehicles announced (none for a real drone)."""
+        with self._lock:
+            return dict(self._conditions)
 
     def _decode(self) -> None:
         """Decode the payloads kept so far, in their order of arrival."""
@@ -138,11 +155,12 @@ class TruthView:
         return pos, times
 
     def close(self) -> None:
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:  # noqa: BLE001 - a closed session at shutdown
-                pass
+        for sub in (self._sub, self._sub_conditions):
+            if sub is not None:
+                try:
+                    sub.undeclare()
+                except Exception:  # noqa: BLE001 - a closed session at shutdown
+                    pass
         with self._lock:
             self._raw.close()
 

@@ -44,6 +44,9 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     assert all(rate > 47.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
     assert sum(rep["performance"]["commands_retried"].values()) > 0          # the loss was real...
     assert all(0.2 < loss < 0.4 for loss in rep["performance"]["link_loss"].values()), rep["performance"]
+    sitl = rep["conditions"]["vehicles"]                                  # what the vehicles said they simulate
+    assert sorted(sitl) == ["1", "2", "3"] and all(c["link"]["loss"] == 0.3 and c["seed"] == 4
+                                                   for c in sitl.values()), sitl
     for key in ("x_F", "y_F", "z_F"):
         assert rep["errors"][key]["peak"] < 0.05, rep["errors"]            # ...and the formation held
     states = gcs_states(fleet, seconds=3.0)                   # long enough for a heartbeat through 30 % loss

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
+from bridge import telemetry as tm
 from bridge.link_impairment import ImpairedLine, Impairment
 
 from .clock import SimClock
@@ -103,10 +104,18 @@ class VehicleProcess:
         self._inbound = self._delay_line("in")     # what clients send waits for it before it is handled
         self.clock = SimClock(cfg.speed_factor)
         h = cfg.home
-        self.truth = TruthPublisher(cfg.sysid, (h.lat_deg, h.lon_deg, h.alt_m), cfg.zenoh_endpoint) \
-            if cfg.truth else None
+        self.truth = TruthPublisher(cfg.sysid, (h.lat_deg, h.lon_deg, h.alt_m), cfg.zenoh_endpoint,
+                                    self._conditions()) if cfg.truth else None
         self._steps = 0
         self.handler_errors = 0
+
+    def _conditions(self) -> tm.SimConditions:
+        """What this vehicle simulates, for the ground station's run folder (mlcs/sim/<id>/conditions)."""
+        c = self.cfg
+        return tm.SimConditions(sysid=c.sysid, speed_factor=c.speed_factor, sensors=c.sensors,
+                                wind_mean=tuple(c.wind_mean), gust_sigma=c.gust_sigma, turbulence=c.turbulence,
+                                shared_gusts=c.shared_gusts, drag_kg_s=c.drag, observer=c.observer, seed=c.seed,
+                                link=c.link.as_dict())
 
     def _delay_line(self, name: str) -> ImpairedLine | None:
         """The `--link-*` impairment of one direction, in vehicle time, or None without one."""

@@ -6,11 +6,14 @@ only hands each sample to `TruthPublisher.offer` (a bounded queue, the oldest dr
 full). A background thread opens a zenoh client session — retrying while no router is
 reachable, as `mlcs sitl` is usually started before `mlcs fly` — encodes and publishes with
 congestion control DROP; a zenoh client reconnects by itself when its router comes back.
+The same thread puts the vehicle's simulated conditions (mlcs/sim/<id>/conditions) on connect
+and every CONDITIONS_EVERY_WALL_S, for the ground station's run folder.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 
 import zenoh
@@ -23,6 +26,7 @@ QUEUE_LEN = 64           # samples held while the thread is behind (1.3 s of veh
 CONNECT_TIMEOUT_S = 1.0  # wall time one attempt waits for the router
 RETRY_WALL_S = 1.0       # wall time between attempts
 WAKE_WALL_S = 0.5        # the thread checks for a stop request at least this often
+CONDITIONS_EVERY_WALL_S = 2.0   # a ground station that connects later hears them this soon
 Vec3 = tuple[float, float, float]
 
 
@@ -34,8 +38,10 @@ class TruthPublisher:
     ZENOH_CONFIG file replaces it, as for every mlcs client (docs/design.md §8).
     """
 
-    def __init__(self, sysid: int, origin: Vec3, endpoint: str | None = None) -> None:
+    def __init__(self, sysid: int, origin: Vec3, endpoint: str | None = None,
+                 conditions: tm.SimConditions | None = None) -> None:
         self.sysid = sysid
+        self.conditions = conditions
         self.origin = tuple(float(v) for v in origin)
         self.endpoint = endpoint
         self.key = tm.sim_truth(sysid)
@@ -81,8 +87,12 @@ class TruthPublisher:
             return
         self.connected = True
         pubs = tm.Publishers(session)
+        told = -CONDITIONS_EVERY_WALL_S
         try:
             while not self._stop.is_set():
+                if self.conditions is not None and time.monotonic() - told >= CONDITIONS_EVERY_WALL_S:
+                    pubs.put(tm.sim_conditions(self.sysid), self.conditions)
+                    told = time.monotonic()
                 self._wake.wait(WAKE_WALL_S)
                 self._wake.clear()
                 while self._queue and not self._stop.is_set():
