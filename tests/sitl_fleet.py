@@ -438,3 +438,17 @@ def free_tcp_port() -> int:
 def zenoh_endpoint() -> str:
     """tcp/127.0.0.1:<free port>: an endpoint for a test's own zenoh router."""
     return f"tcp/{HOST}:{free_tcp_port()}"
+
+
+def gcs_messages(fleet: Fleet, seconds: float):
+    """Every message the vehicles send to the GCS port for `seconds` of wall time, as a pymavlink
+    GCS on it hears them (sysid 0: listens to all)."""
+    c = MavClient(fleet.gcs_remote_port, sysid=0)
+    end = time.monotonic() + seconds
+    try:
+        while time.monotonic() < end:
+            m = c.conn.recv_match(blocking=True, timeout=0.1)
+            if m is not None:
+                yield m
+    finally:
+        c.close()

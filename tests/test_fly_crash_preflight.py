@@ -16,7 +16,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from sitl_fleet import MavClient, die_with_tests, free_udp_port
+from sitl_fleet import MavClient, die_with_tests, free_udp_port, gcs_messages
 from test_fly import SPEED, _wait_phase, fleet3, fly_cmd  # noqa: F401
 
 mav = mavutil.mavlink
@@ -25,22 +25,14 @@ PREFLIGHT_DISARM_S = 10.0      # COM_DISARM_PRFLT: an armed vehicle that never t
 
 def _watch(fleet, seconds: float) -> dict[int, dict]:
     """Per vehicle over `seconds` (wall): ever armed, the highest altitude seen, armed at the end."""
-    c = MavClient(fleet.gcs_remote_port, sysid=0)
     seen: dict[int, dict] = {}
-    end = time.monotonic() + seconds
-    try:
-        while time.monotonic() < end:
-            m = c.conn.recv_match(blocking=True, timeout=0.1)
-            if m is None:
-                continue
-            d = seen.setdefault(m.get_srcSystem(), {"ever_armed": False, "max_alt": 0.0, "armed": None})
-            if m.get_type() == "HEARTBEAT":
-                d["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-                d["ever_armed"] |= d["armed"]
-            elif m.get_type() == "LOCAL_POSITION_NED":
-                d["max_alt"] = max(d["max_alt"], -m.z)
-    finally:
-        c.close()
+    for m in gcs_messages(fleet, seconds):
+        d = seen.setdefault(m.get_srcSystem(), {"ever_armed": False, "max_alt": 0.0, "armed": None})
+        if m.get_type() == "HEARTBEAT":
+            d["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            d["ever_armed"] |= d["armed"]
+        elif m.get_type() == "LOCAL_POSITION_NED":
+            d["max_alt"] = max(d["max_alt"], -m.z)
     return seen
 
 

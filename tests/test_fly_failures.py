@@ -15,12 +15,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from bridge.px4 import Mode
-from sitl_fleet import MavClient, die_with_tests, free_tcp_port
+from sitl_fleet import die_with_tests, free_tcp_port, gcs_messages
 from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, run_folder
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
@@ -57,27 +56,19 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
 def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
     """What the vehicles do for `seconds` (wall): their last mode/armed/altitude, and the closest
     any two came (from LOCAL_POSITION_NED and each one's start offset, PX4 SITL's layout)."""
-    c = MavClient(fleet.gcs_remote_port, sysid=0)
     pos: dict[int, tuple[float, float, float]] = {}
     last: dict[int, dict] = {}
     closest = math.inf
-    end = time.monotonic() + seconds
-    try:
-        while time.monotonic() < end:
-            m = c.conn.recv_match(blocking=True, timeout=0.1)
-            if m is None:
-                continue
-            s = m.get_srcSystem()
-            d = last.setdefault(s, {})
-            if m.get_type() == "HEARTBEAT":
-                d["mode"], d["armed"] = Mode.from_custom_mode(m.custom_mode), bool(m.base_mode & 128)
-            elif m.get_type() == "LOCAL_POSITION_NED":
-                d["alt"] = -m.z
-                pos[s] = (m.y + 3.0 * (s - 1), m.x, -m.z)        # fleet ENU: instance i starts 3 m east
-                if len(pos) == 3:
-                    closest = min(closest, min(math.dist(a, b) for a, b in itertools.combinations(pos.values(), 2)))
-    finally:
-        c.close()
+    for m in gcs_messages(fleet, seconds):
+        s = m.get_srcSystem()
+        d = last.setdefault(s, {})
+        if m.get_type() == "HEARTBEAT":
+            d["mode"], d["armed"] = Mode.from_custom_mode(m.custom_mode), bool(m.base_mode & 128)
+        elif m.get_type() == "LOCAL_POSITION_NED":
+            d["alt"] = -m.z
+            pos[s] = (m.y + 3.0 * (s - 1), m.x, -m.z)        # fleet ENU: instance i starts 3 m east
+            if len(pos) == 3:
+                closest = min(closest, min(math.dist(a, b) for a, b in itertools.combinations(pos.values(), 2)))
     return last, closest
 
 
