@@ -28,6 +28,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks.conditions import peak_mm
 from benchmarks.sitl_flight import ROOT, Fleet, free_tcp_port
 
@@ -93,6 +95,14 @@ class _Sampler(threading.Thread):
                         self.samples.append((t, name, pid, *u))
 
 
+def _p99_mm(run_dir: Path, rep: dict) -> list[float]:
+    """The 99th percentile of |x_F|, |y_F|, |z_F| errors after T0 (mm): a long flight's peak is one
+    moment, this says how it flew the rest of the time."""
+    z = np.load(run_dir / "timeseries.npz")
+    after = z["t"] >= rep["transient_s"]
+    return [1000.0 * float(np.nanpercentile(np.abs(z[f"err_{ax}"][after]), 99)) for ax in ("x_F", "y_F", "z_F")]
+
+
 def _growth_rows(samples: list, first_wall_s: float) -> list[tuple[str, int, float, float, int, int]]:
     """Per process: (group, pid, MB after the first minute, MB at the end, fds then, fds at the end)."""
     rows = []
@@ -143,12 +153,14 @@ def main(argv: list[str] | None = None) -> int:
                 os.killpg(proc.pid, signal.SIGKILL)
     fleet.stop()
     (work / "sitl.stderr").write_text("".join(fleet.lines))
-    rep = json.loads(((work / "runs" / "latest").resolve() / "report.json").read_text())
+    run_dir = (work / "runs" / "latest").resolve()
+    rep = json.loads((run_dir / "report.json").read_text())
     rows = _growth_rows(sampler.samples, FIRST_MINUTE_S / k)
     print(f"\nSoak: {a.minutes:g} min of figure-eight (vehicle time) at x{k:g}, {100 * a.loss:g} % loss on every "
           f"link both ways; ended: {rep['ended']} (exit {proc.returncode}); x/y/z_F peaks on "
           f"{rep.get('errors_source')}: " + " / ".join(f"{peak_mm(rep, ax):.1f}" for ax in ("x_F", "y_F", "z_F"))
-          + " mm; link loss measured " + json.dumps(rep.get("performance", {}).get("link_loss")) + "\n")
+          + " mm (99th percentile " + " / ".join(f"{v:.1f}" for v in _p99_mm(run_dir, rep)) + " mm); link loss "
+          "measured " + json.dumps(rep.get("performance", {}).get("link_loss")) + "\n")
     print("| process | pid | RSS after 1 min of mission (MB) | at its end (MB) | growth | open files after 1 min "
           "| at the end |")
     print("|---|---|---|---|---|---|---|")
