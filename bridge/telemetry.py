@@ -37,7 +37,7 @@ import json
 import os
 import re
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -446,15 +446,22 @@ def qos_for(cls: type[_Msg]) -> dict:
     return {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
 
 
+Tap = Callable[[str, bytes, str], None]
+"""(key, payload, encoding) of a sample as it is put or heard."""
+
+
 class Publishers:
     """Declares one zenoh publisher per key (on first use) and puts encoded structs on it.
 
     Thread-safe. `put(key, obj)` never raises for a closed session (returns False instead), so
-    a telemetry path cannot crash its MAVLink reader thread at shutdown.
+    a telemetry path cannot crash its MAVLink reader thread at shutdown. `tap(key, payload,
+    encoding)`, if given, also gets every payload put (a recording of what this process says,
+    with no subscriber's callbacks: ground_station.flight_mcap).
     """
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, tap: Tap | None = None) -> None:
         self.session = session
+        self.tap = tap
         self._pubs: dict[tuple[str, str], zenoh.Publisher] = {}
         self._lock = threading.Lock()
 
@@ -468,14 +475,16 @@ class Publishers:
             return pub
 
     def put(self, key: str, obj: _Msg) -> bool:
-        payload, _ = encode(obj)
+        payload, encoding = encode(obj)
         try:
             self.publisher(key, type(obj)).put(payload)
-            return True
         except zenoh.ZError:
             if self.session.is_closed():
                 return False
             raise
+        if self.tap is not None:
+            self.tap(key, payload, encoding)
+        return True
 
     def close(self) -> None:
         with self._lock:

@@ -6,9 +6,8 @@ file and the status line):
     connect → health → arm → takeoff → assemble → mission → return → land → landed
 
 and, on any failure or a stop request, `safe-state`: every vehicle still heard holds, then
-lands. A vehicle lost in the mission under the mission's `on_link_loss = "wait:S"` instead
-makes everyone `hold` until its link returns (at most S s), then `reassemble` on q_d(now) and
-go on with the `mission`. Control ticks run on one grid of flight time, t_k = k·dt (dt = 1 / the formation layer's
+lands; under `on_link_loss = "wait:S"` a vehicle lost in the mission makes everyone `hold` (≤ S s
+for its link), then `reassemble` on q_d(now) and go on with the `mission`. Control ticks run on one grid of flight time, t_k = k·dt (dt = 1 / the formation layer's
 rate); at every tick of every airborne phase:
 
     wait for the fleet clock → faults (stop request, lost vehicle, out of offboard)
@@ -117,6 +116,10 @@ class Flight:
         self._mission_start: float | None = None
         self._closest_commanded = math.inf          # the mission's closest commanded approach (m)
         self._performance: dict[str, object] = {}
+
+    def add_observer(self, observer: FlightObserver) -> None:
+        """One more observer (before run(): e.g. a recording whose file needs the run folder)."""
+        self._observers.append(observer)
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason
@@ -238,10 +241,8 @@ class Flight:
         its clock (q_d(now)). Returns that tick (k0 + n: the mission's time ran out meanwhile)."""
         policy = self.mission.on_link_loss
         names = ", ".join(map(str, gone))
-        restarted = [s for s in gone if self.fleet.why_lost(s).startswith("restarted")]
-        if restarted:
-            raise Abort(f"vehicle {restarted[0]} restarted during the mission: it cannot rejoin "
-                        f"({self.fleet.why_lost(restarted[0])})")
+        for s in (s for s in gone if self.fleet.why_lost(s).startswith("restarted")):
+            raise Abort(f"vehicle {s} restarted during the mission: it cannot rejoin ({self.fleet.why_lost(s)})")
         self._offboard = False
         self._enter("hold")
         self._event("holding", f"vehicle {names} lost: holding every vehicle up to {policy.wait_s:g} s "

@@ -27,6 +27,7 @@ from ground_station.observer import FlightObserver
 from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission
 from ground_station.publisher import FlightPublisher
 from ground_station.recorder import with_truth
+from ground_station.flight_mcap import FlightMcap
 from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
 
@@ -54,6 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on-link-loss", default=None, metavar="POLICY",
                    help='a vehicle lost in the mission: "land" everyone, or "wait:S" (hold everyone up to '
                         "S s, then re-assemble on q_d(now) and resume); default the mission's on_link_loss")
+    p.add_argument("--no-mcap", action="store_true",
+                   help="do not record the run folder's flight.mcap (zenoh topics and a Foxglove scene)")
     p.add_argument("--no-predict", action="store_true",
                    help="feed delayed states to the formation layer as they are (no prediction)")
 
@@ -162,12 +165,17 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     # Built before the flight: precomputing every tick takes ~0.1 s, a stall mid-flight.
     layer = FormationLayer(mission, rate_hz=mission.control_rate_hz, jacobian="desired")
+    # flight.mcap taps what this process puts on zenoh and the truth it hears: no subscriber of its own
+    recording = None if a.no_mcap else FlightMcap(run_dir / "flight.mcap", mission, start_wall=started,
+                                                  own_messages=False)
+    tap = None if recording is None else (lambda key, payload, encoding:
+                                          recording.record_sample(key, payload, encoding, fleet.now()))
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
-                         origin=mission.origin)
-    publisher = FlightPublisher(session)
-    flight = Flight(fleet, mission, layer, FlightConfig(compensation=a.compensation),
-                    observers=[publisher, status, _PhaseFile(run_dir)])
+                         origin=mission.origin, tap=tap)
+    publisher = FlightPublisher(session, tap)
+    observers = [publisher, status, _PhaseFile(run_dir)] + ([recording] if recording is not None else [])
+    flight = Flight(fleet, mission, layer, FlightConfig(compensation=a.compensation), observers=observers)
 
     def on_signal(signum, frame):  # noqa: ARG001
         flight.request_stop(f"interrupted by {signal.Signals(signum).name}")
@@ -184,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     finally:
         fleet.close()
+        if recording is not None:
+            recording.close()
         publisher.close()
         session.close()
         for s, h in old.items():

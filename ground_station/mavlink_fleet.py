@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from bridge import telemetry as tm
 from bridge.frames import FleetFrame, yaw_enu_to_ned
 from bridge.link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, VehicleLink
 from bridge.link_errors import CommandError, LinkError
@@ -58,10 +59,12 @@ class MavlinkFleet:
 
     def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float = 1.0,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
-                 predict: bool = True, origin: Origin | None = None) -> None:
+                 predict: bool = True, origin: Origin | None = None, tap: tm.Tap | None = None) -> None:
         """session: an open zenoh session (not closed here); tick_hz: the flight's control rate;
-        run_dir: where each vehicle's .tlog goes."""
+        run_dir: where each vehicle's .tlog goes; tap(key, payload, encoding): every state and
+        health sample the bridge puts and every truth sample heard (flight.mcap)."""
         self.session = session
+        self._tap = tap
         self._half_tick = 0.5 / tick_hz
         self.urls = list(urls)
         self.run_dir = run_dir
@@ -92,6 +95,7 @@ class MavlinkFleet:
         frame = FleetFrame(o.lat_deg, o.lon_deg, o.alt_m) if o is not None else None
         # Fleet origin: the mission's, else the FIRST vehicle's home (not whichever arrives first).
         self.bridge = TelemetryBridge(self.session, fleet=frame, request_home=self._request_home,
+                                      publishers=tm.Publishers(self.session, self._tap),
                                       defer_origin=frame is None)
         reached = []
         for k, url in enumerate(self.urls):
@@ -111,7 +115,8 @@ class MavlinkFleet:
             reached.append((link.sysid, f"vehicle {link.sysid} ({url}) connected"))
         self.view = FleetView(self.session, self.sysids, self.speed_factor)
         bridge = self.bridge
-        self.truth_view = TruthView(self.session, self.sysids, lambda: bridge.fleet, bridge.origin_offset)
+        self.truth_view = TruthView(self.session, self.sysids, lambda: bridge.fleet, bridge.origin_offset,
+                                    tap=self._tap)
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
             self.bridge.attach(link.sysid, link.add_listener, link.round_trip.median_s)

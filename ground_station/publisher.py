@@ -21,8 +21,8 @@ class FlightPublisher(FlightObserver):
     """Publishes a flight on a zenoh session (mlcs/events, mlcs/uav/<id>/setpoint,
     mlcs/formation/state, mlcs/formation/error)."""
 
-    def __init__(self, session) -> None:
-        self.pubs = telemetry.Publishers(session)
+    def __init__(self, session, tap: telemetry.Tap | None = None) -> None:
+        self.pubs = telemetry.Publishers(session, tap)
         self.errors = 0
 
     def _put(self, key: str, msg) -> None:
@@ -34,23 +34,40 @@ class FlightPublisher(FlightObserver):
                 print(f"mlcs: cannot publish {key} on zenoh: {e!r}", file=sys.stderr)
 
     def on_event(self, event: FlightEvent) -> None:
-        self._put(telemetry.EVENTS, telemetry.Event(t=event.t, wall=event.wall, kind=event.kind, phase=event.phase,
-                                                    sysid=event.sysid, message=event.message))
+        for key, msg in event_messages(event):
+            self._put(key, msg)
 
     def on_setpoints(self, t: float, sysids: Sequence[int], targets: Sequence[Target]) -> None:
-        for sysid, tg in zip(sysids, targets):
-            self._put(telemetry.uav_setpoint(sysid), telemetry.SetpointMsg(
-                sysid=sysid, t=t, position=list(tg.position), velocity=list(tg.velocity),
-                acceleration=list(tg.acceleration) if tg.acceleration is not None else None, yaw=tg.yaw))
+        for key, msg in setpoint_messages(t, sysids, targets):
+            self._put(key, msg)
 
     def on_mission_tick(self, tick: MissionTick) -> None:
-        cmd, xi = tick.command, tick.xi
-        per = [float(np.linalg.norm(cmd.xi_d[3 * i:3 * i + 3] - xi[3 * i:3 * i + 3])) for i in range(len(xi) // 3)]
-        self._put(telemetry.FORMATION_STATE, telemetry.FormationState(
-            t=tick.t, q_d=tick.q_d.tolist(), q=tick.q.tolist(), xi_d=cmd.xi_d.tolist(), xi=xi.tolist(),
-            lyapunov=float(cmd.lyapunov)))
-        self._put(telemetry.FORMATION_ERROR, telemetry.FormationError(
-            t=tick.t, q_tilde=cmd.q_tilde.tolist(), rot=float(cmd.rot_error), per_vehicle=per))
+        for key, msg in tick_messages(tick):
+            self._put(key, msg)
 
     def close(self) -> None:
         self.pubs.close()
+
+
+# ----- what a flight says, as (key, message) pairs: zenoh here, flight.mcap (flight_mcap) too ----------
+def event_messages(event: FlightEvent) -> list[tuple[str, telemetry.Event]]:
+    return [(telemetry.EVENTS, telemetry.Event(t=event.t, wall=event.wall, kind=event.kind, phase=event.phase,
+                                               sysid=event.sysid, message=event.message))]
+
+
+def setpoint_messages(t: float, sysids: Sequence[int], targets: Sequence[Target]
+                      ) -> list[tuple[str, telemetry.SetpointMsg]]:
+    return [(telemetry.uav_setpoint(sysid), telemetry.SetpointMsg(
+        sysid=sysid, t=t, position=list(tg.position), velocity=list(tg.velocity),
+        acceleration=list(tg.acceleration) if tg.acceleration is not None else None, yaw=tg.yaw))
+        for sysid, tg in zip(sysids, targets)]
+
+
+def tick_messages(tick: MissionTick) -> list[tuple[str, telemetry.FormationState | telemetry.FormationError]]:
+    cmd, xi = tick.command, tick.xi
+    per = [float(np.linalg.norm(cmd.xi_d[3 * i:3 * i + 3] - xi[3 * i:3 * i + 3])) for i in range(len(xi) // 3)]
+    return [(telemetry.FORMATION_STATE, telemetry.FormationState(
+        t=tick.t, q_d=tick.q_d.tolist(), q=tick.q.tolist(), xi_d=cmd.xi_d.tolist(), xi=xi.tolist(),
+        lyapunov=float(cmd.lyapunov))),
+        (telemetry.FORMATION_ERROR, telemetry.FormationError(
+            t=tick.t, q_tilde=cmd.q_tilde.tolist(), rot=float(cmd.rot_error), per_vehicle=per))]

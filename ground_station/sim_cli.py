@@ -21,6 +21,7 @@ from ground_station.environment import AirspaceError, SeparationError
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import Mission, MissionError, load_mission, shipped_missions
 from ground_station.report import format_error
+from ground_station.flight_mcap import FlightMcap
 from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
 from ground_station.sim import SENSOR_PRESETS, SimConfig, SimResult, build_simulation, run_simulation
@@ -173,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"mlcs sim: error: {exc}", file=sys.stderr)
         return 2
+    folder = Path(args.out) if args.out else make_run_dir("runs", mission.name)
+    folder.mkdir(parents=True, exist_ok=True)
+    recording = FlightMcap(folder / "flight.mcap", mission)
+    flight.add_observer(recording)
 
     def on_signal(signum, frame):  # noqa: ARG001
         flight.request_stop(f"interrupted by {signal.Signals(signum).name}")
@@ -183,10 +188,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mlcs sim: refused: {exc}", file=sys.stderr)
         return 2
     finally:
+        recording.close()
         for s, h in old.items():
             signal.signal(s, h)
     progress.done()
-    folder = Path(args.out) if args.out else make_run_dir("runs", mission.name)
     write_run(folder, mission, result.outcome, config.conditions())
     if not args.quiet:
         _summary(folder, result, json.loads((folder / "report.json").read_text(encoding="utf-8")))

@@ -48,8 +48,9 @@ class TruthView:
     """
 
     def __init__(self, session, sysids: Sequence[int], frame: Callable[[], FleetFrame | None],
-                 origin_offset: Callable[[int], Vec3 | None]) -> None:
+                 origin_offset: Callable[[int], Vec3 | None], tap: tm.Tap | None = None) -> None:
         self.sysids = list(sysids)
+        self._tap = tap
         self._frame = frame
         self._origin_offset = origin_offset
         self._lock = threading.Lock()
@@ -66,15 +67,21 @@ class TruthView:
 
     def _on_sample(self, sample) -> None:
         """zenoh's thread, at 50 Hz of vehicle time per vehicle: keep the payload, nothing more."""
-        payload, encoding = sample.payload.to_bytes(), str(sample.encoding).encode()
+        payload, text = sample.payload.to_bytes(), str(sample.encoding)
+        if self._tap is not None:
+            self._tap(str(sample.key_expr), payload, text)
+        encoding = text.encode()
         with self._lock:
             if not self._raw.closed and self._raw_count < MAX_SAMPLES * len(self.sysids):
                 self._raw.write(_HEADER.pack(len(payload), len(encoding)) + payload + encoding)
                 self._raw_count += 1
 
     def _on_conditions(self, sample) -> None:
+        payload, encoding = sample.payload.to_bytes(), str(sample.encoding)
+        if self._tap is not None:
+            self._tap(str(sample.key_expr), payload, encoding)
         try:
-            msg = tm.decode(sample.payload.to_bytes(), str(sample.encoding))
+            msg = tm.decode(payload, encoding)
         except tm.SchemaError:
             return
         if isinstance(msg, tm.SimConditions) and msg.sysid in self._rows:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
@@ -120,8 +121,28 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
         assert (folder / name).stat().st_size > 0, name
     assert {"mlcs/uav/1/state", "mlcs/uav/2/state", "mlcs/uav/3/state", "mlcs/formation/error",
             "mlcs/sim/1/truth", "mlcs/sim/2/truth", "mlcs/sim/3/truth"} <= keys, keys
+    _check_flight_mcap(folder, len(series.t))
     states = gcs_states(fleet3)
     assert all(not s.get("armed", True) for s in states.values()), states
+
+
+def _check_flight_mcap(folder: Path, ticks: int) -> None:
+    """flight.mcap holds every zenoh topic of the flight (issue 12): what the flight made (one
+    formation message per mission tick) and what it heard (state, health, truth), in time order."""
+    with open(folder / "flight.mcap", "rb") as f:
+        reader = make_reader(f)
+        counts: dict[str, int] = {}
+        last: dict[str, int] = {}
+        for _, channel, msg in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            assert msg.log_time >= last.get(channel.topic, 0), channel.topic
+            last[channel.topic] = msg.log_time
+    assert counts["mlcs/formation/state"] == counts["mlcs/formation/error"] == ticks   # one per time-series row
+    for i in (1, 2, 3):
+        assert counts[f"mlcs/uav/{i}/state"] > ticks                        # 50 Hz all flight long
+        assert counts[f"mlcs/sim/{i}/truth"] > ticks
+        assert counts[f"mlcs/uav/{i}/health"] > 0 and counts[f"mlcs/uav/{i}/setpoint"] > ticks
+    assert counts["/scene"] > 0 and counts["/tf"] == counts["/scene"] and counts["/log"] == counts["mlcs/events"]
 
 
 @pytest.mark.timeout(120)
