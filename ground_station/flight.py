@@ -42,7 +42,8 @@ from ground_station.formation.controller import FormationCommand
 from ground_station.formation.layer import FormationLayer
 from ground_station.mission_meter import MissionMeter
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
-from ground_station.planner.assembly import Leg, MergeLeg, active_leg, plan_assembly, plan_reassembly, plan_return
+from ground_station.planner.assembly import (Leg, MergeLeg, active_leg, default_clearance, plan_assembly,
+                                             plan_reassembly, plan_return)
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome, FlightRecorder
 
@@ -73,8 +74,8 @@ class VehicleLost(Abort):
 @dataclass(frozen=True)
 class FlightConfig:
     """land: fly the return and landing phases (False: stop after the mission, vehicles in the
-    air — for simulations only). clearance_m: the legs' corner-cutting limit (default the
-    mission's min_separation_m). lead: send setpoints for when they will arrive
+    air — for simulations only). clearance_m: the legs' corner-cutting limit (default
+    planner.assembly.default_clearance). lead: send setpoints for when they will arrive
     (compensation.lead by the fleet's uplink delay). compensation: "none" or "adaptive"
     (compensation.AdaptiveCompensation on the mission's setpoints)."""
 
@@ -102,7 +103,8 @@ class Flight:
         self._observers: list[FlightObserver] = [self.recorder, *observers]
         self.phase = "connect"
         self._dt = layer.dt
-        self._clearance = config.clearance_m if config.clearance_m is not None else mission.min_separation_m
+        self._clearance = config.clearance_m if config.clearance_m is not None else \
+            default_clearance(mission.min_separation_m)
         self._stop_reason: str | None = None
         self._connected = False                 # every vehicle answered: from here on we may have armed some
         self._offboard = False                  # every vehicle must fly our setpoints while True
@@ -118,8 +120,7 @@ class Flight:
         self._performance: dict[str, object] = {}
 
     def add_observer(self, observer: FlightObserver) -> None:
-        """One more observer (before run(): e.g. a recording whose file needs the run folder)."""
-        self._observers.append(observer)
+        self._observers.append(observer)                 # before run(): e.g. a recording in the run folder
 
     def request_stop(self, reason: str) -> None:
         self._stop_reason = reason

@@ -30,7 +30,7 @@ from ground_station.formation.controller import Gains
 from ground_station.formation.kinematics import inverse
 from ground_station.formation.layer import FormationLayer
 from ground_station.observer import FlightObserver
-from ground_station.planner.assembly import Leg, active_leg, descent_leg, takeoff_legs, takeoff_pads
+from ground_station.planner.assembly import Leg, active_leg, default_clearance, descent_leg, takeoff_legs, takeoff_pads
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome
 from ground_station.sim_radio import Telemetry
@@ -459,7 +459,7 @@ def build_simulation(mission: Mission, config: SimConfig | None = None,
     cfg = config or SimConfig()
     rate = float(cfg.control_rate_hz or mission.control_rate_hz)
     duration = min(mission.duration_s, cfg.duration_s or mission.duration_s)
-    clearance = cfg.clearance_m or max(1.0, 2.0 * mission.min_separation_m)
+    clearance = cfg.clearance_m or default_clearance(mission.min_separation_m)
     pads = default_pads(mission, clearance) if cfg.pads is None else np.asarray(cfg.pads, dtype=float)
     fleet = SimFleet(pads, cfg, rate, mission.landing.descend_speed_m_s)
     layer = FormationLayer(mission, rate_hz=rate, duration_s=duration, feedforward=cfg.feedforward,

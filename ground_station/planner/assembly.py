@@ -160,6 +160,13 @@ TOUCHDOWN_Z_M = -0.2
 """A descent leg ends this far below the ground, so every vehicle really touches down."""
 
 
+def default_clearance(min_separation_m: float) -> float:
+    """The legs' corner-cutting limit (and the layers' spacing) when none is given: twice the
+    safety radius, at least 1 m. At the radius itself a layered plan passes two vehicles exactly
+    that far apart, and any tracking error is a separation violation."""
+    return max(1.0, 2.0 * min_separation_m)
+
+
 def leg_duration(start: np.ndarray, end: np.ndarray, min_time: float, speed: float) -> float:
     """Time for a leg whose longest move peaks at `speed` (m/s), at least `min_time` (s)."""
     dist = float(np.max(np.linalg.norm(end - start, axis=1))) if len(start) else 0.0
