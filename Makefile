@@ -35,6 +35,8 @@ bench: .venv/stamp
 	$(PY) -m benchmarks.conditions
 	$(PY) -m benchmarks.fly_vs_sim
 	$(PY) -m benchmarks.lossy_links
+	$(PY) -m benchmarks.recording_cost
+	$(PY) -m benchmarks.soak
 
 clean:
 	rm -rf .venv runs .pytest_cache
