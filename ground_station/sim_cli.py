@@ -80,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="fly only the first S seconds of the mission")
     p.add_argument("--no-land", action="store_true", help="stop after the mission (no return/landing)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--no-mcap", action="store_true",
+                   help="do not record flight.mcap (it costs about a sixth of the simulation's speed)")
     return p
 
 
@@ -176,8 +178,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     folder = Path(args.out) if args.out else make_run_dir("runs", mission.name)
     folder.mkdir(parents=True, exist_ok=True)
-    recording = FlightMcap(folder / "flight.mcap", mission)
-    flight.add_observer(recording)
+    recording = None if args.no_mcap else FlightMcap(folder / "flight.mcap", mission)
+    if recording is not None:
+        flight.add_observer(recording)
 
     def on_signal(signum, frame):  # noqa: ARG001
         flight.request_stop(f"interrupted by {signal.Signals(signum).name}")
@@ -188,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mlcs sim: refused: {exc}", file=sys.stderr)
         return 2
     finally:
-        recording.close()
+        if recording is not None:
+            recording.close()
         for s, h in old.items():
             signal.signal(s, h)
     progress.done()

@@ -77,3 +77,11 @@ def test_the_recorded_formation_is_the_time_series(run):
     np.testing.assert_allclose(xi, np.column_stack([series[c] for c in cols]), atol=1e-12)
     kinds = [tm.decode(d, "application/json;mlcs.Event/1").kind for topic, _, _, d in messages if topic == "mlcs/events"]
     assert kinds == [e["kind"] for e in json.loads((folder / "events.json").read_text())]
+
+
+def test_no_mcap_leaves_it_out_and_changes_nothing_else(run, tmp_path):
+    folder, _, _ = run
+    assert sim_main(["circle-yaw", "--duration", f"{DURATION_S:g}", "--quiet", "--no-mcap", "--out", str(tmp_path)]) == 0
+    assert not (tmp_path / "flight.mcap").exists()
+    with_, without = (json.loads((f / "report.json").read_text()) for f in (folder, tmp_path))
+    assert with_["errors"] == without["errors"]                   # recording never touches the flight
