@@ -15,6 +15,8 @@ commands:
   bridge    publish MAVLink vehicles' telemetry on zenoh (mlcs bridge udpin://0.0.0.0:14540)
   router    run the zenoh router the other processes connect to (tcp/127.0.0.1:7447)
   relay     a UDP relay with a bad link between MAVLink peers (mlcs relay LISTEN_URL FORWARD_URL --link-loss 0.2)
+  record    record zenoh traffic to an MCAP file (mlcs record --out flight.mcap mlcs/**)
+  replay    republish an MCAP recording on zenoh with its timing (mlcs replay runs/latest/flight.mcap)
   plot      redraw a run folder's figures (mlcs plot runs/latest)
   demo      3 SITL vehicles + mlcs fly circle-yaw: what `make demo` runs
   land      land every vehicle and wait until each is down and disarmed (no ground station needed)
@@ -34,6 +36,8 @@ COMMANDS = {   # subcommand -> (module, function taking argv); imported only whe
     "bridge": ("bridge.bridge_cli", "main"),
     "router": ("bridge.router_cli", "router_main"),
     "relay": ("bridge.relay", "main"),
+    "record": ("ground_station.recording_cli", "record_main"),
+    "replay": ("ground_station.recording_cli", "replay_main"),
     "plot": ("ground_station.plot_cli", "main"),
     "demo": ("ground_station.demo", "main"),
     "land": ("ground_station.fleet_commands", "land_main"),

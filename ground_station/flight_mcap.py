@@ -62,6 +62,25 @@ def _stamp(ns: int) -> fm.Timestamp:
     return fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
+class JsonChannels:
+    """One MCAP JSON channel per zenoh key, its JSON schema made from our msgspec struct (so
+    Foxglove and any reader know every field): what flight.mcap and `mlcs record` write."""
+
+    def __init__(self, context: foxglove.Context) -> None:
+        self._ctx = context
+        self._channels: dict[str, foxglove.Channel] = {}
+
+    def log(self, key: str, cls: type | None, payload: bytes, log_time_ns: int) -> None:
+        """A payload on `key`; cls None: a schemaless JSON channel (not one of our schemas)."""
+        ch = self._channels.get(key)
+        if ch is None:
+            schema = None if cls is None else foxglove.Schema(
+                name=cls.schema, encoding="jsonschema", data=msgspec.json.encode(msgspec.json.schema(cls)))
+            ch = foxglove.Channel(key, schema=schema, message_encoding="json", context=self._ctx)
+            self._channels[key] = ch
+        ch.log(payload, log_time=log_time_ns)
+
+
 class FlightMcap(FlightObserver):
     """Writes one flight to `path`; close() finishes the file (also after a failed flight)."""
 
@@ -74,7 +93,7 @@ class FlightMcap(FlightObserver):
         self._ctx = foxglove.Context()
         self._writer = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._ctx)
         self._lock = threading.Lock()                    # zenoh's threads and the flight's
-        self._json: dict[str, foxglove.Channel] = {}
+        self._json = JsonChannels(self._ctx)
         self._scene = fch.SceneUpdateChannel("/scene", context=self._ctx)
         self._tf = fch.FrameTransformsChannel("/tf", context=self._ctx)
         self._log = fch.LogChannel("/log", context=self._ctx)
@@ -89,15 +108,6 @@ class FlightMcap(FlightObserver):
         return self._base_ns + int(round(t * 1e9))
 
     # ----- our schemas, as JSON ---------------------------------------------------------------------
-    def _channel(self, key: str, cls: type) -> foxglove.Channel:
-        ch = self._json.get(key)
-        if ch is None:
-            schema = foxglove.Schema(name=cls.schema, encoding="jsonschema",
-                                     data=msgspec.json.encode(msgspec.json.schema(cls)))
-            ch = foxglove.Channel(key, schema=schema, message_encoding="json", context=self._ctx)
-            self._json[key] = ch
-        return ch
-
     def _record(self, key: str, msg: tm._Msg, t: float) -> None:
         self._write(key, type(msg), tm.encode(msg)[0], t)
 
@@ -106,7 +116,7 @@ class FlightMcap(FlightObserver):
             if self.closed:
                 return
             try:
-                self._channel(key, cls).log(payload, log_time=self._ns(t))
+                self._json.log(key, cls, payload, self._ns(t))
                 if cls is tm.Event:
                     self._log_event(tm.decode(payload, tm.encoding_of(tm.Event)), t)
             except Exception as e:  # noqa: BLE001 - recording must never stop a flight
