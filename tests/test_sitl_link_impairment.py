@@ -81,15 +81,17 @@ def test_relay_carries_both_ways_and_loses_what_it_is_told(fleet_factory):
     c = MavClient(gs_port)
     try:
         assert c.wait("HEARTBEAT", timeout=5), "nothing came through the relay"
-        results = [c.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, timeout=0.5)
-                   for _ in range(12)]
+        # 30 tries at ~25 % each (a command needs both ways): fewer than 2 answered has p = 0.2 %
+        # (12 tries at 0.5 s left it at 16 %, and it failed a CI run)
+        results = [c.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, timeout=0.25)
+                   for _ in range(30)]
         got = _positions(c, 2.0)
     finally:
         c.close()
         relay.terminate()
         _, err = relay.communicate(timeout=10)
     assert relay.returncode == 0
-    assert results.count(0) >= 2 and set(results) <= {0, None}     # a command needs both ways: ~25 %
+    assert 2 <= results.count(0) <= 20 and set(results) <= {0, None}, results   # ~25 % get through
     sent = (got[-1] - got[0]) * 50.0 + 1
     assert 0.4 < len(got) / sent < 0.6, (len(got), sent)
     m = re.search(r"-> udpout://[\d.:]+: sent (\d+), lost (\d+) \(([\d.]+)%\)", err)
