@@ -17,7 +17,7 @@ commands:
   relay     a UDP relay with a bad link between MAVLink peers (mlcs relay LISTEN_URL FORWARD_URL --link-loss 0.2)
   record    record zenoh traffic to an MCAP file (mlcs record --out flight.mcap mlcs/**)
   replay    republish an MCAP recording on zenoh with its timing (mlcs replay runs/latest/flight.mcap)
-  plot      redraw a run folder's figures (mlcs plot runs/latest)
+  plot      redraw a run's figures from its folder or an .mcap (mlcs plot runs/latest)
   demo      3 SITL vehicles + mlcs fly circle-yaw: what `make demo` runs
   land      land every vehicle and wait until each is down and disarmed (no ground station needed)
   hold      put every vehicle in AUTO.LOITER (hold position)

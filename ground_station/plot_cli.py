@@ -1,7 +1,10 @@
-"""`mlcs plot RUN_DIR`: redraw a run folder's figures from its time series and report.json.
+"""`mlcs plot RUN_DIR | FILE.mcap`: redraw a run's figures from its time series and report.json,
+or from a recording's mlcs/formation/state channel (a run folder's flight.mcap, `mlcs record`).
 
 For a run folder copied from elsewhere, or one whose figures were deleted: the report's
 transient and paper bounds are reused, so the figures match what `mlcs fly` / `mlcs sim` drew.
+From an MCAP file the figures show what the formation layer saw (mlcs fly records the ground
+truth in its own channels, not in the formation state); a report.json beside it lends its T0.
 """
 
 from __future__ import annotations
@@ -11,26 +14,57 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+from mcap.reader import make_reader
+
+from bridge import telemetry as tm
 from ground_station.figures import write_figures
-from ground_station.run_log import read_timeseries
+from ground_station.run_log import FormationSeries, read_timeseries
+
+
+def series_from_mcap(path: Path) -> FormationSeries:
+    """The formation time series of an MCAP recording (its mlcs/formation/state messages)."""
+    rows = []
+    with open(path, "rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=[tm.FORMATION_STATE]):
+            st = tm.decode(msg.data, tm.encoding_of(tm.FormationState))
+            rows.append((st.t, st.q_d, st.q, st.xi_d, st.xi))
+    if not rows:
+        return FormationSeries(t=np.zeros(0), q_d=np.zeros((0, 9)), q=np.zeros((0, 9)), xi_d=np.zeros((0, 9)),
+                               xi=np.zeros((0, 9)))
+    t, q_d, q, xi_d, xi = (np.array(col, dtype=float) for col in zip(*rows))
+    return FormationSeries(t=t, q_d=q_d, q=q, xi_d=xi_d, xi=xi)
+
+
+def _load(source: Path) -> tuple[FormationSeries, dict, Path]:
+    """(series, report or {}, the folder its report and figures belong to)."""
+    if source.is_file():
+        folder = source.parent
+        report_file = folder / "report.json"
+        report = json.loads(report_file.read_text()) if report_file.exists() else {}
+        return series_from_mcap(source), report, folder
+    return read_timeseries(source), json.loads((source / "report.json").read_text()), source
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mlcs plot", description=__doc__)
     p.add_argument("run_dir", type=Path, nargs="?", default=Path("runs/latest"),
-                   help="run folder (default runs/latest)")
+                   help="run folder or .mcap file (default runs/latest)")
+    p.add_argument("--out", type=Path, default=None, help="where the figures go (default beside the run)")
     a = p.parse_args(argv)
-    folder = a.run_dir.resolve()
+    source = a.run_dir.resolve()
     try:
-        report = json.loads((folder / "report.json").read_text())
-        series = read_timeseries(folder)
-    except (OSError, ValueError, KeyError) as e:
-        print(f"mlcs plot: {folder} is not a readable run folder: {e}", file=sys.stderr)
+        series, report, folder = _load(source)
+    except Exception as e:  # noqa: BLE001 - a broken folder or MCAP file: say which and why
+        kind = "MCAP file" if source.is_file() else "run folder"
+        print(f"mlcs plot: {source} is not a readable {kind}: {e}", file=sys.stderr)
         return 2
     if not len(series):
-        print(f"mlcs plot: {folder}: the run has no mission samples to plot", file=sys.stderr)
+        print(f"mlcs plot: {source}: the run has no mission samples to plot", file=sys.stderr)
         return 1
-    figs = write_figures(folder, series, float(report.get("transient_s", 0.0)), report.get("paper", {}),
+    out = a.out or folder
+    out.mkdir(parents=True, exist_ok=True)
+    figs = write_figures(out, series, float(report.get("transient_s", 0.0)), report.get("paper", {}),
                          title=f"{report.get('mission', folder.name)}: 3-D path")
     for f in figs:
         print(f)

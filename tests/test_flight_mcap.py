@@ -85,3 +85,18 @@ def test_no_mcap_leaves_it_out_and_changes_nothing_else(run, tmp_path):
     assert not (tmp_path / "flight.mcap").exists()
     with_, without = (json.loads((f / "report.json").read_text()) for f in (folder, tmp_path))
     assert with_["errors"] == without["errors"]                   # recording never touches the flight
+
+
+def test_mlcs_plot_draws_the_figures_from_an_mcap_file(run, tmp_path):
+    folder, _, _ = run
+    from ground_station.plot_cli import main as plot_main, series_from_mcap
+    mcap_series = series_from_mcap(folder / "flight.mcap")
+    series = np.load(folder / "timeseries.npz")
+    np.testing.assert_allclose(mcap_series.t, series["t"])
+    np.testing.assert_allclose(mcap_series.q_tilde[:, 0], series["err_x_F"], atol=1e-12)   # the same errors
+    assert plot_main([str(folder / "flight.mcap"), "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["angle_errors.png", "path3d.png",
+                                                              "position_errors.png", "shape_errors.png"]
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(b"\x89MCAP0\r\n but nothing after")
+    assert plot_main([str(broken)]) == 2
