@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import math
 import select
-import signal
 import socket
 import sys
 import time
@@ -24,6 +23,7 @@ from collections.abc import Callable
 from bridge import link_impairment
 from bridge.link_impairment import ImpairedLine, Impairment
 from bridge.mavlink_url import parse_url
+from bridge.stop_signal import stop_on_signals
 
 STEP_S = 0.001             # the lines' clock: 1 ms of wall time
 POLL_S = 0.05              # longest wait in select() (how soon a stop is noticed)
@@ -142,16 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         print(f"mlcs relay: {e}", file=sys.stderr)
         return 2
-    stop = {"now": False}
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stop["now"] = True
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals()
     relay = Relay(listen, forward, impairment, a.seed)
     print(f"mlcs relay: {a.listen} <-> {a.forward}, {impairment.as_dict()}", file=sys.stderr, flush=True)
     try:
-        relay.run(lambda: stop["now"], a.duration)
+        relay.run(stop.is_set, a.duration)
     finally:
         print(relay.summary(), file=sys.stderr, flush=True)
         relay.close()

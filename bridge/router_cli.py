@@ -6,19 +6,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
-import time
 
 from bridge import telemetry as tm
-
-
-def _stop_on(stop: threading.Event) -> None:
-    def handler(signum, _frame):
-        stop.set()
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+from bridge.stop_signal import stop_on_signals, wait_until_stopped
 
 
 def router_main(argv: list[str] | None = None) -> int:
@@ -36,8 +27,7 @@ def router_main(argv: list[str] | None = None) -> int:
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
     a = p.parse_args(argv)
-    stop = threading.Event()
-    _stop_on(stop)
+    stop = stop_on_signals()
     if (a.zenoh_config or os.environ.get(tm.CONFIG_ENV, "").strip()) and (a.listen or a.connect):
         print("mlcs router: --listen/--connect and a zenoh config file exclude each other "
               "(put the endpoints in the file)", file=sys.stderr)
@@ -57,10 +47,8 @@ def router_main(argv: list[str] | None = None) -> int:
             (f"; joined to {', '.join(a.connect)}" if a.connect else "")
     print(f"mlcs router: zenoh router {session.zid()} listening ({where}); Ctrl-C to stop",
           file=sys.stderr, flush=True)
-    deadline = None if a.duration is None else time.monotonic() + a.duration
     try:
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.2)
+        wait_until_stopped(stop, a.duration)
     finally:
         session.close()
     print("mlcs router: stopped", file=sys.stderr, flush=True)

@@ -7,8 +7,8 @@ file and the status line):
 
 and, on any failure or a stop request, `safe-state`: every vehicle still heard holds, then
 lands; under `on_link_loss = "wait:S"` a vehicle lost in the mission makes everyone `hold` (≤ S s
-for its link), then `reassemble` on q_d(now) and go on with the `mission`. Control ticks run on one grid of flight time, t_k = k·dt (dt = 1 / the formation layer's
-rate); at every tick of every airborne phase:
+for its link), then `reassemble` on q_d(now) and go on with the `mission`. Control ticks run on
+one grid of flight time, t_k = k·dt (dt = 1 / the layer's rate); at every airborne tick:
 
     wait for the fleet clock → faults (stop request, lost vehicle, out of offboard)
     → observe positions → separation (the environment layer) → the phase's setpoints:

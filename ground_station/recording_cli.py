@@ -14,7 +14,6 @@ stay in the file.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -25,6 +24,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from bridge import telemetry as tm
+from bridge.stop_signal import stop_on_signals, wait_until_stopped
 from ground_station.flight_mcap import JsonChannels
 
 
@@ -34,13 +34,6 @@ def _session(a: argparse.Namespace, prog: str) -> zenoh.Session | None:
     except tm.ConfigError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
-
-
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
-    return stop
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -60,7 +53,7 @@ def record_main(argv: list[str] | None = None) -> int:
     session = _session(a, "mlcs record")
     if session is None:
         return 1
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
     channels, lock = JsonChannels(ctx), threading.Lock()
@@ -78,10 +71,8 @@ def record_main(argv: list[str] | None = None) -> int:
 
     subs = [session.declare_subscriber(k, on_sample) for k in a.keyexprs]
     print(f"mlcs record: {', '.join(a.keyexprs)} -> {out}; Ctrl-C to stop", file=sys.stderr, flush=True)
-    deadline = None if a.duration is None else time.monotonic() + a.duration
     try:
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.1)
+        wait_until_stopped(stop, a.duration)
     finally:
         stop.set()
         for s in subs:
@@ -111,7 +102,7 @@ def replay_main(argv: list[str] | None = None) -> int:
     session = _session(a, "mlcs replay")
     if session is None:
         return 1
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     pubs: dict[tuple[str, str], zenoh.Publisher] = {}
     sent = 0
     try:
