@@ -343,7 +343,9 @@ class TelemetryBridge:
             sysid=v.sysid, t=v.t, mode=v.mode, armed=v.armed, landed_state=v.landed,
             battery_remaining=v.battery, link_age=link_age, rx_rate_hz=v.rx_rate,
             prearm_ok=v.prearm_ok, origin_enu=v.offset, loss=v.loss,
-            rtt_ms=None if rtt is None else 1000.0 * rtt)))
+            rtt_ms=None if rtt is None else 1000.0 * rtt,
+            fleet_origin=None if self.fleet is None else (self.fleet.origin_lat, self.fleet.origin_lon,
+                                                          self.fleet.origin_alt))))
 
     # ----- watchdog: liveliness, periodic health, home requests -----
     def _watch(self) -> None:

@@ -16,6 +16,10 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav
 
+SITL_HOME = (47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (lat deg, lon deg, alt m AMSL): our SITL vehicles' too, and where the
+in-process simulator's fleet frame is put on a map."""
+
 AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1
 """PX4 answers commands from component 1."""
 

@@ -86,6 +86,7 @@ class Health(_Msg):
     origin_enu: the vehicle's local-frame origin in the fleet ENU frame, m (None before home).
     loss: fraction of its messages lost since the last Health, by MAVLink sequence numbers.
     rtt_ms: the link's TIMESYNC round trip, median of the last 16, wall ms (None: not measured).
+    fleet_origin: the fleet ENU frame's geodetic origin (lat, lon deg, alt m AMSL) for maps.
     """
 
     schema: ClassVar[str] = "mlcs.Health/1"
@@ -101,6 +102,7 @@ class Health(_Msg):
     origin_enu: Vec3 | None = None
     loss: float | None = None
     rtt_ms: float | None = None
+    fleet_origin: Vec3 | None = None
 
 
 class SetpointMsg(_Msg):
@@ -453,10 +455,9 @@ Tap = Callable[[str, bytes, str], None]
 class Publishers:
     """Declares one zenoh publisher per key (on first use) and puts encoded structs on it.
 
-    Thread-safe. `put(key, obj)` never raises for a closed session (returns False instead), so
-    a telemetry path cannot crash its MAVLink reader thread at shutdown. `tap(key, payload,
-    encoding)`, if given, also gets every payload put (a recording of what this process says,
-    with no subscriber's callbacks: ground_station.flight_mcap).
+    Thread-safe. `put(key, obj)` never raises for a closed session (returns False instead), so a
+    telemetry path cannot crash its MAVLink reader thread at shutdown. `tap(key, payload, encoding)`
+    also gets every payload put (what this process says, no subscriber: ground_station.flight_mcap).
     """
 
     def __init__(self, session: zenoh.Session, tap: Tap | None = None) -> None:

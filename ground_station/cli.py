@@ -15,6 +15,7 @@ commands:
   bridge    publish MAVLink vehicles' telemetry on zenoh (mlcs bridge udpin://0.0.0.0:14540)
   router    run the zenoh router the other processes connect to (tcp/127.0.0.1:7447)
   relay     a UDP relay with a bad link between MAVLink peers (mlcs relay LISTEN_URL FORWARD_URL --link-loss 0.2)
+  view      serve any flight on zenoh live to Foxglove (ws://127.0.0.1:8765; mlcs view --mission circle-yaw)
   record    record zenoh traffic to an MCAP file (mlcs record --out flight.mcap mlcs/**)
   replay    republish an MCAP recording on zenoh with its timing (mlcs replay runs/latest/flight.mcap)
   plot      redraw a run's figures from its folder or an .mcap (mlcs plot runs/latest)
@@ -36,6 +37,7 @@ COMMANDS = {   # subcommand -> (module, function taking argv); imported only whe
     "bridge": ("bridge.bridge_cli", "main"),
     "router": ("bridge.router_cli", "router_main"),
     "relay": ("bridge.relay", "main"),
+    "view": ("ground_station.view_cli", "main"),
     "record": ("ground_station.recording_cli", "record_main"),
     "replay": ("ground_station.recording_cli", "replay_main"),
     "plot": ("ground_station.plot_cli", "main"),

@@ -30,6 +30,7 @@ from ground_station.recorder import with_truth
 from ground_station.flight_mcap import FlightMcap
 from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
+from ground_station.foxglove_view import add_foxglove_argument, parse_address
 
 DEFAULT_VEHICLES = [f"udpin://0.0.0.0:{14540 + i}" for i in range(3)]
 EXIT_USAGE, EXIT_FAILED = 2, 1
@@ -57,6 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "S s, then re-assemble on q_d(now) and resume); default the mission's on_link_loss")
     p.add_argument("--no-mcap", action="store_true",
                    help="do not record the run folder's flight.mcap (zenoh topics and a Foxglove scene)")
+    add_foxglove_argument(p, "also serve the flight live over Foxglove's WebSocket protocol at "
+                             "[HOST:]PORT (alone: 127.0.0.1:8765): the channels flight.mcap records")
     p.add_argument("--no-predict", action="store_true",
                    help="feed delayed states to the formation layer as they are (no prediction)")
 
@@ -128,19 +131,30 @@ def _judged_on_truth(outcome, fleet: MavlinkFleet, layer: FormationLayer):
         return outcome
 
 
+def _recording(a: argparse.Namespace, run_dir: Path, mission, started: float, live: tuple[str, int] | None,
+               status: _StatusLine) -> FlightMcap | None:
+    """flight.mcap (unless --no-mcap) and the live Foxglove view (--foxglove), one context for both."""
+    if a.no_mcap and live is None:
+        return None
+    recording = FlightMcap(None if a.no_mcap else run_dir / "flight.mcap", mission, start_wall=started,
+                           own_messages=False, live=live)
+    if recording.server is not None:
+        status.line(f"mlcs fly: live in Foxglove at ws://{live[0]}:{recording.server.port}")
+    return recording
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mlcs fly", description=__doc__)
     add_arguments(p)
     a = p.parse_args(argv)
     urls = a.vehicles or DEFAULT_VEHICLES
-    if len(urls) != 3:
-        print(f"mlcs fly: the formation needs exactly 3 vehicles, got {len(urls)}", file=sys.stderr)
-        return EXIT_USAGE
-    if not a.speed_factor > 0:
-        print("mlcs fly: --speed-factor must be > 0", file=sys.stderr)
-        return EXIT_USAGE
     try:
+        if len(urls) != 3:
+            raise ValueError(f"the formation needs exactly 3 vehicles, got {len(urls)}")
+        if not a.speed_factor > 0:
+            raise ValueError("--speed-factor must be > 0")
         key = signing_key.from_arguments(a)
+        live = None if a.foxglove is None else parse_address(a.foxglove)
     except ValueError as e:
         print(f"mlcs fly: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -166,8 +180,12 @@ def main(argv: list[str] | None = None) -> int:
     # Built before the flight: precomputing every tick takes ~0.1 s, a stall mid-flight.
     layer = FormationLayer(mission, rate_hz=mission.control_rate_hz, jacobian="desired")
     # flight.mcap taps what this process puts on zenoh and the truth it hears: no subscriber of its own
-    recording = None if a.no_mcap else FlightMcap(run_dir / "flight.mcap", mission, start_wall=started,
-                                                  own_messages=False)
+    try:
+        recording = _recording(a, run_dir, mission, started, live, status)
+    except RuntimeError as e:                   # the live view's port is taken
+        session.close()
+        print(f"mlcs fly: {e}; nothing was armed", file=sys.stderr)
+        return EXIT_FAILED
     tap = None if recording is None else (lambda key, payload, encoding:
                                           recording.record_sample(key, payload, encoding, fleet.now()))
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,

@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     folder = Path(args.out) if args.out else make_run_dir("runs", mission.name)
     folder.mkdir(parents=True, exist_ok=True)
-    recording = None if args.no_mcap else FlightMcap(folder / "flight.mcap", mission)
+    recording = None if args.no_mcap else FlightMcap(folder / "flight.mcap", mission,
+                                                      positions=(fleet.sysids, fleet.truth))
     if recording is not None:
         flight.add_observer(recording)
 

@@ -6,12 +6,17 @@ from __future__ import annotations
 
 import json
 import math
+from collections import defaultdict
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from scipy.spatial.transform import Rotation
 
 from bridge import telemetry as tm
+from bridge.frames import enu_to_ned, ned_to_geodetic
+from bridge.px4 import SITL_HOME
+from foxglove_client import message_class
 from ground_station.flight_mcap import SCENE_RATE_HZ
 from ground_station.sim_cli import main as sim_main
 
@@ -29,6 +34,21 @@ def run(tmp_path_factory):
     return folder, summary, messages
 
 
+@pytest.fixture(scope="module")
+def viewed(run):
+    """topic -> [(log time, message)] of the Foxglove channels, decoded as the Foxglove app does
+    (protobuf, from the schema in the file) and the JSON ones parsed."""
+    _, summary, messages = run
+    classes = {s.name: message_class(s.name, s.data) for s in summary.schemas.values() if s.encoding == "protobuf"}
+    out = defaultdict(list)
+    for topic, schema, log_time, data in messages:
+        if schema in classes:
+            out[topic].append((log_time, classes[schema].FromString(data)))
+        elif topic == "/errors" or topic.startswith("mlcs/"):
+            out[topic].append((log_time, json.loads(data)))
+    return out
+
+
 def test_every_channel_is_there_with_its_schema(run):
     _, summary, _ = run
     topics = {c.topic: (summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].encoding, c.message_encoding)
@@ -38,8 +58,10 @@ def test_every_channel_is_there_with_its_schema(run):
             **{f"mlcs/uav/{i}/setpoint": "mlcs.Setpoint/1" for i in (1, 2, 3)}}
     for topic, schema in ours.items():
         assert topics[topic] == (schema, "jsonschema", "json"), topics
+    assert topics["/errors"] == ("mlcs.FormationErrors/1", "jsonschema", "json"), topics
     for topic, schema in {"/scene": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms",
-                          "/log": "foxglove.Log"}.items():
+                          "/log": "foxglove.Log", **{f"/location/uav{i}": "foxglove.LocationFix" for i in (1, 2, 3)}
+                          }.items():
         assert topics[topic] == (schema, "protobuf", "protobuf"), topics
     for c in summary.channels.values():                        # the JSON schemas are real ones
         if c.message_encoding == "json":
@@ -59,7 +81,12 @@ def test_counts_match_the_time_series_and_times_are_in_order(run):
     n = len(series["t"])
     assert count["mlcs/formation/state"] == count["mlcs/formation/error"] == n
     assert count["mlcs/events"] == count["/log"] == len(events)
-    assert count["/scene"] == count["/tf"] == math.floor(DURATION_S * SCENE_RATE_HZ + 1e-9) + 1
+    assert count["mlcs/formation/error"] == count["/errors"]
+    scenes = [t for topic, _, t, _ in messages if topic == "/scene"]
+    assert count["/tf"] == count["/location/uav1"] == len(scenes)
+    np.testing.assert_allclose(np.diff(scenes) / 1e9, 1.0 / SCENE_RATE_HZ, atol=0.011)   # the whole flight
+    formation = [t for topic, _, t, _ in messages if topic == "mlcs/formation/state"]
+    assert scenes[0] < formation[0] - 5e9 and scenes[-1] > formation[-1] + 5e9      # take-off to landing
     assert count["mlcs/uav/1/setpoint"] > n                      # assembly and return too
     times = [t for topic, _, t, _ in messages if topic == "mlcs/formation/state"]
     assert np.allclose(np.diff(times) / 1e9, 1.0 / 50.0, atol=1e-6)   # vehicle time, tick by tick
@@ -100,3 +127,51 @@ def test_mlcs_plot_draws_the_figures_from_an_mcap_file(run, tmp_path):
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(b"\x89MCAP0\r\n but nothing after")
     assert plot_main([str(broken)]) == 2
+
+
+def test_errors_are_named_in_mm_and_degrees(viewed):
+    """/errors is mlcs/formation/error's q̃ by name, scaled for a Plot panel."""
+    pairs = list(zip(viewed["mlcs/formation/error"], viewed["/errors"]))
+    assert len(pairs) > 900
+    for (t1, raw), (t2, named) in pairs:
+        assert t1 == t2 and raw["t"] == named["t"]
+        assert named["x_F_mm"] == pytest.approx(1000 * raw["q_tilde"][0], abs=1e-9)
+        assert named["psi_F_deg"] == pytest.approx(math.degrees(raw["q_tilde"][5]), abs=1e-9)
+        assert named["beta_F_deg"] == pytest.approx(math.degrees(raw["q_tilde"][8]), abs=1e-9)
+        assert named["rot_deg"] == pytest.approx(math.degrees(raw["rot"]), abs=1e-9)
+
+
+def test_scene_transforms_and_map_say_where_the_formation_is(viewed):
+    """In the mission, the scene's actual structure is the formation state's ξ; the transforms
+    world → formation → uav<i> compose back to each vehicle; the map positions are the same
+    places on the PX4 SITL home's map."""
+    states = viewed["mlcs/formation/state"]
+    checked = 0
+    for (t, scene), (t_tf, tfs), (_, fix1) in zip(viewed["/scene"], viewed["/tf"], viewed["/location/uav1"]):
+        assert t == t_tf
+        entity = {e.id: e for e in scene.entities}["formation"]
+        spheres = np.array([[s.pose.position.x, s.pose.position.y, s.pose.position.z] for s in entity.spheres])
+        assert [x.text for x in entity.texts] == ["uav1", "uav2", "uav3"]
+        frames = {f.child_frame_id: f for f in tfs.transforms}
+        assert {f.parent_frame_id for f in tfs.transforms} == {"world", "formation"}
+        f = frames["formation"]
+        r_f = Rotation.from_quat([f.rotation.x, f.rotation.y, f.rotation.z, f.rotation.w])
+        centre = np.array([f.translation.x, f.translation.y, f.translation.z])
+        for i in (1, 2, 3):                                            # the tree puts each vehicle where the sphere is
+            u = frames[f"uav{i}"].translation
+            np.testing.assert_allclose(centre + r_f.apply([u.x, u.y, u.z]), spheres[i - 1], atol=1e-9)
+        lat, lon, alt = ned_to_geodetic(*enu_to_ned(*spheres[0]), *SITL_HOME)
+        assert (fix1.latitude, fix1.longitude, fix1.altitude) == pytest.approx((lat, lon, alt), abs=1e-9)
+        assert fix1.frame_id == "uav1"
+        prior = [(ts, s) for ts, s in states if ts < t]                # drawn before this tick's formation
+        if entity.lines and prior and t - prior[-1][0] < 0.1e9:
+            state = prior[-1][1]
+            xi = np.array([[p.x, p.y, p.z] for p in entity.lines[1].points])
+            np.testing.assert_allclose(xi, np.reshape(state["xi"], (3, 3)), atol=1e-12)
+            xi_d = np.array([[p.x, p.y, p.z] for p in entity.lines[0].points])
+            np.testing.assert_allclose(xi_d, np.reshape(state["xi_d"], (3, 3)), atol=1e-12)
+            np.testing.assert_allclose(spheres, xi, atol=0.05)          # the truth, a few mm from ξ in ideal sim
+            checked += 1
+    assert checked > 150                                              # ~20 s of mission at 10 Hz
+    paths = [e for _, s in viewed["/scene"] for e in s.entities if e.id == "desired_path"]
+    assert len(paths) >= 10 and len(paths[0].lines[0].points) == 400   # every 5 s, the whole mission

@@ -22,9 +22,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from pymavlink import mavutil
+from scipy.spatial.transform import Rotation
 from pymavlink.dialects.v20 import common as mav
 
+from bridge.frames import FleetFrame
 from bridge.px4 import Mode
+from foxglove_client import FoxgloveClient, Watcher
 from ground_station.run_log import read_timeseries
 from sitl_fleet import MavClient
 
@@ -90,13 +93,26 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     keys: set[str] = set()
     reader = threading.Thread(target=_keys_of_json_lines, args=(monitor.stdout, keys), daemon=True)
     reader.start()                      # read as it comes: a full pipe would make the monitor drop lines
+    view_port, live_port = free_tcp_port(), free_tcp_port()
+    view = subprocess.Popen([sys.executable, "-m", "ground_station.view_cli", "--connect",
+                             f"tcp/127.0.0.1:{fleet3.zenoh_port}", "--foxglove", f"127.0.0.1:{view_port}",
+                             "--mission", "circle-yaw", "--duration", "150"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    viewer = Watcher(f"ws://127.0.0.1:{view_port}", ["/scene", "/tf", "/errors", "/log", "/location/*",
+                                                     "mlcs/uav/1/state", "mlcs/uav/1/health"], 200)
+    live = Watcher(f"ws://127.0.0.1:{live_port}", ["/scene", "/tf", "/location/uav2"], 200)
+    viewer.start()
+    live.start()
     try:
-        r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40"),
+        r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40",
+                                   "--foxglove", f"127.0.0.1:{live_port}"),
                            capture_output=True, text=True, timeout=200)
     finally:
         monitor.send_signal(signal.SIGTERM)
         monitor.wait(timeout=20)
         reader.join(timeout=10)
+        view.send_signal(signal.SIGTERM)
+        view.wait(timeout=20)
     print(r.stdout)
     assert r.returncode == 0, r.stdout + r.stderr
     folder = run_folder(tmp_path)
@@ -122,6 +138,8 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     assert {"mlcs/uav/1/state", "mlcs/uav/2/state", "mlcs/uav/3/state", "mlcs/formation/error",
             "mlcs/sim/1/truth", "mlcs/sim/2/truth", "mlcs/sim/3/truth"} <= keys, keys
     _check_flight_mcap(folder, len(series.t))
+    _check_live_view(viewer.stop(), "mlcs view", view.stderr.read())
+    _check_live_view(live.stop(), "mlcs fly --foxglove")
     states = gcs_states(fleet3)
     assert all(not s.get("armed", True) for s in states.values()), states
 
@@ -143,6 +161,45 @@ def _check_flight_mcap(folder: Path, ticks: int) -> None:
         assert counts[f"mlcs/sim/{i}/truth"] > ticks
         assert counts[f"mlcs/uav/{i}/health"] > 0 and counts[f"mlcs/uav/{i}/setpoint"] > ticks
     assert counts["/scene"] > 0 and counts["/tf"] == counts["/scene"] and counts["/log"] == counts["mlcs/events"]
+
+
+def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None:
+    """What a Foxglove app connected during the flight got (issue 12): the advertised viewing
+    channels with Foxglove's schemas, and a scene whose vehicles are where their states say."""
+    ads = {t: c["schemaName"] for t, c in client.by_topic().items()}
+    assert {"/scene": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms", "/log": "foxglove.Log",
+            "/errors": "mlcs.FormationErrors/1", **{f"/location/uav{i}": "foxglove.LocationFix" for i in (1, 2, 3)}
+            }.items() <= ads.items(), (who, ads, stderr)
+    got = client.received
+    print(who, {k: len(v) for k, v in got.items()})
+    assert len(got.get("/scene", [])) > 50 and len(got.get("/tf", [])) > 50, (who, {k: len(v) for k, v in got.items()})
+    tfs = [(t, {f.child_frame_id: f for f in m.transforms}) for t, m in got["/tf"]]
+    for _, frames in tfs:
+        assert frames["uav1"].parent_frame_id == "formation" and frames["formation"].parent_frame_id == "world"
+    fixes = got["/location/uav2" if "/location/uav2" in got else "/location/uav1"]
+    assert len(fixes) > 50 and all(abs(m.latitude - 47.3977) < 0.01 and abs(m.longitude - 8.5456) < 0.01
+                                   for _, m in fixes), fixes[-1]
+    if "mlcs/uav/1/state" not in got:
+        return
+    # mlcs view: uav1's place in the tree (world -> formation -> uav1) is one of the states it just relayed
+    states = [(t, np.array(m["position"])) for t, m in got["mlcs/uav/1/state"]]
+    origin = next(m["fleet_origin"] for _, m in got["mlcs/uav/1/health"] if m.get("fleet_origin"))
+    frame = FleetFrame(*origin)
+    matched = 0
+    for (t, frames), (_, fix) in zip(tfs, got["/location/uav1"]):
+        f, u = frames["formation"], frames["uav1"].translation
+        r_f = Rotation.from_quat([f.rotation.x, f.rotation.y, f.rotation.z, f.rotation.w])
+        p = np.array([f.translation.x, f.translation.y, f.translation.z]) + r_f.apply([u.x, u.y, u.z])
+        recent = [q for ts, q in states if ts <= t + 5e7][-20:]
+        if recent:
+            assert min(np.linalg.norm(q - p) for q in recent) < 1e-6, (who, p, recent[-1])
+            assert np.linalg.norm(np.array(frame.geodetic_to_enu(fix.latitude, fix.longitude, fix.altitude)) - p) < 1e-3
+            matched += 1
+    assert matched > 50, matched
+    print(f"{who}: {matched} transforms matched the states relayed")
+    errors = [m for _, m in got["/errors"]]
+    assert len(errors) > 500 and max(abs(m["x_F_mm"]) for m in errors if m["t"] > 15.0) < 250.0
+    assert any("mission" in m.name for _, m in got["/log"]), [m.name for _, m in got["/log"]]
 
 
 @pytest.mark.timeout(120)

@@ -13,13 +13,14 @@ from typing import NoReturn
 
 from bridge.frames import ned_to_enu, ned_to_geodetic, yaw_ned_to_enu
 from bridge import link_impairment, signing_key
+from bridge.px4 import SITL_HOME
 from .commander import Home
 from .params import ParamError
 from .turbulence import LEVELS
 from .runner import VehicleConfig, VehicleProcess, log
 from .sensors import PRESETS
 
-DEFAULT_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home
+DEFAULT_HOME = SITL_HOME
 DEFAULT_SPACING_M = 3.0
 
 
