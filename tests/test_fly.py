@@ -28,8 +28,10 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.frames import FleetFrame
 from bridge.px4 import Mode
 from foxglove_client import FoxgloveClient, Watcher
+from ground_station import foxglove_layout
 from ground_station.run_log import read_timeseries
 from sitl_fleet import MavClient
+from zenoh_helpers import ROOT
 
 SPEED = 5.0
 
@@ -170,6 +172,7 @@ def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None
     assert {"/scene": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms", "/log": "foxglove.Log",
             "/errors": "mlcs.FormationErrors/1", **{f"/location/uav{i}": "foxglove.LocationFix" for i in (1, 2, 3)}
             }.items() <= ads.items(), (who, ads, stderr)
+    assert foxglove_layout.topics(json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())) <= set(ads)
     got = client.received
     print(who, {k: len(v) for k, v in got.items()})
     assert len(got.get("/scene", [])) > 50 and len(got.get("/tf", [])) > 50, (who, {k: len(v) for k, v in got.items()})

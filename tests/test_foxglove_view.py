@@ -14,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from foxglove_client import Watcher
+from ground_station import foxglove_layout
 from ground_station.foxglove_view import parse_address
 from ground_station.sim_cli import main as sim_main
 from sitl_fleet import die_with_tests, free_tcp_port
@@ -31,6 +32,16 @@ def zenoh_router():
     session, endpoint = open_router()
     yield session, endpoint
     session.close()
+
+
+def test_the_shipped_layout_is_the_generated_one():
+    """docs/foxglove-layout.json is what foxglove_layout builds (regenerate: python -m
+    ground_station.foxglove_layout docs/foxglove-layout.json); its panels name our topics."""
+    shipped = (ROOT / "docs" / "foxglove-layout.json").read_text(encoding="utf-8")
+    assert shipped == foxglove_layout.layout_json()
+    doc = json.loads(shipped)
+    assert {k.split("!")[0] for k in doc["configById"]} == {"3D", "Map", "Plot", "RosOut"}
+    assert foxglove_layout.topics(doc) == {"/scene", "/errors", "/location/uav1"}
 
 
 @pytest.mark.parametrize("text, address", [("8765", ("127.0.0.1", 8765)), ("0.0.0.0:9000", ("0.0.0.0", 9000)),
