@@ -39,6 +39,7 @@ from typing import Any, Callable
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
+from bridge.resolution import METRES, RADIANS, rounded  # noqa: E402
 from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
@@ -267,8 +268,8 @@ class TelemetryBridge:
             return
         local = (float(m.x), float(m.y), float(m.z))
         st = tm.State(sysid=v.sysid, t=m.time_boot_ms / 1000.0,
-                      position=FleetFrame.to_fleet_enu(local, v.offset),
-                      velocity=ned_to_enu(m.vx, m.vy, m.vz), attitude=v.attitude,
+                      position=rounded(FleetFrame.to_fleet_enu(local, v.offset), METRES),
+                      velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=rounded(v.attitude, RADIANS),
                       local_ned=local, received=wall)
         v.state = st
         out.append((tm.uav_state(v.sysid), st))

@@ -28,13 +28,14 @@ import msgspec
 import numpy as np
 from foxglove import channels as fch
 from foxglove import messages as fm
-from scipy.spatial.transform import Rotation
 
 from bridge import telemetry as tm
 from bridge.frames import enu_to_ned, ned_to_geodetic
+from ground_station.formation.kinematics import rotation_matrix
 from ground_station.planner.trajectory import VARIABLES
 
-TRAIL_S = 20.0              # the centroid's path shown behind the formation
+TRAIL_S = 20.0              # the centroid's path shown behind the formation,
+TRAIL_STEP_S = 0.25         # a point every 0.25 s (80 points: what keeps a scene small)
 PATH_REPEAT_S = 5.0
 FORMATION_FRESH_S = 1.0     # structure lines are drawn while formation states keep coming
 VEHICLE_SIZE_M = 0.35
@@ -113,18 +114,34 @@ def _pt(p) -> fm.Point3:
     return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
-def _quat(r: Rotation) -> fm.Quaternion:
-    x, y, z, w = r.as_quat()
-    return fm.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+Quat = tuple[float, float, float, float]      # (x, y, z, w), Foxglove's order
+_IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+
+
+def _q(x: Quat) -> fm.Quaternion:
+    return fm.Quaternion(x=x[0], y=x[1], z=x[2], w=x[3])
+
+
+def _zyx(phi: float, theta: float, psi: float) -> Quat:
+    """The quaternion of R = Rz(ψ)·Ry(θ)·Rx(φ), the kinematics' rotation_matrix (closed form: a
+    scipy Rotation per vehicle per scene cost the recording more than all its messages)."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
+def _times(a: Quat, b: Quat) -> Quat:
+    """a·b (Hamilton product)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
 
 
 def _stamp(ns: int) -> fm.Timestamp:
     return fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
-
-
-def _euler(q) -> Rotation:
-    """R = Rz(ψ)·Ry(θ)·Rx(φ) of q = [.., φ, θ, ψ, ..] (the kinematics' rotation_matrix)."""
-    return Rotation.from_euler("ZYX", [q[5], q[4], q[3]])
 
 
 class FormationView:
@@ -165,9 +182,6 @@ class FormationView:
                     self._origin = tuple(msg.fleet_origin)
             elif isinstance(msg, tm.FormationState):
                 self._formation, self._formation_ns = msg, ns
-                self._trail.append((ns, *msg.q[:3]))
-                while self._trail and self._trail[0][0] < ns - TRAIL_S * 1e9:
-                    self._trail.popleft()
             elif isinstance(msg, tm.FormationError):
                 self._sysids = list(msg.sysids)
                 self._errors.log(msgspec.json.encode(formation_errors(msg)), log_time=ns)
@@ -197,6 +211,10 @@ class FormationView:
                 yaws = [0.0] * len(sysids)
             else:
                 return
+            if form is not None and (not self._trail or ns - self._trail[-1][0] >= TRAIL_STEP_S * 1e9 - 1):
+                self._trail.append((ns, *form.q[:3]))
+            while self._trail and self._trail[0][0] < ns - TRAIL_S * 1e9:
+                self._trail.popleft()
             entities = [self._vehicle_entity(ns, sysids, positions, form)]
             if self._desired_path is not None and (self._path_ns is None or ns - self._path_ns >= PATH_REPEAT_S * 1e9):
                 self._path_ns = ns
@@ -225,10 +243,10 @@ class FormationView:
                                       points=[_pt(p[1:]) for p in self._trail])]
         return fm.SceneEntity(
             timestamp=_stamp(ns), frame_id="world", id="formation",
-            spheres=[fm.SpherePrimitive(pose=fm.Pose(position=_vec(p), orientation=_quat(Rotation.identity())),
+            spheres=[fm.SpherePrimitive(pose=fm.Pose(position=_vec(p), orientation=_IDENTITY),
                                         size=size, color=_ACTUAL) for p in positions],
             texts=[fm.TextPrimitive(pose=fm.Pose(position=_vec(p + (0.0, 0.0, 0.4)),
-                                                 orientation=_quat(Rotation.identity())),
+                                                 orientation=_IDENTITY),
                                     billboard=True, font_size=14.0, scale_invariant=True,
                                     color=_ACTUAL, text=f"uav{s}") for s, p in zip(sysids, positions)],
             lines=lines)
@@ -237,15 +255,16 @@ class FormationView:
     def _transforms(ns: int, sysids: list[int], positions: np.ndarray, yaws: list[float],
                     form: tm.FormationState | None) -> list[fm.FrameTransform]:
         centre = np.asarray(form.q[:3]) if form is not None else positions.mean(axis=0)
-        r_f = _euler(form.q) if form is not None else Rotation.identity()
+        r_f = _zyx(*form.q[3:6]) if form is not None else (0.0, 0.0, 0.0, 1.0)
+        to_formation = rotation_matrix(form.q).T if form is not None else np.eye(3)
+        inv = (-r_f[0], -r_f[1], -r_f[2], r_f[3])
         out = [fm.FrameTransform(timestamp=_stamp(ns), parent_frame_id="world", child_frame_id="formation",
-                                 translation=_vec(centre), rotation=_quat(r_f))]
-        inv = r_f.inv()
+                                 translation=_vec(centre), rotation=_q(r_f))]
         for s, p, yaw in zip(sysids, positions, yaws):
             out.append(fm.FrameTransform(
                 timestamp=_stamp(ns), parent_frame_id="formation", child_frame_id=f"uav{s}",
-                translation=_vec(inv.apply(p - centre)),
-                rotation=_quat(inv * Rotation.from_euler("z", yaw))))
+                translation=_vec(to_formation @ (p - centre)),
+                rotation=_q(_times(inv, (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))))))
         return out
 
     def _location(self, sysid: int) -> fch.LocationFixChannel:

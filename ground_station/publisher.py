@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from bridge.resolution import METRES, RADIANS, rounded
 from bridge import telemetry
 from ground_station.fleet import Target
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
@@ -58,8 +59,9 @@ def event_messages(event: FlightEvent) -> list[tuple[str, telemetry.Event]]:
 def setpoint_messages(t: float, sysids: Sequence[int], targets: Sequence[Target]
                       ) -> list[tuple[str, telemetry.SetpointMsg]]:
     return [(telemetry.uav_setpoint(sysid), telemetry.SetpointMsg(
-        sysid=sysid, t=t, position=list(tg.position), velocity=list(tg.velocity),
-        acceleration=list(tg.acceleration) if tg.acceleration is not None else None, yaw=tg.yaw))
+        sysid=sysid, t=t, position=list(rounded(tg.position, METRES)), velocity=list(rounded(tg.velocity, METRES)),
+        acceleration=list(rounded(tg.acceleration, METRES)) if tg.acceleration is not None else None,
+        yaw=round(tg.yaw, RADIANS)))
         for sysid, tg in zip(sysids, targets)]
 
 

@@ -68,8 +68,9 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
             continue
         compared += 1
         if m.get_type() == "LOCAL_POSITION_NED":
-            assert np.float32(ned_to_enu(m.x, m.y, m.z)).tolist() == np.float32(s.local_position).tolist()
-            assert np.float32(ned_to_enu(m.vx, m.vy, m.vz)).tolist() == np.float32(s.velocity).tolist()
+            # the same state: float32 on MAVLink, rounded to 1 µm in the truth (bridge.resolution)
+            np.testing.assert_allclose(ned_to_enu(m.x, m.y, m.z), s.local_position, rtol=1.2e-7, atol=5e-7)
+            np.testing.assert_allclose(ned_to_enu(m.vx, m.vy, m.vz), s.velocity, rtol=1.2e-7, atol=5e-7)
             moving += s.velocity[2] > 0.2
         else:
             assert (m.roll, m.pitch, m.yaw) == pytest.approx(attitude_enu_to_ned(*s.attitude), abs=1e-6)

@@ -18,6 +18,7 @@ from collections import deque
 
 import zenoh
 
+from bridge.resolution import METRES, RAD_PER_S_MOTOR, RADIANS, rounded
 from bridge import telemetry as tm
 from .model import State
 
@@ -66,9 +67,10 @@ class TruthPublisher:
 
     def message(self, t: float, wall: float, s: State, wind: Vec3) -> tm.Truth:
         """The mlcs.Truth payload of one sample (the model's state is already ENU/FLU)."""
-        return tm.Truth(sysid=self.sysid, t=t, wall=wall, origin=self.origin, local_position=(s.x, s.y, s.z),
-                        velocity=(s.vx, s.vy, s.vz), attitude=(s.phi, s.theta, s.psi),
-                        body_rates=(s.p, s.q, s.r), wind=tuple(wind), motor_speeds=(s.w1, s.w2, s.w3, s.w4))
+        return tm.Truth(sysid=self.sysid, t=t, wall=wall, origin=self.origin,
+                        local_position=rounded((s.x, s.y, s.z), METRES), velocity=rounded((s.vx, s.vy, s.vz), METRES),
+                        attitude=rounded((s.phi, s.theta, s.psi), RADIANS), body_rates=rounded((s.p, s.q, s.r), METRES),
+                        wind=rounded(wind, METRES), motor_speeds=rounded((s.w1, s.w2, s.w3, s.w4), RAD_PER_S_MOTOR))
 
     def _open(self) -> zenoh.Session | None:
         """A client session, retried until a router answers or close() is called."""
