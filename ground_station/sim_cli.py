@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import Mission, MissionError, load_mission, shipped_missions
@@ -100,34 +102,54 @@ def _parse_wind(text: str | None) -> tuple[float, float]:
 
 
 class _Progress(FlightObserver):
-    """A one-line \\r progress line on stderr when it is a terminal: phase, flight and mission
-    time, the speed against the wall clock."""
+    """A one-line \\r progress bar on stderr when it is a terminal (nothing otherwise): phase,
+    flight and mission time, the peak formation position error after T0 so far (on the truth
+    where the simulation knows it), the speed against the wall clock."""
 
     def __init__(self, mission: Mission, enabled: bool) -> None:
         self.enabled = enabled
         self.duration = mission.duration_s
+        self.transient = mission.transient_s
         self.wall0 = self._last = time.perf_counter()
         self.mission_start: float | None = None
+        self.peak_m: float | None = None
+        self.phase, self.t = "start", 0.0
 
     def on_event(self, event) -> None:
         if event.kind == "phase" and event.phase == "mission":
             self.mission_start = event.t
 
+    def on_mission_tick(self, tick) -> None:
+        if not self.enabled or tick.t < self.transient:
+            return
+        q = tick.q_true if tick.q_true is not None else tick.q
+        err = float(np.max(np.abs(tick.q_d[:3] - q[:3])))
+        self.peak_m = err if self.peak_m is None else max(self.peak_m, err)
+
     def on_tick(self, phase: str, t: float) -> None:
+        self.phase, self.t = phase, t
         now = time.perf_counter()
         if not self.enabled or now - self._last < 0.1:
             return
         self._last = now
+        self._draw(now)
+
+    def _draw(self, now: float) -> None:
+        phase, t = self.phase, self.t
         mt = 0.0 if self.mission_start is None else min(self.duration, t - self.mission_start)
         width = 30
         done = int(width * mt / self.duration) if self.duration > 0 else width
         wall = now - self.wall0
+        peak = "   —   " if self.peak_m is None else f"{1000 * self.peak_m:7.2f}"
         sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {phase:<10} flight {t:7.1f} s  "
-                         f"mission {mt:6.1f} / {self.duration:g} s  {t / wall:5.1f}× real time")
+                         f"mission {mt:6.1f} / {self.duration:g} s  peak x/y/z error {peak} mm  "
+                         f"{t / wall:5.1f}× real time")
         sys.stderr.flush()
 
     def done(self) -> None:
+        """The bar as the run ended (its last redraw may be up to 0.1 s of wall time old)."""
         if self.enabled:
+            self._draw(time.perf_counter())
             sys.stderr.write("\n")
             sys.stderr.flush()
 
