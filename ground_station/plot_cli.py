@@ -1,4 +1,4 @@
-"""`mlcs plot RUN_DIR | FILE.mcap`: redraw a run's figures from its time series and report.json,
+"""`mlcs plot RUN_DIR | FILE.mcap [--scene [T]]`: redraw a run's figures from its time series and report.json,
 or from a recording's mlcs/formation/state channel (a run folder's flight.mcap, `mlcs record`).
 
 For a run folder copied from elsewhere, or one whose figures were deleted: the report's
@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from bridge import telemetry as tm
 from ground_station.figures import write_figures
 from ground_station.run_log import FormationSeries, read_timeseries
+from ground_station.scene_figure import render_scene
 
 
 def series_from_mcap(path: Path) -> FormationSeries:
@@ -51,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_dir", type=Path, nargs="?", default=Path("runs/latest"),
                    help="run folder or .mcap file (default runs/latest)")
     p.add_argument("--out", type=Path, default=None, help="where the figures go (default beside the run)")
+    p.add_argument("--scene", type=float, nargs="?", const=-1.0, default=None, metavar="T",
+                   help="also draw the recording's Foxglove scene and errors at mission time T "
+                        "(alone: mid-mission) as scene.png; a run folder uses its flight.mcap")
     a = p.parse_args(argv)
     source = a.run_dir.resolve()
     try:
@@ -66,6 +70,13 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     figs = write_figures(out, series, float(report.get("transient_s", 0.0)), report.get("paper", {}),
                          title=f"{report.get('mission', folder.name)}: 3-D path")
+    if a.scene is not None:
+        mcap = source if source.is_file() else source / "flight.mcap"
+        try:
+            figs.append(render_scene(mcap, out / "scene.png", None if a.scene < 0 else a.scene))
+        except (OSError, ValueError) as e:
+            print(f"mlcs plot: --scene: {e}", file=sys.stderr)
+            return 1
     for f in figs:
         print(f)
     return 0

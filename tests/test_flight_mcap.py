@@ -175,3 +175,19 @@ def test_scene_transforms_and_map_say_where_the_formation_is(viewed):
     assert checked > 150                                              # ~20 s of mission at 10 Hz
     paths = [e for _, s in viewed["/scene"] for e in s.entities if e.id == "desired_path"]
     assert len(paths) >= 10 and len(paths[0].lines[0].points) == 400   # every 5 s, the whole mission
+
+
+def test_mlcs_plot_draws_the_scene_at_a_mission_time(run, tmp_path):
+    """`mlcs plot FILE --scene T`: the recording's /scene at mission time T (nearest of 10 Hz)
+    with the /errors up to it, as a PNG; a recording without a formation scene is refused."""
+    folder, _, _ = run
+    from ground_station.plot_cli import main as plot_main
+    from ground_station.scene_figure import _at
+    entity, path, errors, t = _at(folder / "flight.mcap", 12.0)
+    assert abs(t - 12.0) <= 0.05 and len(entity.spheres) == 3 and len(path.lines[0].points) == 400
+    assert errors[-1]["t"] <= t + 1e-6 and len(errors) == pytest.approx(50 * t, abs=3)
+    assert plot_main([str(folder), "--scene", "12", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "scene.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    empty = tmp_path / "empty"
+    assert sim_main(["circle-yaw", "--duration", "2", "--no-land", "--quiet", "--no-mcap", "--out", str(empty)]) == 0
+    assert plot_main([str(empty), "--scene"]) == 1                     # no flight.mcap there
