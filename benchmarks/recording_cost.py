@@ -52,8 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, k, ended, c, rate, mb in rows:
         print(f"| {name} | {k} | {ended} | {c:.1f} | {rate:.1f} | {mb:.1f} |")
     with_, without = statistics.median(cpu["recording"]), statistics.median(cpu["not recording"])
+    pairs = [r - n for r, n in zip(cpu["recording"], cpu["not recording"])]   # each flight beside the next
     print(f"\nmedian CPU: {with_:.1f} % recording, {without:.1f} % not: recording costs {with_ - without:+.1f} % "
           f"of a core at x{a.speed_factor:g} (target < 2 %)")
+    print(f"pair by pair: {', '.join(f'{d:+.1f}' for d in pairs)} % (mean {statistics.mean(pairs):+.1f} %); "
+          f"identical flights differ by about a point")
     return 0
 
 

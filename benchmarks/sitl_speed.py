@@ -188,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--truth", choices=("off", "retry", "router"), default="off",
                     help="the vehicles' ground-truth publisher: off, on without a router, on with one")
     a = ap.parse_args(argv)
+    print("running one vehicle in-process ...", file=sys.stderr, flush=True)
     steps, rtf = in_process_rate(10.0 if a.quick else 30.0)
     print(f"in-process, one vehicle (model + firmware + controller, 200 Hz physics): "
           f"{steps:,.0f} steps/s = {rtf:.0f}x real time (target >= 50x)\n")
@@ -202,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     for count in (int(n) for n in a.counts.split(",")):
         base = None
         for k in speeds:
+            print(f"running {count} mlcs sitl at x{k} for {track_s:g} s of vehicle time ...", file=sys.stderr, flush=True)
             reached, rms, hz = fly(count, float(k), track_s, a.truth)
             base = rms if base is None else base
             got = "—" if hz is None else f"{hz:.1f} Hz"

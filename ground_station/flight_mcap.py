@@ -7,7 +7,8 @@ factor):
   (`mlcs/events`, `mlcs/uav/<id>/setpoint`, `mlcs/formation/state`, `mlcs/formation/error`,
   built as `publisher` builds them); in `mlcs fly` everything the process puts on zenoh and the
   truth it hears, through `record_sample` as a `telemetry.Publishers` tap (no subscriber: at
-  x5 one cost the ground station 17 % of a core and its setpoint rate);
+  x5 one cost the ground station 17 % of a core and its setpoint rate), queued and written in
+  batches at the scene's rate;
 - the Foxglove viewing channels of `foxglove_view.FormationView` (scene, transforms, map
   positions, named errors, log), fed with the same messages; the scene at SCENE_RATE_HZ.
 `live=(host, port)` also serves all of it over the Foxglove WebSocket protocol while it flies
@@ -19,10 +20,12 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import foxglove
+from foxglove.mcap import MCAPWriteOptions
 import msgspec
 import numpy as np
 
@@ -36,6 +39,9 @@ from ground_station.publisher import event_messages, setpoint_messages, tick_mes
 
 SCENE_RATE_HZ = 10.0
 PATH_POINTS = 400           # the mission's desired path, sampled
+_WRITE_OPTIONS = MCAPWriteOptions(compression_threads=0)   # zstd's worker threads cost more than they save here
+MAX_PENDING = 2000
+_NEWEST_ONLY = (tm.State, tm.Health, tm.FormationState)     # the view needs only the latest of each key
 
 
 class JsonChannels:
@@ -70,8 +76,8 @@ class FlightMcap(FlightObserver):
         self._own = own_messages                          # build the flight's messages (False: tapped)
         self._base_ns = int((time.time() if start_wall is None else start_wall) * 1e9)
         self._ctx = foxglove.Context()
-        self._writer = None if self.path is None else foxglove.open_mcap(self.path, allow_overwrite=True,
-                                                                          context=self._ctx)
+        self._writer = None if self.path is None else foxglove.open_mcap(
+            self.path, allow_overwrite=True, writer_options=_WRITE_OPTIONS, context=self._ctx)
         self.server = None if live is None else serve(self._ctx, *live)
         self._lock = threading.Lock()                    # zenoh's threads and the flight's
         self._json = JsonChannels(self._ctx)
@@ -79,6 +85,9 @@ class FlightMcap(FlightObserver):
         path_t = np.linspace(0.0, mission.duration_s, PATH_POINTS)
         self.view = FormationView(self._ctx, mission.desired_many(path_t)[0][:, :3], origin)
         self._positions = positions
+        self._pending: deque[tuple[str, bytes, str, float]] = deque()   # tapped, not yet written
+        self._classes: dict[str, type | None] = {}       # encoding -> our schema
+        self._latest: dict[str, tuple[type, bytes, int]] = {}   # the view reads only the newest of these
         self._t = 0.0                                     # flight time of the current tick
         self._next_scene = 0.0
         self.errors = 0
@@ -89,30 +98,52 @@ class FlightMcap(FlightObserver):
 
     # ----- our schemas, as JSON ---------------------------------------------------------------------
     def _record(self, key: str, msg: tm._Msg, t: float) -> None:
-        self._write(key, type(msg), tm.encode(msg)[0], t, msg)
-
-    def _write(self, key: str, cls: type, payload: bytes, t: float, msg: tm._Msg | None = None) -> None:
+        """One of the flight's own messages (`mlcs sim`), written and viewed at once."""
         with self._lock:
             if self.closed:
                 return
             try:
                 ns = self._ns(t)
-                self._json.log(key, cls, payload, ns)
-                if msg is None and viewed(key):
-                    msg = tm.decode(payload, tm.encoding_of(cls))
-                if msg is not None:
-                    self.view.observe(msg, ns)
+                self._json.log(key, type(msg), tm.encode(msg)[0], ns)
+                self.view.observe(msg, ns)
             except Exception as e:  # noqa: BLE001 - recording must never stop a flight
-                self.errors += 1
-                if self.errors == 1:
-                    print(f"mlcs: flight.mcap: cannot record {key}: {e!r}", file=sys.stderr)
+                self._failed(f"cannot record {key}", e)
 
     def record_sample(self, key: str, payload: bytes, encoding: str, t: float) -> None:
         """A zenoh sample the flight did not make itself (`mlcs fly`: the bridge's state and
-        health, the vehicles' truth) as it came, at flight time t; unknown schemas are skipped."""
-        cls = tm.SCHEMAS.get(tm.schema_of(encoding))
-        if cls is not None:
-            self._write(key, cls, payload, t)
+        health, the vehicles' truth) as it came, at flight time t; unknown schemas are skipped.
+        Any thread: queued, and written in a batch on the flight's next tick (one lock and no
+        decoding per sample: what keeps recording under 2 % of a core)."""
+        self._pending.append((key, payload, encoding, t))
+        if len(self._pending) >= MAX_PENDING:            # no ticks for a while (the safe state)
+            self._drain()
+
+    def _drain(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            pending, classes, latest, log = self._pending, self._classes, self._latest, self._json.log
+            while pending:
+                key, payload, encoding, t = pending.popleft()
+                cls = classes.get(encoding, ...)
+                if cls is ...:
+                    cls = classes[encoding] = tm.SCHEMAS.get(tm.schema_of(encoding))
+                if cls is None:
+                    continue
+                try:
+                    ns = self._ns(t)
+                    log(key, cls, payload, ns)
+                    if cls in _NEWEST_ONLY:
+                        latest[key] = (cls, payload, ns)
+                    elif viewed(key):
+                        self.view.observe(tm.decode(payload, encoding), ns)
+                except Exception as e:  # noqa: BLE001 - recording must never stop a flight
+                    self._failed(f"cannot record {key}", e)
+
+    def _failed(self, what: str, e: Exception) -> None:
+        self.errors += 1
+        if self.errors == 1:
+            print(f"mlcs: flight.mcap: {what}: {e!r}", file=sys.stderr)
 
     # ----- the flight -------------------------------------------------------------------------------
     def on_tick(self, phase: str, t: float) -> None:
@@ -120,9 +151,16 @@ class FlightMcap(FlightObserver):
         if t + 1e-9 < self._next_scene:
             return
         self._next_scene = t + 1.0 / SCENE_RATE_HZ
+        self._drain()                                    # the tapped samples, a batch at the scene's rate
         with self._lock:
             if self.closed:
                 return
+            for key, (cls, payload, ns) in self._latest.items():   # decoded at the scene's rate only
+                try:
+                    self.view.observe(tm.decode(payload, tm.encoding_of(cls)), ns)
+                except Exception as e:  # noqa: BLE001
+                    self._failed(f"cannot view {key}", e)
+            self._latest.clear()
             try:
                 if self._positions is not None:
                     sysids, where = self._positions
@@ -131,9 +169,7 @@ class FlightMcap(FlightObserver):
                         self.view.set_positions(sysids, p)
                 self.view.emit(self._ns(t))
             except Exception as e:  # noqa: BLE001
-                self.errors += 1
-                if self.errors == 1:
-                    print(f"mlcs: flight.mcap: cannot draw the scene: {e!r}", file=sys.stderr)
+                self._failed("cannot draw the scene", e)
 
     def on_event(self, event: FlightEvent) -> None:
         for key, msg in event_messages(event) if self._own else ():
@@ -148,6 +184,7 @@ class FlightMcap(FlightObserver):
             self._record(key, msg, self._t)
 
     def close(self) -> None:
+        self._drain()
         with self._lock:
             if self.closed:
                 return

@@ -191,3 +191,11 @@ def test_mlcs_plot_draws_the_scene_at_a_mission_time(run, tmp_path):
     empty = tmp_path / "empty"
     assert sim_main(["circle-yaw", "--duration", "2", "--no-land", "--quiet", "--no-mcap", "--out", str(empty)]) == 0
     assert plot_main([str(empty), "--scene"]) == 1                     # no flight.mcap there
+
+
+def test_the_whole_circle_yaw_stays_under_20_mb(tmp_path):
+    """Issue 12's size bound, on the longest shipped paper mission (200 s) from mlcs sim; mlcs fly's
+    (states, health and truth too) is measured by benchmarks.recording_cost and make demo."""
+    assert sim_main(["circle-yaw", "--quiet", "--out", str(tmp_path)]) == 0
+    size = (tmp_path / "flight.mcap").stat().st_size
+    assert 2e6 < size < 20e6, size
