@@ -145,11 +145,15 @@ class Watcher(threading.Thread):
         seen = sorted(self.client.by_topic()) if self.client is not None else None
         raise AssertionError(f"not advertised within {seconds} s: {topics}; advertised: {seen}; {self.error!r}")
 
+    def halt(self) -> None:
+        """Stop receiving and wait for the thread (also when the test fails before stop())."""
+        self._done.set()
+        self.join(timeout=10)
+
     def stop(self, after_s: float = 0.0) -> FoxgloveClient:
         """Stop (after `after_s` more of receiving) and return the client with what it got."""
         time.sleep(after_s)
-        self._done.set()
-        self.join(timeout=10)
+        self.halt()
         assert self.error is None, repr(self.error)
         assert self.client is not None
         return self.client

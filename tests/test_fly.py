@@ -115,6 +115,8 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
         reader.join(timeout=10)
         view.send_signal(signal.SIGTERM)
         view.wait(timeout=20)
+        viewer.halt()
+        live.halt()
     print(r.stdout)
     assert r.returncode == 0, r.stdout + r.stderr
     folder = run_folder(tmp_path)
@@ -188,13 +190,15 @@ def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None
     states = [(t, np.array(m["position"])) for t, m in got["mlcs/uav/1/state"]]
     origin = next(m["fleet_origin"] for _, m in got["mlcs/uav/1/health"] if m.get("fleet_origin"))
     frame = FleetFrame(*origin)
+    fixes_at = dict(got["/location/uav1"])            # by log time: fixes start once the origin is known
     matched = 0
-    for (t, frames), (_, fix) in zip(tfs, got["/location/uav1"]):
+    for t, frames in tfs:
+        fix = fixes_at.get(t)
         f, u = frames["formation"], frames["uav1"].translation
         r_f = Rotation.from_quat([f.rotation.x, f.rotation.y, f.rotation.z, f.rotation.w])
         p = np.array([f.translation.x, f.translation.y, f.translation.z]) + r_f.apply([u.x, u.y, u.z])
         recent = [q for ts, q in states if ts <= t + 5e7][-20:]
-        if recent:
+        if recent and fix is not None:
             assert min(np.linalg.norm(q - p) for q in recent) < 1e-6, (who, p, recent[-1])
             assert np.linalg.norm(np.array(frame.geodetic_to_enu(fix.latitude, fix.longitude, fix.altitude)) - p) < 1e-3
             matched += 1

@@ -5,6 +5,7 @@ folder's flight.mcap — is seen again by `mlcs monitor --json`, in order and at
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -89,13 +90,15 @@ def test_a_run_folders_flight_mcap_replays_its_zenoh_topics(router, tmp_path):
     folder = tmp_path / "run"
     assert sim_main(["positioning", "--duration", "16", "--quiet", "--out", str(folder)]) == 0
     series_t = np.load(folder / "timeseries.npz")["t"]
-    monitor = _monitor_lines(endpoint, 6.0)
+    monitor = _monitor_lines(endpoint, 30.0)
     time.sleep(1.5)
     t0 = time.monotonic()
     replay = _mlcs("replay", str(folder / "flight.mcap"), "--connect", endpoint, "--speed", "20")
     _, r_err = replay.communicate(timeout=60)
     took = time.monotonic() - t0
     assert replay.returncode == 0, r_err
+    time.sleep(1.0)                                   # the last samples reach the monitor
+    monitor.send_signal(signal.SIGTERM)               # which stops cleanly, with everything printed
     seen = _replayed(monitor, tm.FORMATION_STATE)
     np.testing.assert_allclose([s["data"]["t"] for s in seen], series_t)   # every mission tick, in order
     flight_s = (json.loads((folder / "report.json").read_text())["phases"][-1]["start_s"])
