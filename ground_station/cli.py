@@ -10,6 +10,7 @@ USAGE = """usage: mlcs COMMAND [options]
 commands:
   sitl      start PX4-compatible SITL vehicles (mlcs sitl --count 3)
   fly       fly a formation mission over MAVLink (mlcs fly circle-yaw --vehicle URL x3)
+  check     pre-flight audit: each vehicle's failsafe parameters and state (mlcs check circle-yaw --vehicle URL x3)
   sim       fly a mission in the in-process simulator (mlcs sim circle-yaw --out DIR)
   monitor   live table of every vehicle and the formation, from zenoh (--json for scripts)
   bridge    publish MAVLink vehicles' telemetry on zenoh (mlcs bridge udpin://0.0.0.0:14540)
@@ -32,6 +33,7 @@ commands:
 COMMANDS = {   # subcommand -> (module, function taking argv); imported only when used
     "sitl": ("vehicle_sitl.cli", "main"),
     "fly": ("ground_station.fly_cli", "main"),
+    "check": ("ground_station.preflight", "main"),
     "sim": ("ground_station.sim_cli", "main"),
     "monitor": ("ground_station.monitor", "main"),
     "bridge": ("bridge.bridge_cli", "main"),

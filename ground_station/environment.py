@@ -132,7 +132,7 @@ def check_separation(xi: ArrayLike, radius: float, t: float | None = None) -> tu
 def check_commanded(mission: CommandedFormation, dt: float = CHECK_STEP_S) -> tuple[float, tuple[int, int], float]:
     """Before flight: the separation of check_mission and the floor and fence (AirspaceError),
     from one sampling of the commanded positions; returns check_mission's closest approach."""
-    ts, pts = _commanded_positions(mission, dt)
+    ts, pts = commanded_positions(mission, dt)
     closest = _check_pairs(mission, ts, pts)
     _check_volume(mission, ts, pts)
     return closest
@@ -143,7 +143,7 @@ def check_mission(mission: CommandedFormation, dt: float = CHECK_STEP_S) -> tupl
     vehicles closer than mission.min_separation_m at any t in [0, duration_s], sampled every `dt`
     seconds (and at duration_s). Raises SeparationError naming the first such time and pair;
     otherwise returns the closest approach (distance m, pair, time s)."""
-    return _check_pairs(mission, *_commanded_positions(mission, dt))
+    return _check_pairs(mission, *commanded_positions(mission, dt))
 
 
 def _check_pairs(mission: CommandedFormation, ts: np.ndarray, pts: np.ndarray) -> tuple[float, tuple[int, int], float]:
@@ -177,7 +177,7 @@ def _check_volume(mission: CommandedFormation, ts: np.ndarray, pts: np.ndarray) 
             raise AirspaceError(what, i + 1, float(ts[k]), float(value[k, i]), float(limit))
 
 
-def _commanded_positions(mission: CommandedFormation, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def commanded_positions(mission: CommandedFormation, dt: float = CHECK_STEP_S) -> tuple[np.ndarray, np.ndarray]:
     """Sample times (every dt and at the end) and the commanded positions (N, n, 3) at them."""
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"sampling step dt must be finite and > 0, got {dt}")

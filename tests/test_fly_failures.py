@@ -37,7 +37,7 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     cmd = fly_cmd(fleet, tmp_path, "circle-yaw", "--duration", "12")
     cmd[cmd.index("--speed-factor") + 1] = str(LOSSY_SPEED)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=200)
-    assert r.returncode == 0, r.stdout[-3000:]
+    assert r.returncode == 0, r.stdout[-1000:] + r.stderr[-3000:]        # stderr: the events, and why
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     assert rep["ended"] == "completed" and rep["errors_source"] == "truth"
     assert all(rate > 47.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]

@@ -129,3 +129,19 @@ def test_a_replayed_sim_flight_is_seen_live(zenoh_router, tmp_path):
         drawn += 1
     assert drawn >= 10, drawn
     assert any(e.id == "desired_path" for _, s in client.received["/scene"] for e in s.entities)   # --mission
+
+
+def test_live_only_without_a_file(tmp_path):
+    """`mlcs fly --no-mcap --foxglove`: FlightMcap with no path serves the channels and writes nothing."""
+    from foxglove_client import FoxgloveClient
+    from ground_station.flight_mcap import FlightMcap
+    from ground_station.planner.mission import load_mission
+    rec = FlightMcap(None, load_mission("line-pitch"), own_messages=False, live=("127.0.0.1", 0))
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{rec.server.port}")
+        client.pump(5.0, until=lambda: {"/scene", "/tf", "/errors", "/log"} <= set(client.by_topic()))
+        assert {"/scene", "/tf", "/errors", "/log"} <= set(client.by_topic()), client.by_topic()
+        client.close()
+    finally:
+        rec.close()
+    assert rec.path is None and not list(tmp_path.iterdir())

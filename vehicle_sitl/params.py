@@ -44,6 +44,7 @@ def _defaults(sysid: int) -> dict[str, Param]:
         "GF_MAX_HOR_DIST": Param(100.0, f, 0.0, 10000.0),
         "GF_MAX_VER_DIST": Param(20.0, f, 0.0, 1000.0),
         "GF_ACTION": Param(1, i, 0, 5),
+        "COM_LOW_BAT_ACT": Param(0, i, 0, 3),           # kept and reported; the SITL battery never runs low
         "SYS_HAS_MAG": Param(1, i, 0, 2),
         "SYS_FAILURE_EN": Param(0, i, 0, 1),
     }

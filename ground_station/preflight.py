@@ -1,0 +1,228 @@
+"""`mlcs check [MISSION] [--vehicle URL …] [--force]`: the pre-flight audit (issue 10).
+
+Reads each vehicle's safety parameters (PX4's names) and state over its own MAVLink link, prints
+one table, and refuses (exit 2, the vehicle and the reason named) settings that would hurt a
+formation: an offboard-loss action other than hold or land (a vehicle that loses the ground
+station must not fly off on its own through the others), a geofence that would act inside the
+mission's airspace, a take-off altitude below the mission's floor, no position estimate.
+`--force` prints the same and exits 0. Everything else is shown as a note. Without MISSION the
+mission-dependent checks are skipped. Exit 1: a vehicle could not be read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridge import signing_key
+from bridge.frames import FleetFrame
+from bridge.link import VehicleLink
+from bridge.link_errors import LinkError
+from bridge.px4 import OBL_HOLD, OBL_LAND
+from ground_station.environment import commanded_positions
+from ground_station.fly_cli import DEFAULT_VEHICLES
+from ground_station.planner.mission import Mission, MissionError, load_mission
+
+EXIT_REFUSED, EXIT_UNREADABLE = 2, 1
+# PX4's parameter reference: what each value of an action parameter does.
+OFFBOARD_LOSS = {0: "Position", 1: "Altitude", 2: "Manual", 3: "Return", 4: "Land", 5: "Hold", 6: "Terminate",
+                 7: "Disarm"}
+GEOFENCE = {0: "None", 1: "Warning", 2: "Hold", 3: "Return", 4: "Terminate", 5: "Land"}
+DATALINK_LOSS = {0: "Disabled", 1: "Hold", 2: "Return", 3: "Land", 5: "Terminate", 6: "Lockdown"}
+LOW_BATTERY = {0: "Warning", 2: "Land", 3: "Return, then land"}
+PARAMS = ("COM_OBL_RC_ACT", "COM_OF_LOSS_T", "NAV_DLL_ACT", "GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST",
+          "MIS_TAKEOFF_ALT", "COM_LOW_BAT_ACT")
+FIX_3D = 3
+POSITION_FRESH_S = 2.0
+
+
+@dataclass
+class Reading:
+    """What one vehicle said: its parameters (None: not answered), home, estimate, GPS, battery."""
+
+    url: str
+    sysid: int | None = None
+    params: dict[str, float | None] = field(default_factory=dict)
+    home: tuple[float, float, float] | None = None      # lat deg, lon deg, alt m AMSL
+    position: bool = False                             # a fresh LOCAL_POSITION_NED
+    gps_fix: int | None = None
+    satellites: int | None = None
+    battery: float | None = None                       # 0..1
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class Finding:
+    item: str
+    value: str
+    refusal: str | None = None
+    note: str | None = None
+
+
+def read(url: str, key: bytes | None, timeout_s: float) -> Reading:
+    """Open a link, read the parameters and the newest state, close it (bounded by timeout_s)."""
+    r = Reading(url)
+    link = VehicleLink(url, signing_key=key)
+    try:
+        link.open(timeout=timeout_s)
+        r.sysid = link.sysid
+        for name in PARAMS:
+            try:
+                r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
+            except LinkError:
+                r.params[name] = None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and (link.latest("HOME_POSITION") is None or link.latest("GPS_RAW_INT") is None):
+            time.sleep(0.05)
+        home, gps, status = link.latest("HOME_POSITION"), link.latest("GPS_RAW_INT"), link.latest("SYS_STATUS")
+        r.position = link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", POSITION_FRESH_S) is not None
+        r.home = None if home is None else (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
+        r.gps_fix, r.satellites = (None, None) if gps is None else (gps.fix_type, gps.satellites_visible)
+        r.battery = None if status is None or status.battery_remaining < 0 else status.battery_remaining / 100.0
+    except (LinkError, OSError, ValueError) as e:
+        r.error = str(e)
+    finally:
+        link.close()
+    return r
+
+
+def _named(table: dict[int, str], value: float | None) -> str:
+    if value is None:
+        return "not answered"
+    return f"{value:g} ({table.get(int(value), 'unknown')})"
+
+
+def audit(r: Reading, mission: Mission | None, home_enu: np.ndarray | None) -> list[Finding]:
+    """The findings of one vehicle; home_enu: its home in the mission's frame (None: unknown)."""
+    p = r.params
+    obl = p.get("COM_OBL_RC_ACT")
+    out = [Finding("offboard loss action (COM_OBL_RC_ACT)", _named(OFFBOARD_LOSS, obl),
+                   refusal=None if obl in (OBL_HOLD, OBL_LAND) else
+                   f"COM_OBL_RC_ACT is {_named(OFFBOARD_LOSS, obl)}: a vehicle that loses the ground station must "
+                   f"hold ({OBL_HOLD}) or land ({OBL_LAND}), not fly on its own through the formation"),
+           Finding("offboard loss timeout (COM_OF_LOSS_T)", "not answered" if p.get("COM_OF_LOSS_T") is None
+                   else f"{p['COM_OF_LOSS_T']:g} s"),
+           Finding("data link loss action (NAV_DLL_ACT)", _named(DATALINK_LOSS, p.get("NAV_DLL_ACT")),
+                   note="no data-link failsafe" if p.get("NAV_DLL_ACT") == 0 else None),
+           Finding("low battery action (COM_LOW_BAT_ACT)", _named(LOW_BATTERY, p.get("COM_LOW_BAT_ACT")),
+                   note="a low battery only warns" if p.get("COM_LOW_BAT_ACT") == 0 else None),
+           Finding("position estimate", "yes" if r.position else "none",
+                   refusal=None if r.position else "no position estimate (LOCAL_POSITION_NED): it cannot hold a place"),
+           Finding("GPS", "none" if r.gps_fix is None else f"fix type {r.gps_fix}, {r.satellites} satellites",
+                   note=None if r.gps_fix is not None and r.gps_fix >= FIX_3D else "no 3-D GPS fix"),
+           Finding("battery", "unknown" if r.battery is None else f"{100 * r.battery:.0f} %",
+                   note="below 30 %" if r.battery is not None and r.battery < 0.3 else None)]
+    return out + ([] if mission is None else _mission_findings(p, mission, home_enu))
+
+
+def _mission_findings(p: dict[str, float | None], mission: Mission, home_enu: np.ndarray | None) -> list[Finding]:
+    """Take-off altitude against the floor; the geofence against the airspace the mission commands."""
+    out = []
+    alt = p.get("MIS_TAKEOFF_ALT")
+    out.append(Finding("take-off altitude (MIS_TAKEOFF_ALT)", "not answered" if alt is None else f"{alt:g} m",
+                       refusal=None if alt is None or alt >= mission.min_altitude_m else
+                       f"MIS_TAKEOFF_ALT {alt:g} m is below the mission's floor {mission.min_altitude_m:g} m"))
+    _, pts = commanded_positions(mission)
+    home = np.zeros(3) if home_enu is None else home_enu
+    reach = float(np.max(np.hypot(pts[:, :, 0] - home[0], pts[:, :, 1] - home[1])))
+    top = float(np.max(pts[:, :, 2] - home[2]))
+    action, hor, ver = p.get("GF_ACTION"), p.get("GF_MAX_HOR_DIST"), p.get("GF_MAX_VER_DIST")
+    acts = action is not None and action >= 2            # None and Warning never take the vehicle away
+    small = [f"{name} {limit:g} m < the mission's {need:.1f} m" for name, limit, need in
+             (("GF_MAX_HOR_DIST", hor, reach), ("GF_MAX_VER_DIST", ver, top)) if limit is not None and 0 < limit < need]
+    out.append(Finding("geofence (GF_ACTION, GF_MAX_HOR/VER_DIST)",
+                       f"{_named(GEOFENCE, action)}, {hor if hor is not None else '?'} m, "
+                       f"{ver if ver is not None else '?'} m",
+                       refusal=f"the geofence ({GEOFENCE.get(int(action), action)}) is smaller than the mission: "
+                               + "; ".join(small) if acts and small else None,
+                       note="home unknown: reach measured from the origin" if home_enu is None else None))
+    return out
+
+
+def homes_enu(readings: list[Reading], mission: Mission | None) -> list[np.ndarray | None]:
+    """Each vehicle's home in the fleet frame: the mission's origin, else the first vehicle's home."""
+    o = mission.origin if mission is not None else None
+    ref = (o.lat_deg, o.lon_deg, o.alt_m) if o is not None else next((r.home for r in readings if r.home), None)
+    if ref is None:
+        return [None] * len(readings)
+    frame = FleetFrame(*ref)
+    return [None if r.home is None else np.array(frame.geodetic_to_enu(*r.home)) for r in readings]
+
+
+def report(readings: list[Reading], findings: list[list[Finding]]) -> tuple[str, list[str]]:
+    """The table (one row per item, one column per vehicle) and the refusals, one line each."""
+    names = [f"vehicle {r.sysid}" if r.sysid is not None else r.url for r in readings]
+    items = [f.item for f in findings[0]] if findings and findings[0] else []
+    width = max([len(i) for i in items] + [4])
+    cols = [max(len(n), *(len(f.value) + 2 for f in fs)) if fs else len(n) for n, fs in zip(names, findings)]
+    lines = [(" " * width + " | " + " | ".join(n.ljust(c) for n, c in zip(names, cols))).rstrip()]
+    for k, item in enumerate(items):
+        cells = []
+        for fs, c in zip(findings, cols):
+            f = fs[k] if k < len(fs) else None
+            mark = "" if f is None else ("✗ " if f.refusal else ("! " if f.note else "  "))
+            cells.append((mark + (f.value if f else "")).ljust(c))
+        lines.append((item.ljust(width) + " | " + " | ".join(cells)).rstrip())
+    refusals = [f"{n}: {f.refusal}" for n, fs in zip(names, findings) for f in fs if f.refusal]
+    notes = [f"{n}: {f.item}: {f.note}" for n, fs in zip(names, findings) for f in fs if f.note]
+    return "\n".join(lines + [""] + [f"note: {t}" for t in notes]), refusals
+
+
+def check(urls: list[str], mission: Mission | None, key: bytes | None, timeout_s: float
+          ) -> tuple[list[Reading], list[list[Finding]]]:
+    """Read every vehicle in parallel (one thread and link each) and audit it."""
+    readings: list[Reading | None] = [None] * len(urls)
+
+    def one(k: int) -> None:
+        readings[k] = read(urls[k], key, timeout_s)
+    threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(urls))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=timeout_s * 3 + 30)
+    done = [r if r is not None else Reading(u, error="no answer in time") for r, u in zip(readings, urls)]
+    homes = homes_enu(done, mission)
+    return done, [[] if r.error else audit(r, mission, h) for r, h in zip(done, homes)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mlcs check", description=__doc__.split("\n\n")[0])
+    p.add_argument("mission", nargs="?", default=None, help="check against this mission too (name or .toml)")
+    p.add_argument("--vehicle", action="append", dest="vehicles", metavar="URL",
+                   help="MAVLink URL of a vehicle (repeat); default the PX4-SITL API ports 14540-14542")
+    p.add_argument("--force", action="store_true", help="report refusals but exit 0")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S", help="wall seconds per vehicle")
+    signing_key.add_arguments(p)
+    a = p.parse_args(argv)
+    try:
+        key = signing_key.from_arguments(a)
+        mission = None if a.mission is None else load_mission(a.mission)
+        if not (math.isfinite(a.timeout) and a.timeout > 0):
+            raise ValueError("--timeout must be > 0")
+    except (MissionError, ValueError) as e:
+        print(f"mlcs check: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    readings, findings = check(a.vehicles or DEFAULT_VEHICLES, mission, key, a.timeout)
+    text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
+    print(text)
+    for r in readings:
+        if r.error:
+            print(f"mlcs check: {r.url}: could not be read: {r.error}", file=sys.stderr)
+    for line in refusals:
+        print(f"mlcs check: REFUSED: {line}", file=sys.stderr)
+    if any(r.error for r in readings):
+        return EXIT_UNREADABLE
+    if refusals and not a.force:
+        return EXIT_REFUSED
+    print("mlcs check: " + ("--force: refusals reported, not enforced" if refusals else "every vehicle passes"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
