@@ -32,16 +32,14 @@ import numpy as np
 from bridge import telemetry as tm
 from bridge.px4 import SITL_HOME
 from ground_station.fleet import Target
-from ground_station.foxglove_view import FormationView, serve, viewed
+from ground_station.foxglove_view import FormationView, desired_path, serve
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
 from ground_station.planner.mission import Mission
 from ground_station.publisher import event_messages, setpoint_messages, tick_messages
 
 SCENE_RATE_HZ = 10.0
-PATH_POINTS = 400           # the mission's desired path, sampled
 _WRITE_OPTIONS = MCAPWriteOptions(compression_threads=0)   # zstd's worker threads cost more than they save here
 MAX_PENDING = 2000
-_NEWEST_ONLY = (tm.State, tm.Health, tm.FormationState)     # the view needs only the latest of each key
 
 
 class JsonChannels:
@@ -82,12 +80,10 @@ class FlightMcap(FlightObserver):
         self._lock = threading.Lock()                    # zenoh's threads and the flight's
         self._json = JsonChannels(self._ctx)
         origin = (mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_m) if mission.origin else SITL_HOME
-        path_t = np.linspace(0.0, mission.duration_s, PATH_POINTS)
-        self.view = FormationView(self._ctx, mission.desired_many(path_t)[0][:, :3], origin)
+        self.view = FormationView(self._ctx, desired_path(mission), origin, on_error=self._failed)
         self._positions = positions
         self._pending: deque[tuple[str, bytes, str, float]] = deque()   # tapped, not yet written
         self._classes: dict[str, type | None] = {}       # encoding -> our schema
-        self._latest: dict[str, tuple[type, bytes, int]] = {}   # the view reads only the newest of these
         self._t = 0.0                                     # flight time of the current tick
         self._next_scene = 0.0
         self.errors = 0
@@ -122,7 +118,7 @@ class FlightMcap(FlightObserver):
         with self._lock:
             if self.closed:
                 return
-            pending, classes, latest, log = self._pending, self._classes, self._latest, self._json.log
+            pending, classes, log = self._pending, self._classes, self._json.log
             while pending:
                 key, payload, encoding, t = pending.popleft()
                 cls = classes.get(encoding, ...)
@@ -133,10 +129,7 @@ class FlightMcap(FlightObserver):
                 try:
                     ns = self._ns(t)
                     log(key, cls, payload, ns)
-                    if cls in _NEWEST_ONLY:
-                        latest[key] = (cls, payload, ns)
-                    elif viewed(key):
-                        self.view.observe(tm.decode(payload, encoding), ns)
+                    self.view.offer(key, payload, encoding, ns)
                 except Exception as e:  # noqa: BLE001 - recording must never stop a flight
                     self._failed(f"cannot record {key}", e)
 
@@ -155,12 +148,6 @@ class FlightMcap(FlightObserver):
         with self._lock:
             if self.closed:
                 return
-            for key, (cls, payload, ns) in self._latest.items():   # decoded at the scene's rate only
-                try:
-                    self.view.observe(tm.decode(payload, tm.encoding_of(cls)), ns)
-                except Exception as e:  # noqa: BLE001
-                    self._failed(f"cannot view {key}", e)
-            self._latest.clear()
             try:
                 if self._positions is not None:
                     sysids, where = self._positions

@@ -21,6 +21,7 @@ import math
 import re
 import threading
 from collections import deque
+from collections.abc import Callable
 from typing import ClassVar
 
 import foxglove
@@ -32,6 +33,7 @@ from foxglove import messages as fm
 from bridge import telemetry as tm
 from bridge.frames import enu_to_ned, ned_to_geodetic
 from ground_station.formation.kinematics import rotation_matrix
+from ground_station.planner.mission import Mission
 from ground_station.planner.trajectory import VARIABLES
 
 TRAIL_S = 20.0              # the centroid's path shown behind the formation,
@@ -44,14 +46,15 @@ _LEVELS = {"abort": fm.LogLevel.Error, "vehicle_lost": fm.LogLevel.Error, "separ
            "holding": fm.LogLevel.Warning}
 _DESIRED, _ACTUAL = fm.Color(r=0.2, g=0.6, b=1.0, a=0.9), fm.Color(r=1.0, g=0.45, b=0.1, a=1.0)
 _ANGLES = ("phi_F", "theta_F", "psi_F", "beta_F")
-_VIEWED = re.compile(r"^mlcs/(uav/\d+/(state|health)|formation/(state|error)|events)$")
+_VIEWED = re.compile(r"^mlcs/(?:(?P<newest>uav/\d+/(?:state|health)|formation/state)|formation/error|events)$")
+PATH_POINTS = 400           # the mission's desired path, sampled
 DEFAULT_ADDRESS = ("127.0.0.1", 8765)        # Foxglove's own default WebSocket port
 DEFAULT = f"{DEFAULT_ADDRESS[0]}:{DEFAULT_ADDRESS[1]}"
 
 
-def viewed(key: str) -> bool:
-    """Whether FormationView reads the messages on this zenoh key (the others are only relayed)."""
-    return _VIEWED.match(key) is not None
+def desired_path(mission: Mission) -> np.ndarray:
+    """(PATH_POINTS, 3) the mission's desired centroid path, for the scene."""
+    return mission.desired_many(np.linspace(0.0, mission.duration_s, PATH_POINTS))[0][:, :3]
 
 
 def add_foxglove_argument(p: argparse.ArgumentParser, help_text: str) -> None:
@@ -148,11 +151,15 @@ class FormationView:
     """The viewing channels of one formation on `context`; thread-safe (zenoh's threads feed it).
 
     desired_path: (n, 3) the mission's desired centroid path, None when not known (mlcs view
-    without --mission); origin: the fleet frame's geodetic origin until a Health names it."""
+    without --mission); origin: the fleet frame's geodetic origin until a Health names it;
+    on_error(what, exception): a sample that cannot be decoded (it is skipped)."""
 
     def __init__(self, context: foxglove.Context, desired_path: np.ndarray | None = None,
-                 origin: tuple[float, float, float] | None = None) -> None:
+                 origin: tuple[float, float, float] | None = None,
+                 on_error: Callable[[str, Exception], None] | None = None) -> None:
         self._ctx = context
+        self._on_error = on_error
+        self._newest: dict[str, tuple[bytes, str, int]] = {}     # key -> (payload, encoding, ns), not decoded yet
         self._desired_path = desired_path
         self._origin = origin
         self._lock = threading.Lock()
@@ -172,6 +179,28 @@ class FormationView:
         self._sysids: list[int] = []                # formation order, as FormationError names it
 
     # ----- what comes in --------------------------------------------------------------------------
+    def offer(self, key: str, payload: bytes, encoding: str, ns: int) -> None:
+        """A sample of ours as it came on zenoh. Of states, health and formation states only the
+        newest of each key is drawn, so they are decoded when the scene is (at 10 Hz, not at
+        every sample); errors and events are decoded now. Keys the view does not read are ignored."""
+        m = _VIEWED.match(key)
+        if m is None:
+            return
+        if m.group("newest"):
+            with self._lock:
+                self._newest[key] = (payload, encoding, ns)
+        else:
+            self._decode(key, payload, encoding, ns)
+
+    def _decode(self, key: str, payload: bytes, encoding: str, ns: int) -> None:
+        try:
+            msg = tm.decode(payload, encoding)
+        except tm.SchemaError as e:
+            if self._on_error is not None:
+                self._on_error(f"cannot view {key}", e)
+            return
+        self.observe(msg, ns)
+
     def observe(self, msg: tm._Msg, ns: int) -> None:
         """One of our telemetry messages, heard (or made) at log time `ns`."""
         with self._lock:
@@ -190,15 +219,19 @@ class FormationView:
                                      message=msg.message, name=f"mlcs.{msg.phase or 'bridge'}", file=msg.kind,
                                      line=msg.sysid or 0), log_time=ns)
 
-    def set_positions(self, sysids: list[int], positions: np.ndarray, yaws: list[float] | None = None) -> None:
+    def set_positions(self, sysids: list[int], positions: np.ndarray) -> None:
         """Vehicle positions (fleet ENU) from where they are not on zenoh (the in-process sim)."""
         with self._lock:
             for k, sysid in enumerate(sysids):
-                self._vehicles[sysid] = (np.asarray(positions[k], dtype=float), 0.0 if yaws is None else yaws[k])
+                self._vehicles[sysid] = (np.asarray(positions[k], dtype=float), 0.0)
 
     # ----- what goes out ----------------------------------------------------------------------------
     def emit(self, ns: int) -> None:
         """The scene, the transforms and the map positions as they are now, at log time `ns`."""
+        with self._lock:
+            newest, self._newest = self._newest, {}
+        for key, (payload, encoding, at) in newest.items():
+            self._decode(key, payload, encoding, at)
         with self._lock:
             form = self._formation if ns - self._formation_ns <= FORMATION_FRESH_S * 1e9 else None
             if self._vehicles:

@@ -18,13 +18,12 @@ import threading
 import time
 
 import foxglove
-import numpy as np
 
 from bridge import telemetry as tm
 from bridge.stop_signal import stop_on_signals
-from ground_station.flight_mcap import PATH_POINTS, SCENE_RATE_HZ, JsonChannels
-from ground_station.foxglove_view import (DEFAULT, FormationView, add_foxglove_argument, parse_address, serve,
-                                         viewed)
+from ground_station.flight_mcap import SCENE_RATE_HZ, JsonChannels
+from ground_station.foxglove_view import (DEFAULT, FormationView, add_foxglove_argument, desired_path,
+                                         parse_address, serve)
 from ground_station.planner.mission import MissionError, load_mission
 
 
@@ -40,10 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     try:
         host, port = parse_address(a.foxglove or DEFAULT)
-        path = None
-        if a.mission is not None:
-            mission = load_mission(a.mission)
-            path = mission.desired_many(np.linspace(0.0, mission.duration_s, PATH_POINTS))[0][:, :3]
+        path = None if a.mission is None else desired_path(load_mission(a.mission))
     except (ValueError, MissionError) as e:
         print(f"mlcs view: {e}", file=sys.stderr)
         return 2
@@ -60,7 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mlcs view: {e}", file=sys.stderr)
         return 1
     stop = stop_on_signals()
-    view, channels, lock = FormationView(ctx, path), JsonChannels(ctx), threading.Lock()
+    def skipped(what: str, e: Exception) -> None:
+        print(f"mlcs view: skipped a sample ({what}): {e}", file=sys.stderr)
+    view, channels, lock = FormationView(ctx, path, on_error=skipped), JsonChannels(ctx), threading.Lock()
 
     def on_sample(sample) -> None:
         key, encoding, ns = str(sample.key_expr), str(sample.encoding), time.time_ns()
@@ -70,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with lock:
                 channels.log(key, cls, payload, ns)
-            if cls is not None and viewed(key):
-                view.observe(tm.decode(payload, encoding), ns)
+            if cls is not None:
+                view.offer(key, payload, encoding, ns)
         except Exception as e:  # noqa: BLE001 - one bad sample must not stop the view
-            print(f"mlcs view: skipped a sample on {key}: {e}", file=sys.stderr)
+            skipped(key, e)
 
     sub = session.declare_subscriber(tm.ALL, on_sample)
     print(f"mlcs view: serving ws://{host}:{server.port} (Foxglove: Open connection → Foxglove WebSocket; "
