@@ -6,8 +6,6 @@ taken port are refused with the reason."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -17,14 +15,8 @@ from foxglove_client import Watcher
 from ground_station import foxglove_layout
 from ground_station.foxglove_view import parse_address
 from ground_station.sim_cli import main as sim_main
-from sitl_fleet import die_with_tests, free_tcp_port
-from zenoh_helpers import ROOT, env_without_zenoh, open_router
-
-
-def _mlcs(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ground_station.cli", *args], cwd=ROOT, env=env_without_zenoh(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=die_with_tests)
+from sitl_fleet import free_tcp_port
+from zenoh_helpers import ROOT, mlcs, open_router
 
 
 @pytest.fixture
@@ -59,13 +51,13 @@ def test_bad_addresses_are_refused(text):
 @pytest.mark.parametrize("args, message", [(["--foxglove", "nowhere:port"], "[HOST:]PORT"),
                                            (["--mission", "no-such-mission"], "no-such-mission")])
 def test_view_refuses_bad_options(args, message):
-    p = _mlcs("view", *args)
+    p = mlcs("view", *args)
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and message in err, err
 
 
 def test_fly_refuses_a_bad_foxglove_address_before_connecting(tmp_path):
-    p = _mlcs("fly", "circle-yaw", "--runs", str(tmp_path), "--foxglove", "99999")
+    p = mlcs("fly", "circle-yaw", "--runs", str(tmp_path), "--foxglove", "99999")
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "[HOST:]PORT" in err, err
     assert not list(tmp_path.iterdir())                  # no run folder: nothing was started
@@ -74,9 +66,9 @@ def test_fly_refuses_a_bad_foxglove_address_before_connecting(tmp_path):
 def test_a_taken_port_is_named(zenoh_router):
     _, endpoint = zenoh_router
     port = free_tcp_port()
-    first = _mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--duration", "20")
+    first = mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--duration", "20")
     assert "serving ws://127.0.0.1:" in first.stderr.readline()
-    second = _mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--duration", "5")
+    second = mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--duration", "5")
     _, err = second.communicate(timeout=30)
     first.terminate()
     first.communicate(timeout=30)
@@ -96,13 +88,13 @@ def test_a_replayed_sim_flight_is_seen_live(zenoh_router, tmp_path):
                 m = json.loads(msg.data)
                 recorded.setdefault(ch.topic, {})[round(m["t"], 6)] = m
     port = free_tcp_port()
-    view = _mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--mission", "line-pitch",
+    view = mlcs("view", "--connect", endpoint, "--foxglove", f"127.0.0.1:{port}", "--mission", "line-pitch",
                  "--duration", "60")
     assert "serving" in view.stderr.readline()
     watcher = Watcher(f"ws://127.0.0.1:{port}", ["/scene", "/tf", "/errors", "/log", "mlcs/*"], 60)
     watcher.start()
     watcher.wait_for(["/scene", "/tf", "/errors", "/log"], 20)
-    replay = _mlcs("replay", str(tmp_path / "run" / "flight.mcap"), "--speed", "8", "--connect", endpoint)
+    replay = mlcs("replay", str(tmp_path / "run" / "flight.mcap"), "--speed", "8", "--connect", endpoint)
     _, err = replay.communicate(timeout=60)
     assert replay.returncode == 0, err
     client = watcher.stop(after_s=1.0)

@@ -16,17 +16,10 @@ from mcap.reader import make_reader
 
 from bridge import telemetry as tm
 from ground_station.sim_cli import main as sim_main
-from sitl_fleet import die_with_tests
-from zenoh_helpers import ROOT, env_without_zenoh, open_router, stop_proc
+from zenoh_helpers import ROOT, env_without_zenoh, mlcs, open_router, stop_proc
 
 N = 40
 PERIOD_S = 0.02
-
-
-def _mlcs(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ground_station.cli", *args], cwd=ROOT, env=env_without_zenoh(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=die_with_tests, **kw)
 
 
 def _started(p: subprocess.Popen, word: str) -> None:
@@ -35,7 +28,7 @@ def _started(p: subprocess.Popen, word: str) -> None:
 
 
 def _monitor_lines(endpoint: str, seconds: float) -> subprocess.Popen:
-    return _mlcs("monitor", "mlcs/**", "--json", "--connect", endpoint, "--duration", f"{seconds:g}")
+    return mlcs("monitor", "mlcs/**", "--json", "--connect", endpoint, "--duration", f"{seconds:g}")
 
 
 def _replayed(monitor: subprocess.Popen, key: str) -> list[dict]:
@@ -54,7 +47,7 @@ def router():
 def test_record_then_replay_to_a_monitor(router, tmp_path):
     session, endpoint = router
     out = tmp_path / "rec.mcap"
-    rec = _mlcs("record", "--out", str(out), "--connect", endpoint, "--duration", "4", "mlcs/**")
+    rec = mlcs("record", "--out", str(out), "--connect", endpoint, "--duration", "4", "mlcs/**")
     _started(rec, "mlcs record:")
     time.sleep(0.5)                                   # its subscription reaches the router
     pubs = tm.Publishers(session)
@@ -76,7 +69,7 @@ def test_record_then_replay_to_a_monitor(router, tmp_path):
 
     monitor = _monitor_lines(endpoint, 4.0)
     time.sleep(1.5)                                   # the monitor is listening
-    replay = _mlcs("replay", str(out), "--connect", endpoint, "--speed", "2")
+    replay = mlcs("replay", str(out), "--connect", endpoint, "--speed", "2")
     r_out, r_err = replay.communicate(timeout=30)
     assert replay.returncode == 0, r_err
     assert f"{N + 1} samples" in r_err
@@ -93,7 +86,7 @@ def test_a_run_folders_flight_mcap_replays_its_zenoh_topics(router, tmp_path):
     monitor = _monitor_lines(endpoint, 30.0)
     time.sleep(1.5)
     t0 = time.monotonic()
-    replay = _mlcs("replay", str(folder / "flight.mcap"), "--connect", endpoint, "--speed", "20")
+    replay = mlcs("replay", str(folder / "flight.mcap"), "--connect", endpoint, "--speed", "20")
     _, r_err = replay.communicate(timeout=60)
     took = time.monotonic() - t0
     assert replay.returncode == 0, r_err

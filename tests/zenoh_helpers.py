@@ -79,6 +79,13 @@ def py(code: str, **kw) -> subprocess.Popen:
                             start_new_session=True, preexec_fn=die_with_tests, **kw)
 
 
+def mlcs(*args: str, **kw) -> subprocess.Popen:
+    """`mlcs ARGS…` as its own process (pipes, own session, dies with the tests)."""
+    return subprocess.Popen([sys.executable, "-m", "ground_station.cli", *args], cwd=ROOT, env=env_without_zenoh(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=die_with_tests, **kw)
+
+
 def stop_proc(p: subprocess.Popen, timeout: float = 10.0) -> int:
     if p.poll() is None:
         p.send_signal(signal.SIGTERM)
