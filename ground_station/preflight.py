@@ -98,8 +98,10 @@ def _named(table: dict[int, str], value: float | None) -> str:
     return f"{value:g} ({table.get(int(value), 'unknown')})"
 
 
-def audit(r: Reading, mission: Mission | None, home_enu: np.ndarray | None) -> list[Finding]:
-    """The findings of one vehicle; home_enu: its home in the mission's frame (None: unknown)."""
+def audit(r: Reading, mission: Mission | None, home_enu: np.ndarray | None,
+          commanded: np.ndarray | None = None) -> list[Finding]:
+    """The findings of one vehicle; home_enu: its home in the mission's frame (None: unknown);
+    commanded: the mission's commanded positions (N, n, 3), computed here when not given."""
     p = r.params
     obl = p.get("COM_OBL_RC_ACT")
     out = [Finding("offboard loss action (COM_OBL_RC_ACT)", _named(OFFBOARD_LOSS, obl),
@@ -118,17 +120,20 @@ def audit(r: Reading, mission: Mission | None, home_enu: np.ndarray | None) -> l
                    note=None if r.gps_fix is not None and r.gps_fix >= FIX_3D else "no 3-D GPS fix"),
            Finding("battery", "unknown" if r.battery is None else f"{100 * r.battery:.0f} %",
                    note="below 30 %" if r.battery is not None and r.battery < 0.3 else None)]
-    return out + ([] if mission is None else _mission_findings(p, mission, home_enu))
+    if mission is None:
+        return out
+    pts = commanded if commanded is not None else commanded_positions(mission)[1]
+    return out + _mission_findings(p, mission, home_enu, pts)
 
 
-def _mission_findings(p: dict[str, float | None], mission: Mission, home_enu: np.ndarray | None) -> list[Finding]:
+def _mission_findings(p: dict[str, float | None], mission: Mission, home_enu: np.ndarray | None,
+                      pts: np.ndarray) -> list[Finding]:
     """Take-off altitude against the floor; the geofence against the airspace the mission commands."""
     out = []
     alt = p.get("MIS_TAKEOFF_ALT")
     out.append(Finding("take-off altitude (MIS_TAKEOFF_ALT)", "not answered" if alt is None else f"{alt:g} m",
                        refusal=None if alt is None or alt >= mission.min_altitude_m else
                        f"MIS_TAKEOFF_ALT {alt:g} m is below the mission's floor {mission.min_altitude_m:g} m"))
-    _, pts = commanded_positions(mission)
     home = np.zeros(3) if home_enu is None else home_enu
     reach = float(np.max(np.hypot(pts[:, :, 0] - home[0], pts[:, :, 1] - home[1])))
     top = float(np.max(pts[:, :, 2] - home[2]))
@@ -188,7 +193,8 @@ def check(urls: list[str], mission: Mission | None, key: bytes | None, timeout_s
         t.join(timeout=timeout_s * 3 + 30)
     done = [r if r is not None else Reading(u, error="no answer in time") for r, u in zip(readings, urls)]
     homes = homes_enu(done, mission)
-    return done, [[] if r.error else audit(r, mission, h) for r, h in zip(done, homes)]
+    pts = None if mission is None else commanded_positions(mission)[1]     # once for every vehicle
+    return done, [[] if r.error else audit(r, mission, h, pts) for r, h in zip(done, homes)]
 
 
 def main(argv: list[str] | None = None) -> int:
