@@ -122,9 +122,11 @@ def replay_main(argv: list[str] | None = None) -> int:
                     break
                 pub = pubs.get((channel.topic, encoding))
                 if pub is None:
-                    qos = tm.qos_for(tm.SCHEMAS[name]) if name in tm.SCHEMAS else {}
+                    # BLOCK, not telemetry's DROP: a replay is for seeing every sample again, and a
+                    # burst at x20 otherwise loses some on a busy machine
                     pub = pubs[(channel.topic, encoding)] = session.declare_publisher(
-                        channel.topic, encoding=zenoh.Encoding(encoding), **qos)
+                        channel.topic, encoding=zenoh.Encoding(encoding),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
                 pub.put(msg.data)
                 sent += 1
     except Exception as e:  # noqa: BLE001 - the mcap reader raises its own errors on a broken file
