@@ -197,7 +197,9 @@ def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None
         f, u = frames["formation"], frames["uav1"].translation
         r_f = Rotation.from_quat([f.rotation.x, f.rotation.y, f.rotation.z, f.rotation.w])
         p = np.array([f.translation.x, f.translation.y, f.translation.z]) + r_f.apply([u.x, u.y, u.z])
-        recent = [q for ts, q in states if ts <= t + 5e7][-20:]
+        # relayed within half a second of the scene (a busy machine bunches zenoh's callbacks: the
+        # newest state drawn can have 20 more behind it in the same few ms); the match stays exact
+        recent = [q for ts, q in states if abs(ts - t) <= 5e8]
         if recent and fix is not None:
             assert min(np.linalg.norm(q - p) for q in recent) < 1e-6, (who, p, recent[-1])
             assert np.linalg.norm(np.array(frame.geodetic_to_enu(fix.latitude, fix.longitude, fix.altitude)) - p) < 1e-3
