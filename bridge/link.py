@@ -291,17 +291,23 @@ class VehicleLink:
         return home
 
     def takeoff(self, altitude_m: float | None = None) -> int:
-        """NAV_TAKEOFF. None climbs to MIS_TAKEOFF_ALT; an altitude is metres above home.
+        """NAV_TAKEOFF. None climbs to MIS_TAKEOFF_ALT; an altitude is metres above where the
+        vehicle stands.
 
-        PX4 reads param7 as AMSL, so it gets home AMSL + altitude_m; NaN lat/lon/yaw keep the
-        current position and heading.
+        PX4 reads param7 as AMSL and compares it with its own altitude estimate, so it gets the
+        latest GLOBAL_POSITION_INT altitude + altitude_m (home AMSL before one arrived): PX4
+        re-homes on arming, and on GPS its estimate moves by a metre or more meanwhile, so a
+        home read before arming climbed one PX4 SIH vehicle 3.1 m instead of 2. NaN lat/lon/yaw
+        keep the current position and heading.
         """
         nan = math.nan
         alt = nan
         if altitude_m is not None:
             if not math.isfinite(altitude_m):
                 raise ValueError(f"take-off altitude {altitude_m} is not finite")
-            alt = self.home_position().altitude / 1000.0 + altitude_m
+            here = self._latest.get("GLOBAL_POSITION_INT")
+            ground = here.alt / 1000.0 if here is not None else self.home_position().altitude / 1000.0
+            alt = ground + altitude_m
         return self.command(mavlink.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, alt)
 
     def land(self) -> int:
