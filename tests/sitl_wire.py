@@ -107,3 +107,21 @@ def enter_offboard(c: StreamingClient, n: float, e: float, d: float) -> None:
     c.sleep(0.3)   # > 2 Hz stream established (0.3 s wall is > 1 s sim)
     assert c.set_mode(6) == ACCEPTED
     assert c.wait_mode(Mode.OFFBOARD, 5) is not None
+
+
+DRONEKIT_POSITION = 0b0000111111111000   # DroneKit's documented position-only mask: bit 9 set, accelerations ignored
+FORCE_WITH_ACCELERATION = 0b111000111111  # accelerations used with bit 9 ("force"): PX4 refuses it
+
+
+def force_bit_as_px4(c: StreamingClient, tol: float, hold_s: float = 1.0) -> None:
+    """In OFFBOARD: DroneKit's mask is flown (1 m north of here), as PX4 flies it; bit 9 with
+    accelerations used is refused, so the vehicle stays where the last good setpoint put it.
+    The same expectations for `mlcs sitl` and PX4 SIH (tol: how well its estimate holds)."""
+    here = c.fresh("LOCAL_POSITION_NED")
+    n, e, d = here.x + 1.0, here.y, here.z
+    c.stream = dict(n=n, e=e, d=d, mask=DRONEKIT_POSITION)
+    assert c.wait_position(n, e, d, tol, SETTLE_WALL_S) is not None, "DroneKit's position-only mask not flown"
+    c.stream = dict(n=n + 5.0, e=e, d=d, mask=FORCE_WITH_ACCELERATION)
+    msgs = collect(c, {"LOCAL_POSITION_NED"}, hold_s)["LOCAL_POSITION_NED"]
+    assert msgs and max(math.dist((m.x, m.y, m.z), (n, e, d)) for m in msgs) < tol, "a force setpoint was flown"
+    c.stream = dict(n=n, e=e, d=d, mask=DRONEKIT_POSITION)

@@ -58,3 +58,17 @@ def test_param_codec_is_px4_bytewise():
     assert encode_param(1.5, REAL32) == 1.5
     with pytest.raises(ValueError):
         encode_param(4.5, INT32)
+
+
+def test_force_bit_is_refused_only_with_accelerations_as_px4_does():
+    """PX4's mavlink_receiver drops a setpoint with bit 9 only when it uses an acceleration."""
+    from vehicle_sitl.mavlink_server import decode_setpoint
+
+    def sp(mask: int):
+        return decode_setpoint(mav.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, mav.MAV_FRAME_LOCAL_NED, mask, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0), yaw_enu=0.0)
+    dronekit = sp(0b0000111111111000)
+    assert not isinstance(dronekit, str)
+    assert dronekit.position == (2.0, 1.0, 3.0) and dronekit.velocity == (None,) * 3 and dronekit.acceleration == (None,) * 3
+    assert sp(0b111000111111) == "force setpoints unsupported"          # accelerations used, bit 9 set
+    assert not isinstance(sp(0b110000111111), str)                     # the same without bit 9: flown

@@ -43,7 +43,7 @@ def decode_setpoint(m: mav.MAVLink_set_position_target_local_ned_message, yaw_en
     `yaw_enu` is the vehicle's heading, which rotates MAV_FRAME_BODY_NED vectors.
     """
     used = TypeMask.decode(m.type_mask)
-    if used.force:
+    if used.force and any(used.acceleration):     # PX4: bit 9 only matters when accelerations are used
         return "force setpoints unsupported"
     frame = m.coordinate_frame
     if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_NED):
