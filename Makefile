@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 SPEED ?= 5
 
-.PHONY: demo test test-fast test-slow bench clean
+.PHONY: demo test test-fast test-slow test-px4 bench clean
 
 .venv/stamp: pyproject.toml
 	python3 -m venv .venv
@@ -17,15 +17,20 @@ demo: .venv/stamp
 # The fast tests on both cores (pytest-xdist), then the real-process tests one at a time: their
 # vehicles keep real time, and two tests' fleets sharing two cores would slow each other down.
 test: test-fast
-	$(PY) -m pytest -q -m "sitl and not slow"
+	$(PY) -m pytest -q -m "sitl and not slow and not px4"
 
 test-fast: .venv/stamp
-	$(PY) -m pytest -q -m "not sitl" -n 2
+	$(PY) -m pytest -q -m "not sitl and not px4" -n 2
 
 # The rest of the crash matrix and the outages (docs/design.md §11): minutes more than the
 # suite's 10 on two cores.
 test-slow: .venv/stamp
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m "slow and not px4"
+
+# Against real PX4 SITL with SIH (README: real PX4 SITL): PX4_DIR=/path/to/PX4-Autopilot make test-px4.
+# Without PX4_DIR every test says so and is skipped.
+test-px4: .venv/stamp
+	$(PY) -m pytest -q -rs -m px4
 
 # Every benchmark, one after the other (about an hour: fly_vs_sim flies 12 real flights).
 bench: .venv/stamp

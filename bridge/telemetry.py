@@ -176,7 +176,7 @@ class Truth(_Msg):
     simulated (HOME_POSITION rounds it to 1e-7 deg and 1 mm).
     local_position: true position in the local ENU frame, m. velocity: ENU, m/s.
     attitude: roll, pitch, yaw of the body (FLU) in ENU, rad (ZYX). body_rates: FLU, rad/s.
-    wind: the air's velocity at the vehicle, ENU, m/s. motor_speeds: rotors 1-4, rad/s.
+    wind: the air's velocity at the vehicle, ENU, m/s. motor_speeds: rotors 1-4, rad/s (None: PX4 SIH).
     """
 
     schema: ClassVar[str] = "mlcs.Truth/1"
@@ -188,8 +188,8 @@ class Truth(_Msg):
     velocity: Vec3
     attitude: Vec3
     body_rates: Vec3
-    wind: Vec3
-    motor_speeds: tuple[float, float, float, float]
+    wind: Vec3 | None = None
+    motor_speeds: tuple[float, float, float, float] | None = None
 
 
 class SimConditions(_Msg):

@@ -40,7 +40,8 @@ def _floats(text: str, n_min: int, n_max: int, what: str) -> list[float]:
     return vals
 
 
-def _positions(text: str) -> list[tuple[float, float]]:
+def parse_positions(text: str) -> list[tuple[float, float]]:
+    """--positions E,N;E,N;...: start positions in metres east and north of --home."""
     out = []
     for item in text.split(";"):
         e, n = _floats(item, 2, 2, "--positions")
@@ -56,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="LAT,LON,ALT", help="geodetic point the fleet's start positions are measured from")
     p.add_argument("--spacing", type=float, default=DEFAULT_SPACING_M,
                    help="default start positions: instance i at i*SPACING m east of --home")
-    p.add_argument("--positions", type=_positions, default=None, metavar="E,N;E,N;...",
+    p.add_argument("--positions", type=parse_positions, default=None, metavar="E,N;E,N;...",
                    help="start position of each instance (m east, north of --home), overrides --spacing")
     p.add_argument("--yaw", type=float, default=0.0, help="initial heading, degrees clockwise from north")
     p.add_argument("--speed-factor", type=float, default=1.0, help="run simulation time K times faster")

@@ -1,0 +1,96 @@
+"""The paper's missions on three real PX4 SITL (SIH) vehicles and on three `mlcs sitl` vehicles,
+with and without the adaptive compensation: peak formation errors after T0, side by side.
+
+Both fleets start from the same homes (the positioning triangle, which that mission only translates) at the same speed
+factor, and `mlcs fly` runs unchanged against each. Errors are on ground truth (SIH's
+HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth) and, beside them, on
+what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal estimate). Needs PX4_DIR.
+
+    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_vs_sitl [--missions ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.sitl_flight import ROOT, fly
+from sitl_fleet import free_tcp_port
+from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
+
+HOMES = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # the positioning triangle: it only translates
+SITL_POSITIONS = ";".join(f"{e:g},{n:g}" for e, n in HOMES)
+MISSION_S = {"positioning": 60.0, "line-pitch": 100.0, "circle-yaw": 200.0}
+VARS = ("x_F", "y_F", "z_F", "psi_F", "p_F", "q_F")
+
+
+def fly_px4(mission: str, k: float, compensation: str, runs: Path) -> dict:
+    """One flight of `mlcs fly` against three fresh PX4 SIH instances; the report.json dict."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    runs.mkdir(parents=True, exist_ok=True)
+    with Px4SihFleet(count=3, root=px4_dir(), positions=HOMES, speed_factor=k, truth=True,
+                     truth_endpoint=endpoint) as fleet:
+        cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
+               *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
+               "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
+               "--compensation", compensation]
+        with open(runs / "fly_cli.stderr", "w") as err:
+            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+            try:
+                proc.wait(timeout=(MISSION_S[mission] + 150.0) / k)
+            except subprocess.TimeoutExpired:
+                proc.send_signal(signal.SIGINT)          # fly_cli lands the fleet on SIGINT
+                proc.wait(timeout=60.0)
+    report = runs / "latest" / "report.json"
+    if not report.exists():                             # refused before anything armed
+        last = (runs / "fly_cli.stderr").read_text().strip().splitlines()[-1:] or ["no report"]
+        return {"ended": last[0], "errors": None, "errors_estimated": None}
+    return json.loads(report.read_text())
+
+
+def _peaks(errors: dict | None) -> list[str]:
+    out = []
+    for v in VARS:
+        peak = (errors or {}).get(v, {}).get("peak")
+        out.append("—" if peak is None else (f"{peak * 57.29578:.1f}°" if v == "psi_F" else f"{peak * 1000:.0f}"))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_vs_sitl", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--missions", default="positioning,line-pitch,circle-yaw")
+    ap.add_argument("--vehicles", default="px4,sitl")
+    ap.add_argument("--compensation", default="none,adaptive")
+    ap.add_argument("--speed-factor", type=float, default=1.0)
+    a = ap.parse_args(argv)
+    px4_dir()                                            # refuse at once without a PX4 build
+    jobs = [(m, v, c) for m in a.missions.split(",") for v in a.vehicles.split(",") for c in a.compensation.split(",")]
+    print(f"{len(jobs)} flights at x{a.speed_factor:g}, one at a time: peak errors after T0, mm (ψ_F in degrees); "
+          "truth | what the ground station saw", flush=True)
+    head = " | ".join(f"{v} truth | {v} seen" for v in VARS)
+    print(f"| mission | vehicles | compensation | {head} | ended | wall s |")
+    print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (mission, vehicles, comp) in enumerate(jobs):
+            runs = Path(tmp) / str(i)
+            t0 = time.monotonic()
+            if vehicles == "px4":
+                rep = fly_px4(mission, a.speed_factor, comp, runs)
+            else:
+                rep = fly(mission, a.speed_factor, None, runs, sitl_flags=("--positions", SITL_POSITIONS),
+                          fly_flags=("--compensation", comp, "--no-mcap"), mission_s=MISSION_S[mission])
+            truth = rep["errors"] if rep.get("errors_source") == "truth" else None
+            cells = [c for pair in zip(_peaks(truth), _peaks(rep.get("errors_estimated"))) for c in pair]
+            print(f"| {mission} | {'PX4 SIH' if vehicles == 'px4' else 'mlcs sitl'} | {comp} | {' | '.join(cells)} "
+                  f"| {rep['ended'][:48]} | {time.monotonic() - t0:.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,42 @@
+"""What outside clients send, answered by real PX4 SITL (SIH) as by `mlcs sitl` (issue 10, item 3):
+the same expectations (tests/sitl_wire.py) run against both. Marked px4: `make test-px4`."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from sitl_fleet import StreamingClient
+from sitl_wire import ACCEPTED, POS_ONLY, enter_offboard, force_bit_as_px4, wait_disarmed
+from test_px4_sih import needs_px4
+from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
+
+
+@pytest.fixture(scope="module")
+def px4_fleet():
+    """One fresh PX4 SIH instance (a PX4 that has just landed can take longer to re-arm)."""
+    with Px4SihFleet(count=1, root=px4_dir()) as fleet:
+        yield fleet
+
+
+@pytest.mark.px4
+@needs_px4
+def test_px4_flies_dronekits_mask_and_refuses_force_with_acceleration_as_mlcs_sitl_does(px4_fleet):
+    """tests/test_sitl_offboard.py holds `mlcs sitl` to the same force_bit_as_px4 expectations."""
+    inst = px4_fleet.instances[0]
+    c = StreamingClient(inst.api_port, sysid=inst.sysid)
+    try:
+        assert c.take_off(timeout=40.0), "PX4 did not take off"
+        start = c.fresh("LOCAL_POSITION_NED")
+        enter_offboard(c, start.x, start.y, start.z)
+        force_bit_as_px4(c, tol=0.5)                   # GPS: PX4's estimate holds to a few decimetres
+        c.stream = dict(n=start.x, e=start.y, d=start.z, mask=POS_ONLY)
+        assert c.wait_position(start.x, start.y, start.z, 0.5, 30.0) is not None
+        assert c.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED
+        c.stream = None
+        assert wait_disarmed(c, timeout=60.0) is not None
+    finally:
+        c.stream = None
+        c.close()

@@ -1,0 +1,223 @@
+"""`mlcs px4-sih`: real PX4 SITL with SIH as a development peer (vehicle_sitl/px4_sih.py).
+
+The tests marked px4 start real PX4 processes from $PX4_DIR (`make test-px4`; README: real PX4
+SITL) and skip, saying why, where it is unset. The rest check, without PX4, what the launcher
+decides before it starts anything and how it converts SIH's truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from pymavlink.dialects.v20 import common as mav
+
+from bridge import telemetry as tm
+from bridge.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
+from bridge.px4 import SITL_HOME
+from sitl_fleet import MavClient
+from vehicle_sitl import px4_sih
+from vehicle_sitl.px4_sih import Px4SihError, Px4SihFleet, home_of, px4_dir, truth_from_hil, udp_binds
+from zenoh_helpers import open_router
+
+ROOT = Path(__file__).resolve().parents[1]
+HAVE_PX4 = bool(os.environ.get(px4_sih.PX4_DIR_ENV))
+needs_px4 = pytest.mark.skipif(
+    not HAVE_PX4, reason="PX4_DIR is unset: build PX4 SITL (README: real PX4 SITL) and set PX4_DIR to run it")
+TRIANGLE = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # homes: the positioning triangle (it only translates)
+
+
+def test_without_a_px4_build_it_says_what_to_do(tmp_path, monkeypatch):
+    monkeypatch.delenv(px4_sih.PX4_DIR_ENV, raising=False)
+    with pytest.raises(Px4SihError, match="set PX4_DIR"):
+        px4_dir()
+    with pytest.raises(Px4SihError, match="make px4_sitl_default"):
+        px4_dir(tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != px4_sih.PX4_DIR_ENV}
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "px4-sih", "--count", "3"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "set PX4_DIR" in r.stderr
+
+
+def test_bad_counts_positions_and_taken_ports_are_refused_before_anything_starts(tmp_path):
+    with pytest.raises(Px4SihError, match="--count"):
+        Px4SihFleet(count=11, root=tmp_path).check()
+    with pytest.raises(Px4SihError, match="--positions has 2 entries for 3"):
+        Px4SihFleet(count=3, root=tmp_path, positions=TRIANGLE[:2]).check()
+    with pytest.raises(Px4SihError, match="--speed-factor"):
+        Px4SihFleet(count=1, root=tmp_path, speed_factor=math.nan).check()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", px4_sih.GCS_LOCAL_BASE + 1))
+        except OSError:
+            pytest.skip("PX4's GCS port of instance 1 is in use on this machine")
+        fleet = Px4SihFleet(count=2, root=tmp_path)
+        with pytest.raises(Px4SihError, match=f"UDP port {px4_sih.GCS_LOCAL_BASE + 1} .PX4 instance 1"):
+            fleet.start()
+        assert fleet.instances == []
+
+
+def test_homes_are_float32_like_sihs_own_parameters():
+    h = home_of(SITL_HOME, 3.0, 0.0)
+    assert h == tuple(float(np.float32(v)) for v in ned_to_geodetic(0.0, 3.0, 0.0, *SITL_HOME))
+    n, e, _ = geodetic_to_ned(*h, *SITL_HOME)
+    assert abs(e - 3.0) < 0.5 and abs(n) < 0.5     # float32 degrees: ~0.4 m at this latitude
+
+
+def test_sih_truth_becomes_mlcs_truth_in_the_homes_enu_frame():
+    home = home_of(SITL_HOME, 0.0, 0.0)
+    lat, lon, alt = ned_to_geodetic(1.0, 2.0, -3.0, *home)          # 1 m north, 2 m east, 3 m up
+    half = math.radians(90.0) / 2                                     # yaw 90 deg in NED: facing east
+    msg = mav.MAVLink_hil_state_quaternion_message(
+        0, (math.cos(half), 0.0, 0.0, math.sin(half)), 0.1, 0.2, 0.3, round(lat * 1e7), round(lon * 1e7),
+        round(alt * 1e3), 100, 200, -50, 0, 0, 0, 0, 0)
+    t = truth_from_hil(msg, 2, home, t=12.5, wall=1000.0)
+    assert t.sysid == 2 and t.t == 12.5 and t.wall == 1000.0 and t.origin == home
+    assert t.local_position == pytest.approx((2.0, 1.0, 3.0), abs=0.01)   # 1e-7 deg: ~1 cm
+    assert t.velocity == pytest.approx((2.0, 1.0, 0.5))
+    assert t.attitude == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)         # facing east is ENU yaw 0
+    assert t.body_rates == pytest.approx((0.1, -0.2, -0.3))               # FRD -> FLU
+    assert t.wind is None and t.motor_speeds is None
+    assert tm.decode(tm.encode(t)[0], tm.encode(t)[1]) == t
+
+
+@pytest.mark.px4
+@needs_px4
+def test_stop_ends_every_process_and_leaves_nothing_behind(tmp_path):
+    fleet = Px4SihFleet(count=1, root=px4_dir(), positions=TRIANGLE).start()
+    inst = fleet.instances[0]
+    base = inst.workdir.parent
+    assert inst.process.poll() is None and base.is_dir()
+    fleet.stop()
+    assert inst.process.poll() is not None and not base.exists()
+    with pytest.raises(ProcessLookupError):
+        os.killpg(inst.process.pid, 0)
+    fleet.stop()                                    # twice is harmless
+
+
+# The tests below share one fleet (module scope): PX4's ports are fixed, so nothing else can
+# start a PX4 until it stops at the module's end; test_stop_... above runs before it.
+@pytest.fixture(scope="module")
+def truth_router():
+    session, endpoint = open_router()
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def px4_fleet(truth_router):
+    """Three PX4 SIH instances on the positioning triangle, SIH's truth on the router."""
+    with Px4SihFleet(count=3, root=px4_dir(), positions=TRIANGLE, truth=True, truth_endpoint=truth_router) as fleet:
+        yield fleet
+
+
+@pytest.mark.px4
+@needs_px4
+def test_px4_sih_lays_out_ports_sysids_and_homes_on_loopback(px4_fleet):
+    for inst in px4_fleet.instances:
+        c = MavClient(inst.api_port, sysid=inst.sysid)
+        try:
+            hb = c.wait("HEARTBEAT", timeout=5.0)
+            assert hb is not None and hb.autopilot == mav.MAV_AUTOPILOT_PX4, f"no PX4 heartbeat from sysid {inst.sysid}"
+            c.mav.command_long_send(inst.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                                    mav.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
+            home = c.wait("HOME_POSITION", timeout=5.0)
+            assert home is not None
+            n, e, _ = geodetic_to_ned(home.latitude * 1e-7, home.longitude * 1e-7, 0.0, *px4_fleet.home)
+            east, north = TRIANGLE[inst.instance]
+            assert math.hypot(e - east, n - north) < 2.0, (inst.sysid, e, n)   # GPS: 0.2 m noise
+        finally:
+            c.close()
+        binds = udp_binds(inst.process.pid)
+        assert binds and all(a.startswith("127.") for a, _ in binds), binds
+
+
+@pytest.mark.px4
+@needs_px4
+def test_sih_truth_is_published_on_the_vehicles_clock(truth_router, px4_fleet):
+    got: dict[int, list[tm.Truth]] = {}
+    session = zenoh.open(tm.client_config(truth_router))
+    sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, lambda s: got.setdefault((m := tm.decode(s)).sysid, []).append(m))
+    c = MavClient(px4_fleet.instances[1].api_port, sysid=2)
+    try:
+        time.sleep(2.0)
+        lp = c.fresh("LOCAL_POSITION_NED", timeout=3.0)
+        wall = time.time()
+        assert lp is not None
+    finally:
+        c.close()
+        sub.undeclare()
+        session.close()
+    assert sorted(got) == [1, 2, 3]
+    assert all(len(v) >= 25 for v in got.values()), {k: len(v) for k, v in got.items()}   # 25 Hz
+    last = got[2][-1]
+    assert abs(last.t - (lp.time_boot_ms * 1e-3 + (last.wall - wall))) < 0.1   # PX4's boot clock
+    assert last.origin == px4_fleet.instances[1].home
+    east, north, up = ned_to_enu(lp.x, lp.y, lp.z)
+    assert math.hypot(last.local_position[0] - east, last.local_position[1] - north) < 1.5   # on the ground
+
+
+def _set_int_param(port: int, sysid: int, name: str, value: int) -> None:
+    c = MavClient(port, sysid=sysid)
+    try:
+        assert c.wait("HEARTBEAT", timeout=5)
+        c.mav.param_set_send(sysid, 1, name.encode(), struct.unpack("<f", struct.pack("<i", value))[0],
+                             mav.MAV_PARAM_TYPE_INT32)                 # PX4's bytewise INT32
+        assert c.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout=5), name
+    finally:
+        c.close()
+
+
+@pytest.mark.px4
+@needs_px4
+def test_mlcs_check_reads_px4s_own_parameters_and_refuses_its_default_offboard_loss(px4_fleet):
+    def check() -> subprocess.CompletedProcess:
+        urls = [a for inst in px4_fleet.instances for a in ("--vehicle", inst.vehicle_url)]
+        return subprocess.run([sys.executable, "-m", "ground_station.cli", "check", "positioning", *urls],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+    ok = check()
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert ok.stdout.count("5 (Hold)") == 3 and "every vehicle passes" in ok.stdout   # mlcs px4-sih sets it
+    second = px4_fleet.instances[1]
+    _set_int_param(second.api_port, second.sysid, "COM_OBL_RC_ACT", 0)                # PX4's own default
+    try:
+        bad = check()
+        assert bad.returncode == 2, bad.stdout + bad.stderr
+        assert "REFUSED: vehicle 2: COM_OBL_RC_ACT is 0 (Position)" in bad.stderr, bad.stderr
+    finally:
+        _set_int_param(second.api_port, second.sysid, "COM_OBL_RC_ACT", 5)
+
+
+@pytest.mark.px4
+@needs_px4
+def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, truth_router, tmp_path):
+    """The ground station unchanged against real PX4: the mission completes, PX4 itself reports
+    every vehicle on the ground and disarmed, and the report is judged on SIH's truth."""
+    urls = [a for inst in px4_fleet.instances for a in ("--vehicle", inst.vehicle_url)]
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "positioning", *urls, "--connect",
+                        truth_router, "--runs", str(tmp_path), "--no-mcap"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    assert report["ok"] and report["landed"] and report["ended"] == "completed"
+    assert report["errors_source"] == "truth" and report["truth_samples"] >= 0.95 * report["samples"]
+    assert report["min_separation"]["distance_m"] >= report["min_separation"]["limit_m"]
+    for inst in px4_fleet.instances:
+        c = MavClient(inst.api_port, sysid=inst.sysid)
+        try:
+            hb = c.fresh("HEARTBEAT", timeout=3.0)
+            ext = c.fresh("EXTENDED_SYS_STATE", timeout=3.0)
+            assert hb is not None and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+            assert ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+        finally:
+            c.close()

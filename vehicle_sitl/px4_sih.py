@@ -1,0 +1,443 @@
+"""Real PX4 SITL with its built-in SIH simulator as a development peer (`mlcs px4-sih`).
+
+The ground station must hold against the real autopilot, not only against our own vehicles, so
+this starts N PX4 SITL instances from a PX4-Autopilot build the user points at (PX4_DIR) the way
+PX4's own multi-vehicle scripts lay them out: instance i is sysid i+1, its API link sends from
+127.0.0.1:14580+i to 14540+i (`udpin://127.0.0.1:14540+i` for `mlcs fly`), its GCS link from
+18570+i to 14550. Each instance gets a fresh working directory (no parameters or dataman from a
+previous run), a home SPACING metres east of the last like `mlcs sitl`, and its own process
+group, so stopping kills exactly what was started. A PX4 that binds a MAVLink socket anywhere
+but loopback (unpatched: INADDR_ANY, and it adopts any sender as its partner) is refused.
+
+SIH sends its true state as HIL_STATE_QUATERNION to 127.0.0.1:19410+i; `TruthRelay` republishes
+it as mlcs/sim/<id>/truth so a flight is judged on ground truth, as with `mlcs sitl`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import math
+import os
+import selectors
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from pymavlink.dialects.v20 import common as mav
+
+from bridge import telemetry as tm
+from bridge.frames import attitude_ned_to_enu, body_rates_flu_to_frd, geodetic_to_ned, ned_to_enu, ned_to_geodetic
+from bridge.px4 import AUTOPILOT_COMPID, SITL_HOME
+from bridge.resolution import METRES, RADIANS, rounded
+from .cli import parse_positions
+
+PX4_DIR_ENV = "PX4_DIR"
+BINARY = Path("build/px4_sitl_default/bin/px4")
+ETC = Path("build/px4_sitl_default/etc")
+AIRFRAME = "10040"                  # sihsim_quadx
+API_REMOTE_BASE = 14540             # where an instance's API/offboard link sends (the ground station)
+API_LOCAL_BASE = 14580
+GCS_LOCAL_BASE = 18570
+SIH_TRUTH_BASE = 19410              # where SIH's display link sends HIL_STATE_QUATERNION
+SIH_LINK_BASE = 19450               # that link's own port
+LOCAL_PORT_BASES = (API_LOCAL_BASE, GCS_LOCAL_BASE, 14280, 13030, SIH_LINK_BASE)   # px4-rc.mavlink's binds
+MAX_INSTANCES = 10                  # PX4 shares API ports beyond ten instances
+READY_LINE = "Ready for takeoff!"   # commander, once the pre-arm checks first pass
+DEFAULT_SPACING_M = 3.0             # as `mlcs sitl`
+DEFAULT_PARAMS = {
+    "SDLOG_BACKEND": "0",     # no ULog files (SDLOG_MODE=-1 does not stop them in v1.17)
+    "COM_OBL_RC_ACT": "5",    # offboard loss: hold, as `mlcs sitl` (PX4's 0, position mode, is refused by mlcs check)
+    "EKF2_GPS_P_NOISE": "0.2",   # SIH's GPS: 0.2 m white noise (sensor_gps_sim), not EKF2's default 0.5 m
+}
+START_TIMEOUT_S = 60.0
+PR_SET_PDEATHSIG = 1
+STOP_TIMEOUT_S = 5.0
+
+
+class Px4SihError(RuntimeError):
+    """PX4 could not be started as asked: the message says why and what to do."""
+
+
+def px4_dir(explicit: str | os.PathLike | None = None) -> Path:
+    """The PX4-Autopilot build to run: `explicit`, else $PX4_DIR; refused without a built binary."""
+    where = explicit if explicit is not None else os.environ.get(PX4_DIR_ENV)
+    if not where:
+        raise Px4SihError(f"set {PX4_DIR_ENV} to a PX4-Autopilot tree built with `make px4_sitl_default` "
+                          "(README: real PX4 SITL)")
+    root = Path(where).expanduser().resolve()
+    if not (root / BINARY).is_file():
+        raise Px4SihError(f"{root / BINARY} not found: build PX4 there with `make px4_sitl_default`")
+    return root
+
+
+def _udp_port_taken(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
+def _socket_inodes(pid: int) -> set[str]:
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    return inodes
+
+
+def udp_binds(pid: int) -> list[tuple[str, int]]:
+    """The (address, port) of every IPv4/IPv6 UDP socket process `pid` holds, from /proc."""
+    inodes = _socket_inodes(pid)
+    binds = []
+    for table in ("udp", "udp6"):
+        try:
+            lines = Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            cols = line.split()
+            if cols[9] in inodes:
+                addr_hex, port_hex = cols[1].split(":")
+                if table == "udp":
+                    addr = socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr_hex)[::-1])
+                else:
+                    addr = "ipv6:" + addr_hex
+                binds.append((addr, int(port_hex, 16)))
+    return binds
+
+
+def home_of(home: tuple[float, float, float], east: float, north: float) -> tuple[float, float, float]:
+    """The geodetic point `east`, `north` m from `home`, rounded to float32 as SIH's SIH_LOC_LAT0/
+    LON0/H0 parameters hold it, so that truth's origin is SIH's exactly."""
+    return tuple(float(np.float32(v)) for v in ned_to_geodetic(north, east, 0.0, *home))
+
+
+@dataclass
+class Px4Instance:
+    """One running PX4: its instance number (sysid = instance + 1), home and process."""
+
+    instance: int
+    home: tuple[float, float, float]
+    workdir: Path
+    process: subprocess.Popen
+    log_path: Path
+    ready: bool = False
+
+    @property
+    def sysid(self) -> int:
+        return self.instance + 1
+
+    @property
+    def api_port(self) -> int:
+        """The port this instance's API link sends to: the ground station listens here."""
+        return API_REMOTE_BASE + self.instance
+
+    @property
+    def vehicle_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.api_port}"
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+@dataclass
+class Px4SihFleet:
+    """N PX4 SIH instances: `start()` launches them and waits until each is ready to arm,
+    `stop()` ends every process it started and removes their working directories."""
+
+    count: int
+    root: Path
+    home: tuple[float, float, float] = SITL_HOME
+    spacing_m: float = DEFAULT_SPACING_M
+    positions: list[tuple[float, float]] | None = None     # (east, north) m of each home; else spacing
+    speed_factor: float = 1.0
+    params: dict[str, str] = field(default_factory=dict)
+    truth_endpoint: str | None = None       # zenoh router for mlcs/sim/<id>/truth; None: no truth
+    truth: bool = False
+    instances: list[Px4Instance] = field(default_factory=list)
+    _base: Path | None = None
+    _relay: TruthRelay | None = None
+
+    def check(self) -> None:
+        """Refuse before starting anything: a bad count or speed, or a PX4 port already taken."""
+        if not 1 <= self.count <= MAX_INSTANCES:
+            raise Px4SihError(f"--count must be 1..{MAX_INSTANCES} (PX4 shares its API ports beyond that)")
+        if self.positions is not None and len(self.positions) < self.count:
+            raise Px4SihError(f"--positions has {len(self.positions)} entries for {self.count} instances")
+        if not (self.speed_factor > 0 and math.isfinite(self.speed_factor)):
+            raise Px4SihError("--speed-factor must be a positive number")
+        for i in range(self.count):
+            for base in LOCAL_PORT_BASES:
+                if _udp_port_taken(base + i):
+                    raise Px4SihError(f"UDP port {base + i} (PX4 instance {i}) is in use: another PX4 or "
+                                      "mlcs px4-sih is running; stop it first")
+
+    def start(self, timeout_s: float = START_TIMEOUT_S) -> Px4SihFleet:
+        self.check()
+        self._base = Path(tempfile.mkdtemp(prefix="mlcs-px4-sih-"))
+        try:
+            for i in range(self.count):
+                self.instances.append(self._launch(i))
+            self._wait_ready(timeout_s)
+            for inst in self.instances:
+                self._check_loopback(inst)
+            if self.truth:
+                self._relay = TruthRelay([(inst.sysid, inst.home) for inst in self.instances],
+                                         self.truth_endpoint, self.speed_factor)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _launch(self, i: int) -> Px4Instance:
+        assert self._base is not None
+        workdir = self._base / str(i)
+        workdir.mkdir()
+        east, north = self.positions[i] if self.positions is not None else (i * self.spacing_m, 0.0)
+        home = home_of(self.home, east, north)
+        env = {**os.environ, "PX4_SYS_AUTOSTART": AIRFRAME, "PX4_SIM_MODEL": "sihsim_quadx",
+               "PX4_SIMULATOR": "sihsim", "PX4_HOME_LAT": repr(home[0]), "PX4_HOME_LON": repr(home[1]),
+               "PX4_HOME_ALT": repr(home[2]), "PX4_SIM_SPEED_FACTOR": f"{self.speed_factor:g}"}
+        env.update({f"PX4_PARAM_{k}": str(v) for k, v in {**DEFAULT_PARAMS, **self.params}.items()})
+        log_path = workdir / "px4.log"
+        with open(log_path, "wb") as log:
+            proc = subprocess.Popen([str(self.root / BINARY), "-i", str(i), "-d", str(self.root / ETC)],
+                                    cwd=workdir, env=env, stdin=subprocess.DEVNULL, stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+        return Px4Instance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for inst in self.instances:
+                if inst.process.poll() is not None:
+                    raise Px4SihError(f"PX4 instance {inst.instance} exited ({inst.process.returncode}):\n"
+                                      + _tail(inst.log_text()))
+                inst.ready = inst.ready or READY_LINE in inst.log_text()
+            if all(inst.ready for inst in self.instances):
+                return
+            time.sleep(0.2)
+        late = [inst for inst in self.instances if not inst.ready]
+        raise Px4SihError(f"PX4 instance {late[0].instance} not ready for take-off in {timeout_s:g} s:\n"
+                          + _tail(late[0].log_text()))
+
+    @staticmethod
+    def _check_loopback(inst: Px4Instance) -> None:
+        outside = [(a, p) for a, p in udp_binds(inst.process.pid) if not a.startswith("127.")]
+        if outside:
+            raise Px4SihError(f"PX4 instance {inst.instance} binds {outside[0][0]}:{outside[0][1]}, not loopback: "
+                              "apply the loopback patch to mavlink_main.cpp (README: real PX4 SITL) and rebuild")
+
+    def stop(self) -> None:
+        """SIGTERM each process group started, SIGKILL what is left after STOP_TIMEOUT_S, remove the
+        working directories. Safe to call twice."""
+        if self._relay is not None:
+            self._relay.close()
+            self._relay = None
+        for inst in self.instances:
+            if inst.process.poll() is None:
+                os.killpg(inst.process.pid, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for inst in self.instances:
+            try:
+                inst.process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(inst.process.pid, signal.SIGKILL)
+                inst.process.wait()
+        if self._base is not None:
+            shutil.rmtree(self._base, ignore_errors=True)
+            self._base = None
+
+    def __enter__(self) -> Px4SihFleet:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: PX4 gets SIGTERM when the process that started it dies, however it dies (its
+    own session keeps it out of reach of a terminal's Ctrl-C, so nothing else would stop it)."""
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _tail(text: str, lines: int = 15) -> str:
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def truth_from_hil(msg: mav.MAVLink_hil_state_quaternion_message, sysid: int,
+                   home: tuple[float, float, float], t: float, wall: float) -> tm.Truth:
+    """SIH's true state (HIL_STATE_QUATERNION: NED, FRD body) as mlcs.Truth in the home's ENU frame.
+    Its position is in 1e-7 deg and mm, so truth is good to about a centimetre horizontally."""
+    n, e, d = geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *home)
+    w, x, y, z = msg.attitude_quaternion
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    rates_flu = body_rates_flu_to_frd(msg.rollspeed, msg.pitchspeed, msg.yawspeed)   # its own inverse
+    return tm.Truth(sysid=sysid, t=t, wall=wall, origin=home,
+                    local_position=rounded(ned_to_enu(n, e, d), METRES),
+                    velocity=rounded(ned_to_enu(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01), METRES),
+                    attitude=rounded(attitude_ned_to_enu(roll, pitch, yaw), RADIANS),
+                    body_rates=rounded(rates_flu, METRES), wind=None, motor_speeds=None)
+
+
+class _VehicleClock:
+    """The vehicle time (PX4's boot clock) of a wall instant on one SIH link. HIL_STATE_QUATERNION
+    carries no time (PX4 v1.17 leaves time_usec 0), so the relay asks that link for SYSTEM_TIME
+    and carries its latest time_boot_ms forward at the speed factor."""
+
+    def __init__(self, speed_factor: float) -> None:
+        self.speed_factor = speed_factor
+        self.boot_s: float | None = None
+        self.at_wall = 0.0
+
+    def heard(self, time_boot_ms: int, wall: float) -> None:
+        self.boot_s, self.at_wall = time_boot_ms * 1e-3, wall
+
+    def at(self, wall: float) -> float | None:
+        return None if self.boot_s is None else self.boot_s + (wall - self.at_wall) * self.speed_factor
+
+
+class TruthRelay:
+    """Listens on 127.0.0.1:19410+i for each instance's HIL_STATE_QUATERNION and publishes it as
+    mlcs/sim/<sysid>/truth from one thread, stamped with the vehicle time of its arrival (loopback:
+    well under a millisecond after SIH sent it). Like `mlcs sitl`'s truth, it waits for a router:
+    PX4 is usually started before `mlcs fly`, which is the router."""
+
+    def __init__(self, vehicles: list[tuple[int, tuple[float, float, float]]], endpoint: str | None,
+                 speed_factor: float = 1.0) -> None:
+        self.endpoint = endpoint
+        self.published = 0
+        self._selector = selectors.DefaultSelector()
+        self._gcs = mav.MAVLink(None, srcSystem=255, srcComponent=mav.MAV_COMP_ID_MISSIONPLANNER)
+        for sysid, home in vehicles:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1", SIH_TRUTH_BASE + sysid - 1))
+            sock.setblocking(False)
+            self._selector.register(sock, selectors.EVENT_READ,
+                                    (sysid, home, mav.MAVLink(None), _VehicleClock(speed_factor)))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sih-truth", daemon=True)
+        self._thread.start()
+
+    def _open(self) -> zenoh.Session | None:
+        while not self._stop.is_set():
+            try:
+                return tm.open_session("client", endpoint=self.endpoint)
+            except (zenoh.ZError, tm.ConfigError):
+                self._stop.wait(1.0)
+        return None
+
+    def _ask_time(self) -> None:
+        """SET_MESSAGE_INTERVAL(SYSTEM_TIME, 10 Hz) to every link whose clock is not known yet."""
+        for key in self._selector.get_map().values():
+            sysid, _, _, clock = key.data
+            if clock.boot_s is None:
+                cmd = self._gcs.command_long_encode(sysid, AUTOPILOT_COMPID, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                    mav.MAVLINK_MSG_ID_SYSTEM_TIME, 100_000, 0, 0, 0, 0, 0)
+                key.fileobj.sendto(cmd.pack(self._gcs), ("127.0.0.1", SIH_LINK_BASE + sysid - 1))
+
+    def _run(self) -> None:
+        session = self._open()
+        if session is None:
+            return
+        pubs = tm.Publishers(session)
+        asked = 0.0
+        try:
+            while not self._stop.is_set():
+                if time.monotonic() - asked > 1.0:
+                    self._ask_time()
+                    asked = time.monotonic()
+                for key, _ in self._selector.select(0.2):
+                    self._relay(key.fileobj, *key.data, pubs)
+        finally:
+            pubs.close()
+            session.close()
+
+    def _relay(self, sock: socket.socket, sysid: int, home: tuple[float, float, float], parser: mav.MAVLink,
+               clock: _VehicleClock, pubs: tm.Publishers) -> None:
+        try:
+            data = sock.recv(4096)
+            wall = time.time()
+            msgs = parser.parse_buffer(data) or []
+        except (OSError, mav.MAVError):
+            return
+        for m in msgs:
+            if m.get_type() == "SYSTEM_TIME":
+                clock.heard(m.time_boot_ms, wall)
+            elif m.get_type() == "HIL_STATE_QUATERNION" and (t := clock.at(wall)) is not None:
+                if pubs.put(tm.sim_truth(sysid), truth_from_hil(m, sysid, home, t, wall)):
+                    self.published += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        for key in list(self._selector.get_map().values()):
+            key.fileobj.close()
+        self._selector.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mlcs px4-sih", description=__doc__.split("\n\n")[0])
+    p.add_argument("--count", type=int, default=3, help="PX4 instances (sysid 1..N), default 3")
+    p.add_argument("--px4-dir", default=None, help=f"the PX4-Autopilot build (default: ${PX4_DIR_ENV})")
+    p.add_argument("--spacing", type=float, default=DEFAULT_SPACING_M,
+                   help="homes: instance i at i*SPACING m east of PX4's default home, as mlcs sitl")
+    p.add_argument("--positions", type=parse_positions, default=None, metavar="E,N;E,N;...",
+                   help="each instance's home (m east, north of PX4's default home), overrides --spacing")
+    p.add_argument("--speed-factor", type=float, default=1.0, help="PX4_SIM_SPEED_FACTOR")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a PX4 parameter at start (PX4_PARAM_<NAME>), repeatable")
+    p.add_argument("--truth", action="store_true", help="publish SIH's true state on mlcs/sim/<id>/truth")
+    p.add_argument("--connect", default=None, help="zenoh router for --truth (default tcp/127.0.0.1:7447)")
+    a = p.parse_args(argv)
+    try:
+        params = dict(_name_value(t) for t in a.param)
+        fleet = Px4SihFleet(count=a.count, root=px4_dir(a.px4_dir), spacing_m=a.spacing, positions=a.positions,
+                            speed_factor=a.speed_factor, params=params, truth=a.truth,
+                            truth_endpoint=a.connect)
+        fleet.start()
+    except (Px4SihError, ValueError) as e:
+        print(f"mlcs px4-sih: {e}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(" ".join(f"--vehicle {inst.vehicle_url}" for inst in fleet.instances), flush=True)
+    try:
+        while not stop.wait(0.5):
+            dead = [inst for inst in fleet.instances if inst.process.poll() is not None]
+            if dead:
+                print(f"mlcs px4-sih: PX4 instance {dead[0].instance} exited:\n{_tail(dead[0].log_text())}",
+                      file=sys.stderr)
+                return 1
+    finally:
+        fleet.stop()
+    return 0
+
+
+def _name_value(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name.isidentifier() or not value:
+        raise ValueError(f"--param {text!r}: expected NAME=VALUE")
+    return name.upper(), value
