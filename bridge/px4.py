@@ -20,6 +20,9 @@ SITL_HOME = (47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (lat deg, lon deg, alt m AMSL): our SITL vehicles' too, and where the
 in-process simulator's fleet frame is put on a map."""
 
+SITL_API_URLS = [f"udpin://0.0.0.0:{14540 + i}" for i in range(3)]
+"""Where PX4 SITL instances 0..2 send their API link: the ground station's default vehicles."""
+
 AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1
 """PX4 answers commands from component 1."""
 

@@ -19,12 +19,14 @@ import time
 from pathlib import Path
 
 from bridge import signing_key, telemetry
+from bridge.px4 import SITL_API_URLS
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.flight import Flight, FlightConfig
 from ground_station.formation.layer import FormationLayer
 from ground_station.mavlink_fleet import MavlinkFleet
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission
+from ground_station.preflight import PreflightRefusal
 from ground_station.publisher import FlightPublisher
 from ground_station.recorder import with_truth
 from ground_station.flight_mcap import FlightMcap
@@ -32,7 +34,7 @@ from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
 from ground_station.foxglove_view import add_foxglove_argument, parse_address
 
-DEFAULT_VEHICLES = [f"udpin://0.0.0.0:{14540 + i}" for i in range(3)]
+DEFAULT_VEHICLES = SITL_API_URLS
 EXIT_USAGE, EXIT_FAILED = 2, 1
 
 
@@ -62,6 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                              "[HOST:]PORT (alone: 127.0.0.1:8765): the channels flight.mcap records")
     p.add_argument("--no-predict", action="store_true",
                    help="feed delayed states to the formation layer as they are (no prediction)")
+    p.add_argument("--force", action="store_true",
+                   help="fly despite the pre-flight audit's refusals (mlcs check's; reported in preflight.txt)")
 
 
 class _StatusLine(FlightObserver):
@@ -190,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                                           recording.record_sample(key, payload, encoding, fleet.now()))
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
-                         origin=mission.origin, tap=tap)
+                         origin=mission.origin, tap=tap, audit=mission, force=a.force)
     publisher = FlightPublisher(session, tap)
     observers = [publisher, status, _PhaseFile(run_dir)] + ([recording] if recording is not None else [])
     flight = Flight(fleet, mission, layer, FlightConfig(compensation=a.compensation), observers=observers)
@@ -205,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                    "compensation": a.compensation, "on_link_loss": str(mission.on_link_loss),
                    "vehicles": {str(k): v for k, v in sorted(fleet.sim_conditions().items())}},
                   {"urls": urls, "wall_time_s": round(time.time() - started, 2)})
-    except (SeparationError, AirspaceError) as e:
+    except (SeparationError, AirspaceError, PreflightRefusal) as e:
         print(f"mlcs fly: mission refused before anything was armed: {e}", file=sys.stderr)
         return EXIT_USAGE
     finally:

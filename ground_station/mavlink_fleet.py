@@ -30,7 +30,8 @@ from bridge.offboard import NedSetpoint
 from bridge.px4 import Mode
 from ground_station.fleet import FleetError, Target
 from ground_station.fleet_view import FleetView
-from ground_station.planner.mission import Origin
+from ground_station.planner.mission import Mission, Origin
+from ground_station.preflight import PreflightRefusal, audit_links
 from ground_station.truth_view import TruthView
 
 HEALTH_TIMEOUT_S = 20.0       # vehicle time allowed to pass pre-arm checks
@@ -51,6 +52,8 @@ COMMAND_BUDGET_WALL_S = 5.0
 ROUND_TRIP_WAIT_WALL_S = 2.0  # wall time for TIMESYNC answers before the clock is set (else no delay known)
 ROUND_TRIPS_NEEDED = 3
 ESTIMATOR_STATUS_WAIT_S = 2.5  # vehicle time for every ESTIMATOR_STATUS (PX4 and mlcs sitl send it at >= 0.5 Hz)
+AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (retried inside) in the pre-flight audit
+AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
 
 
@@ -59,10 +62,13 @@ class MavlinkFleet:
 
     def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float = 1.0,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
-                 predict: bool = True, origin: Origin | None = None, tap: tm.Tap | None = None) -> None:
+                 predict: bool = True, origin: Origin | None = None, tap: tm.Tap | None = None,
+                 audit: Mission | None = None, force: bool = False) -> None:
         """session: an open zenoh session (not closed here); tick_hz: the flight's control rate;
         run_dir: where each vehicle's .tlog goes; tap(key, payload, encoding): every state and
-        health sample the bridge puts and every truth sample heard (flight.mcap)."""
+        health sample the bridge puts and every truth sample heard (flight.mcap); audit: the
+        mission to audit every vehicle against once healthy (preflight.audit_links; its table
+        goes to the run folder's preflight.txt), refused unless force."""
         self.session = session
         self._tap = tap
         self._half_tick = 0.5 / tick_hz
@@ -73,6 +79,8 @@ class MavlinkFleet:
         self.signing_key = signing_key
         self.predict = predict
         self.origin = origin
+        self.audit = audit
+        self.force = force
         self.links: list[VehicleLink] = []
         self.view: FleetView | None = None
         self.bridge: TelemetryBridge | None = None
@@ -169,6 +177,20 @@ class MavlinkFleet:
         # ESTIMATOR_STATUS; a vehicle that never sends it is flown on distances alone.
         self._wait_wall_quietly(lambda: all(lk.latest("ESTIMATOR_STATUS") is not None for lk in self.links),
                                 ESTIMATOR_STATUS_WAIT_S / self.speed_factor + 1.0)
+        if self.audit is not None:
+            self._preflight_audit(self.audit)
+
+    def _preflight_audit(self, mission: Mission) -> None:
+        """`mlcs check` on the open links (home and state are there by now; GPS_RAW_INT streams at
+        1 Hz, so up to a second of vehicle time is waited for it): PreflightRefusal unless force."""
+        text, refusals = audit_links(self.links, self.urls, mission, AUDIT_PARAM_TIMEOUT_WALL_S,
+                                     AUDIT_STATE_WAIT_S / self.speed_factor + 0.1)
+        lines = [f"REFUSED: {r}" for r in refusals]
+        if refusals and self.force:
+            lines.append("--force: refusals reported, not enforced")
+        (self.run_dir / "preflight.txt").write_text("\n".join([text, *lines, ""]), encoding="utf-8")
+        if refusals and not self.force:
+            raise PreflightRefusal("pre-flight audit refused:\n" + text + "\n" + "\n".join(lines))
 
     def _wait_wall_quietly(self, cond: Callable[[], bool], wall_s: float, stop_if_lost: bool = False) -> bool:
         """Until cond() (True) or wall_s passes (False); with stop_if_lost, FleetError on a lost vehicle."""

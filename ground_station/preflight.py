@@ -7,6 +7,9 @@ station must not fly off on its own through the others), a geofence that would a
 mission's airspace, a take-off altitude below the mission's floor, no position estimate.
 `--force` prints the same and exits 0. Everything else is shown as a note. Without MISSION the
 mission-dependent checks are skipped. Exit 1: a vehicle could not be read.
+
+`mlcs fly` runs the same audit on its own open links once every vehicle is healthy
+(`audit_links`) and refuses in the same way (PreflightRefusal, exit 2) unless `--force`.
 """
 
 from __future__ import annotations
@@ -24,9 +27,8 @@ from bridge import signing_key
 from bridge.frames import FleetFrame
 from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
-from bridge.px4 import OBL_HOLD, OBL_LAND
+from bridge.px4 import OBL_HOLD, OBL_LAND, SITL_API_URLS
 from ground_station.environment import commanded_positions
-from ground_station.fly_cli import DEFAULT_VEHICLES
 from ground_station.planner.mission import Mission, MissionError, load_mission
 
 EXIT_REFUSED, EXIT_UNREADABLE = 2, 1
@@ -65,31 +67,64 @@ class Finding:
     note: str | None = None
 
 
+class PreflightRefusal(RuntimeError):
+    """The audit refused the fleet before anything armed; the message has the table and why."""
+
+
 def read(url: str, key: bytes | None, timeout_s: float) -> Reading:
     """Open a link, read the parameters and the newest state, close it (bounded by timeout_s)."""
     r = Reading(url)
     link = VehicleLink(url, signing_key=key)
     try:
         link.open(timeout=timeout_s)
-        r.sysid = link.sysid
-        for name in PARAMS:
-            try:
-                r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
-            except LinkError:
-                r.params[name] = None
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and (link.latest("HOME_POSITION") is None or link.latest("GPS_RAW_INT") is None):
-            time.sleep(0.05)
-        home, gps, status = link.latest("HOME_POSITION"), link.latest("GPS_RAW_INT"), link.latest("SYS_STATUS")
-        r.position = link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", POSITION_FRESH_S) is not None
-        r.home = None if home is None else (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
-        r.gps_fix, r.satellites = (None, None) if gps is None else (gps.fix_type, gps.satellites_visible)
-        r.battery = None if status is None or status.battery_remaining < 0 else status.battery_remaining / 100.0
+        read_link(link, r, timeout_s)
     except (LinkError, OSError, ValueError) as e:
         r.error = str(e)
     finally:
         link.close()
     return r
+
+
+def read_link(link: VehicleLink, r: Reading, timeout_s: float, state_wait_s: float | None = None) -> Reading:
+    """Fill `r` from an open link: each parameter (None when unanswered), then home, GPS and
+    battery as last streamed, waiting up to state_wait_s (default timeout_s) for home and GPS."""
+    r.sysid = link.sysid
+    for name in PARAMS:
+        try:
+            r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
+        except LinkError:
+            r.params[name] = None
+    deadline = time.monotonic() + (timeout_s if state_wait_s is None else state_wait_s)
+    while time.monotonic() < deadline and (link.latest("HOME_POSITION") is None or link.latest("GPS_RAW_INT") is None):
+        time.sleep(0.05)
+    home, gps, status = link.latest("HOME_POSITION"), link.latest("GPS_RAW_INT"), link.latest("SYS_STATUS")
+    r.position = link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", POSITION_FRESH_S) is not None
+    r.home = None if home is None else (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
+    r.gps_fix, r.satellites = (None, None) if gps is None else (gps.fix_type, gps.satellites_visible)
+    r.battery = None if status is None or status.battery_remaining < 0 else status.battery_remaining / 100.0
+    return r
+
+
+def audit_links(links: list[VehicleLink], urls: list[str], mission: Mission, timeout_s: float,
+                state_wait_s: float) -> tuple[str, list[str]]:
+    """The table and refusals of `mlcs check` for links a flight already holds, read in parallel."""
+    readings = [Reading(u) for u in urls]
+
+    def one(k: int) -> None:
+        try:
+            read_link(links[k], readings[k], timeout_s, state_wait_s)
+        except (LinkError, OSError, ValueError) as e:
+            readings[k].error = str(e)
+    threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(links))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=timeout_s * (len(PARAMS) + 2))
+    homes = homes_enu(readings, mission)
+    pts = commanded_positions(mission)[1]
+    findings = [[] if r.error else audit(r, mission, h, pts) for r, h in zip(readings, homes)]
+    text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
+    return text, refusals + [f"{r.url}: could not be read: {r.error}" for r in readings if r.error]
 
 
 def _named(table: dict[int, str], value: float | None) -> str:
@@ -214,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     except (MissionError, ValueError) as e:
         print(f"mlcs check: {e}", file=sys.stderr)
         return EXIT_REFUSED
-    readings, findings = check(a.vehicles or DEFAULT_VEHICLES, mission, key, a.timeout)
+    readings, findings = check(a.vehicles or SITL_API_URLS, mission, key, a.timeout)
     text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
     print(text)
     for r in readings:

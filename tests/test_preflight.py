@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from ground_station.planner.mission import load_mission
 from ground_station.preflight import Reading, audit, homes_enu
-from sitl_fleet import MavClient, free_udp_port
+from sitl_fleet import MavClient, free_tcp_port, free_udp_port
 from zenoh_helpers import ROOT
 
 SAFE = {"COM_OBL_RC_ACT": 5, "COM_OF_LOSS_T": 1.0, "NAV_DLL_ACT": 0, "GF_ACTION": 1, "GF_MAX_HOR_DIST": 100.0,
@@ -68,7 +68,7 @@ def _check(fleet, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
 
 
-def test_check_against_sitl_vehicles(fleet_factory):
+def test_check_against_sitl_vehicles(fleet_factory, tmp_path):
     fleet = fleet_factory(3, speed_factor=5.0)
     ok = _check(fleet, "circle-yaw")
     assert ok.returncode == 0, ok.stdout + ok.stderr
@@ -90,6 +90,18 @@ def test_check_against_sitl_vehicles(fleet_factory):
     assert "vehicle 1" not in bad.stderr.replace("REFUSED: vehicle 2", "").replace("REFUSED: vehicle 3", "")
     forced = _check(fleet, "circle-yaw", "--force")
     assert forced.returncode == 0 and "--force" in forced.stdout, forced.stdout + forced.stderr
+    # mlcs fly runs the same audit on its own links once the vehicles are healthy, and arms nothing
+    fly = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "circle-yaw", "--speed-factor", "5",
+                          *[a for i in range(3) for a in ("--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}")],
+                          "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--runs", str(tmp_path), "--no-mcap"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert fly.returncode == 2, fly.stdout + fly.stderr
+    assert "pre-flight audit refused" in fly.stderr and "REFUSED: vehicle 2: COM_OBL_RC_ACT is 3" in fly.stderr
+    assert "REFUSED: vehicle 3: the geofence (Hold)" in (tmp_path / "latest" / "preflight.txt").read_text()
+    for i in range(3):
+        c = MavClient(fleet.api_remote_port(i), sysid=i + 1)
+        assert c.armed(timeout=5) is False
+        c.close()
     dead = subprocess.run([sys.executable, "-m", "ground_station.cli", "check", "--timeout", "1", "--vehicle",
                            f"udpin://127.0.0.1:{free_udp_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert dead.returncode == 1 and "could not be read" in dead.stderr, dead.stderr
