@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 HOST = "127.0.0.1"
 LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
+GLOBAL_INT = mav.MAV_FRAME_GLOBAL_INT
 
 
 _LIBC = ctypes.CDLL(None, use_errno=True)
@@ -184,6 +185,12 @@ class MavClient:
         self.mav.set_position_target_local_ned_send(0, self.sysid, 1, frame, mask, n, e, d, vn, ve, vd,
                                                     0, 0, 0, yaw, 0)
 
+    def global_setpoint(self, lat: float, lon: float, alt: float, frame: int = GLOBAL_INT,
+                        mask: int = 0b110111111000) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT (MAVSDK's set_position_global): lat/lon in degrees."""
+        self.mav.set_position_target_global_int_send(0, self.sysid, 1, frame, mask, round(lat * 1e7), round(lon * 1e7),
+                                                     alt, 0, 0, 0, 0, 0, 0, 0, 0)
+
     def custom_mode(self, timeout: float = 3.0) -> int | None:
         hb = self.fresh("HEARTBEAT", timeout)
         return None if hb is None else hb.custom_mode
@@ -202,7 +209,8 @@ class MavClient:
 class StreamingClient(MavClient):
     """MavClient that keeps an offboard setpoint stream going while it waits (one thread).
 
-    `stream` is None or the keyword arguments of `setpoint()`; it is re-sent every `period`
+    `stream` is None or the keyword arguments of `setpoint()` (of `global_setpoint()` when it has
+    `lat`); it is re-sent every `period`
     wall seconds from inside every wait. `sim_ms` is the newest time_boot_ms seen (sim time).
     Commands drain the socket first, so an ACK is never lost to a full receive buffer.
     """
@@ -218,7 +226,7 @@ class StreamingClient(MavClient):
     def _tick(self) -> None:
         if self.stream is not None and time.monotonic() >= self._next_sp:
             self._next_sp = time.monotonic() + self.period
-            self.setpoint(**self.stream)
+            (self.global_setpoint if "lat" in self.stream else self.setpoint)(**self.stream)
             self.sp_sent_sim_ms = self.sim_ms   # newest vehicle time known when it was sent
 
     def _note(self, m) -> None:

@@ -12,6 +12,7 @@ import re
 import struct
 import time
 
+from bridge.frames import ned_to_geodetic
 from bridge.px4 import Mode
 from sitl_fleet import StreamingClient, mav
 
@@ -125,3 +126,26 @@ def force_bit_as_px4(c: StreamingClient, tol: float, hold_s: float = 1.0) -> Non
     msgs = collect(c, {"LOCAL_POSITION_NED"}, hold_s)["LOCAL_POSITION_NED"]
     assert msgs and max(math.dist((m.x, m.y, m.z), (n, e, d)) for m in msgs) < tol, "a force setpoint was flown"
     c.stream = dict(n=n, e=e, d=d, mask=DRONEKIT_POSITION)
+
+
+def global_setpoints_as_px4(c: StreamingClient, tol: float) -> None:
+    """In OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT is flown in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    (above home) and MAV_FRAME_GLOBAL_INT (AMSL), as PX4 flies it; another frame is refused."""
+    c.mav.command_long_send(c.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HOME_POSITION,
+                            0, 0, 0, 0, 0, 0)
+    home = c.wait("HOME_POSITION", timeout=5.0)
+    assert home is not None
+    origin = (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
+    here = c.fresh("LOCAL_POSITION_NED")
+    n, e = here.x - home.x, here.y - home.y + 1.0                 # 1 m east, 2.5 m above home
+    lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
+    c.stream = dict(lat=lat, lon=lon, alt=2.5, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    assert c.wait_position(n + home.x, e + home.y, home.z - 2.5, tol, SETTLE_WALL_S) is not None, "relative-alt"
+    lat, lon, _ = ned_to_geodetic(n + 1.0, e, 0.0, *origin)       # 1 m further north, 2.0 m above home (AMSL)
+    c.stream = dict(lat=lat, lon=lon, alt=origin[2] + 2.0, frame=mav.MAV_FRAME_GLOBAL_INT)
+    assert c.wait_position(n + 1.0 + home.x, e + home.y, home.z - 2.0, tol, SETTLE_WALL_S) is not None, "AMSL"
+    c.stream = dict(lat=lat + 1e-4, lon=lon, alt=2.0, frame=mav.MAV_FRAME_LOCAL_NED)   # not a global frame
+    msgs = collect(c, {"LOCAL_POSITION_NED"}, 1.0)["LOCAL_POSITION_NED"]
+    target = (n + 1.0 + home.x, e + home.y, home.z - 2.0)
+    assert msgs and max(math.dist((m.x, m.y, m.z), target) for m in msgs) < tol, "a LOCAL_NED frame was flown"
+    c.stream = dict(n=target[0], e=target[1], d=target[2], mask=POS_ONLY)

@@ -72,3 +72,23 @@ def test_force_bit_is_refused_only_with_accelerations_as_px4_does():
     assert dronekit.position == (2.0, 1.0, 3.0) and dronekit.velocity == (None,) * 3 and dronekit.acceleration == (None,) * 3
     assert sp(0b111000111111) == "force setpoints unsupported"          # accelerations used, bit 9 set
     assert not isinstance(sp(0b110000111111), str)                     # the same without bit 9: flown
+
+
+def test_global_setpoints_become_local_ones_as_px4_makes_them():
+    from bridge.frames import ned_to_geodetic
+    from vehicle_sitl.commander import Home
+    from vehicle_sitl.mavlink_server import global_to_local
+    home = Home(47.397742, 8.545594, 488.0)
+    lat, lon, _ = ned_to_geodetic(3.0, -2.0, 0.0, home.lat_deg, home.lon_deg, home.alt_m)
+
+    def msg(frame: int, alt: float, mask: int = 0b110111111000):
+        return mav.MAVLink_set_position_target_global_int_message(
+            0, 1, 1, frame, mask, round(lat * 1e7), round(lon * 1e7), alt, 0.5, 0, 0, 0, 0, 0, 0.3, 0)
+    rel = global_to_local(msg(mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 2.5), home)
+    amsl = global_to_local(msg(mav.MAV_FRAME_GLOBAL_INT, 490.5), home)
+    for m in (rel, amsl):
+        assert m.coordinate_frame == mav.MAV_FRAME_LOCAL_NED and m.type_mask == 0b110111111000 and m.yaw == 0.3
+        assert (m.x, m.y, m.z) == pytest.approx((3.0, -2.0, -2.5), abs=0.01)      # 1e-7 deg: ~1 cm
+    partial = global_to_local(msg(mav.MAV_FRAME_GLOBAL_INT, 490.5, mask=0b110111111100), home)   # z ignored
+    assert partial.type_mask & 0b111 == 0b111                  # PX4: a position needs all three axes
+    assert global_to_local(msg(mav.MAV_FRAME_LOCAL_NED, 2.0), home) == "coordinate frame unsupported"

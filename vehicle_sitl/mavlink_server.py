@@ -15,10 +15,10 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import (axes_ned_to_enu, body_to_local_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu,
-                           yaw_rate_ned_to_enu)
+from bridge.frames import (axes_ned_to_enu, body_to_local_ned, geodetic_to_ned, ned_to_enu, yaw_enu_to_ned,
+                           yaw_ned_to_enu, yaw_rate_ned_to_enu)
 from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode, TypeMask, decode_param, param_value_bytes
-from .commander import Commander
+from .commander import Commander, Home
 from .controller import Axis3, Setpoint
 from .params import ParamError
 from .streams import StreamSchedule, Telemetry
@@ -72,6 +72,28 @@ def decode_setpoint(m: mav.MAVLink_set_position_target_local_ned_message, yaw_en
     )
 
 
+GLOBAL_FRAMES = (mav.MAV_FRAME_GLOBAL_INT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+
+
+def global_to_local(m: mav.MAVLink_set_position_target_global_int_message, home: Home
+                    ) -> mav.MAVLink_set_position_target_local_ned_message | str:
+    """SET_POSITION_TARGET_GLOBAL_INT (MAVSDK's set_position_global) as the LOCAL_NED setpoint
+    PX4 makes of it: the position projected into the local frame (whose origin is home), used
+    only when all three axes are; altitude AMSL, above home, or above terrain (flat here, at
+    home's altitude); velocity and acceleration are NED already."""
+    if m.coordinate_frame not in GLOBAL_FRAMES:
+        return "coordinate frame unsupported"
+    mask, (n, e, d) = m.type_mask, (0.0, 0.0, 0.0)
+    if all(TypeMask.decode(mask).position):
+        alt = m.alt if m.coordinate_frame == mav.MAV_FRAME_GLOBAL_INT else home.alt_m + m.alt
+        n, e, d = geodetic_to_ned(m.lat_int * 1e-7, m.lon_int * 1e-7, alt, home.lat_deg, home.lon_deg, home.alt_m)
+    else:
+        mask |= 0b111
+    return mav.MAVLink_set_position_target_local_ned_message(
+        m.time_boot_ms, m.target_system, m.target_component, mav.MAV_FRAME_LOCAL_NED, mask, n, e, d,
+        m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw, m.yaw_rate)
+
+
 class MavlinkServer:
     """Answers one vehicle's MAVLink traffic on behalf of its commander and telemetry."""
 
@@ -107,14 +129,20 @@ class MavlinkServer:
         return handler(self, m)
 
     # ----- setpoints ------------------------------------------------------------------------
+    def _on_global_setpoint(self, m: mav.MAVLink_set_position_target_global_int_message) -> Replies:
+        local = global_to_local(m, self.commander.home)
+        return self._on_setpoint(local) if not isinstance(local, str) else self._rejected(local)
+
     def _on_setpoint(self, m: mav.MAVLink_set_position_target_local_ned_message) -> Replies:
         """A bad setpoint is counted and never flown; PX4 sends no reply either way."""
         sp = decode_setpoint(m, self.commander.vehicle.estimate.psi)
         refusal = sp if isinstance(sp, str) else self.commander.accept_setpoint(sp)
-        if refusal is not None:
-            c = self.counters
-            c.setpoints_rejected += 1
-            c.setpoint_reasons[refusal] = c.setpoint_reasons.get(refusal, 0) + 1
+        return [] if refusal is None else self._rejected(refusal)
+
+    def _rejected(self, reason: str) -> Replies:
+        c = self.counters
+        c.setpoints_rejected += 1
+        c.setpoint_reasons[reason] = c.setpoint_reasons.get(reason, 0) + 1
         return []
 
     # ----- commands -------------------------------------------------------------------------
@@ -254,6 +282,7 @@ _COMMANDS: dict[int, CommandHandler] = {
 
 _HANDLERS = {
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkServer._on_setpoint,
+    "SET_POSITION_TARGET_GLOBAL_INT": MavlinkServer._on_global_setpoint,
     "PARAM_REQUEST_LIST": MavlinkServer._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkServer._on_param_request_read,
     "PARAM_SET": MavlinkServer._on_param_set,
