@@ -23,6 +23,10 @@ in-process simulator's fleet frame is put on a map."""
 SITL_API_URLS = [f"udpin://0.0.0.0:{14540 + i}" for i in range(3)]
 """Where PX4 SITL instances 0..2 send their API link: the ground station's default vehicles."""
 
+RESULT_UNSUPPORTED_MAV_FRAME = 9
+"""MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME (newer MAVLink than pymavlink's dialect): PX4's answer
+to a COMMAND_INT in a frame it does not take."""
+
 AUTOPILOT_COMPID = mav.MAV_COMP_ID_AUTOPILOT1
 """PX4 answers commands from component 1."""
 

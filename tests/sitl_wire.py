@@ -13,7 +13,7 @@ import struct
 import time
 
 from bridge.frames import ned_to_geodetic
-from bridge.px4 import Mode
+from bridge.px4 import RESULT_UNSUPPORTED_MAV_FRAME, Mode
 from sitl_fleet import StreamingClient, mav
 
 K = 5                      # speed factor of most tests
@@ -149,3 +149,30 @@ def global_setpoints_as_px4(c: StreamingClient, tol: float) -> None:
     target = (n + 1.0 + home.x, e + home.y, home.z - 2.0)
     assert msgs and max(math.dist((m.x, m.y, m.z), target) for m in msgs) < tol, "a LOCAL_NED frame was flown"
     c.stream = dict(n=target[0], e=target[1], d=target[2], mask=POS_ONLY)
+
+
+def reposition_as_px4(c: StreamingClient, tol: float) -> None:
+    """Airborne: QGroundControl's "go to location" (DO_REPOSITION as COMMAND_INT) is answered as
+    PX4 v1.17 answers it (MAV_FRAME_GLOBAL: unsupported frame; no mode-change flag: unsupported)
+    and flown in MAV_FRAME_GLOBAL_INT, in AUTO.LOITER: 1.5 m east of here, 2.5 m above home."""
+    c.stream = None
+    c.mav.command_long_send(c.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HOME_POSITION,
+                            0, 0, 0, 0, 0, 0)
+    home = c.wait("HOME_POSITION", timeout=5.0)
+    assert home is not None
+    origin = (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
+    here = c.fresh("LOCAL_POSITION_NED")
+    n, e = here.x - home.x, here.y - home.y + 1.5
+    lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
+
+    def go(frame: int, flags: float) -> int | None:
+        c.drain()
+        c.mav.command_int_send(c.sysid, 1, frame, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, flags, 0, math.nan,
+                               round(lat * 1e7), round(lon * 1e7), origin[2] + 2.5)
+        ack = c.wait("COMMAND_ACK", lambda a: a.command == mav.MAV_CMD_DO_REPOSITION, 5.0)
+        return None if ack is None else ack.result
+    assert go(mav.MAV_FRAME_GLOBAL, 1) == RESULT_UNSUPPORTED_MAV_FRAME
+    assert go(mav.MAV_FRAME_GLOBAL_INT, 0) == mav.MAV_RESULT_UNSUPPORTED
+    assert go(mav.MAV_FRAME_GLOBAL_INT, 1) == ACCEPTED
+    assert c.wait_mode(Mode.LOITER, 5) is not None
+    assert c.wait_position(n + home.x, e + home.y, home.z - 2.5, tol, SETTLE_WALL_S) is not None, "not flown there"

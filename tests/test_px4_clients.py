@@ -9,7 +9,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from sitl_fleet import StreamingClient
-from sitl_wire import ACCEPTED, POS_ONLY, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, wait_disarmed
+from sitl_wire import (ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
+                       wait_disarmed)
 from test_px4_sih import needs_px4
 from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
 
@@ -23,9 +24,9 @@ def px4_fleet():
 
 @pytest.mark.px4
 @needs_px4
-def test_px4_flies_dronekits_mask_and_global_setpoints_as_mlcs_sitl_does(px4_fleet):
+def test_px4_answers_dronekit_mavsdk_and_qgc_setpoints_as_mlcs_sitl_does(px4_fleet):
     """tests/test_sitl_offboard.py holds `mlcs sitl` to the same expectations (force_bit_as_px4,
-    global_setpoints_as_px4)."""
+    global_setpoints_as_px4, reposition_as_px4)."""
     inst = px4_fleet.instances[0]
     c = StreamingClient(inst.api_port, sysid=inst.sysid)
     try:
@@ -34,8 +35,7 @@ def test_px4_flies_dronekits_mask_and_global_setpoints_as_mlcs_sitl_does(px4_fle
         enter_offboard(c, start.x, start.y, start.z)
         force_bit_as_px4(c, tol=0.5)                   # GPS: PX4's estimate holds to a few decimetres
         global_setpoints_as_px4(c, tol=0.5)
-        c.stream = dict(n=start.x, e=start.y, d=start.z, mask=POS_ONLY)
-        assert c.wait_position(start.x, start.y, start.z, 0.5, 30.0) is not None
+        reposition_as_px4(c, tol=0.5)
         assert c.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED
         c.stream = None
         assert wait_disarmed(c, timeout=60.0) is not None

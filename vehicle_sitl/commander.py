@@ -192,6 +192,17 @@ class Commander:
         self._set_mode(mode, keep_hold=mode is self.mode)
         return ACCEPTED
 
+    def reposition(self, position: tuple[float | None, float | None, float | None], yaw: float | None) -> int:
+        """DO_REPOSITION (QGroundControl's "go to location"): AUTO.LOITER, flying to `position`
+        (local ENU; None keeps that axis) facing `yaw` (None: the current heading) once airborne,
+        as PX4's navigator does; on the ground only the mode changes."""
+        result = self.request_mode(Mode.LOITER)
+        if result == ACCEPTED and not self.landed:
+            here = self._hold_here()
+            self._hold = Setpoint(position=tuple(h if p is None else p for h, p in zip(here.position, position)),
+                                  yaw=here.yaw if yaw is None else yaw)
+        return result
+
     def takeoff(self, altitude: float | None = None, yaw: float | None = None) -> int:
         """Climb to `altitude` m above home (None: MIS_TAKEOFF_ALT), facing `yaw` (ENU rad; None:
         the current heading), then hold in AUTO.LOITER. Must be armed and below the fence."""

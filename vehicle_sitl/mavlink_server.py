@@ -17,7 +17,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge.frames import (axes_ned_to_enu, body_to_local_ned, geodetic_to_ned, ned_to_enu, yaw_enu_to_ned,
                            yaw_ned_to_enu, yaw_rate_ned_to_enu)
-from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode, TypeMask, decode_param, param_value_bytes
+from bridge.px4 import (AUTOPILOT_COMPID, FORCE_ARM_MAGIC, RESULT_UNSUPPORTED_MAV_FRAME, Mode, TypeMask, decode_param,
+                        param_value_bytes)
 from .commander import Commander, Home
 from .controller import Axis3, Setpoint
 from .params import ParamError
@@ -120,6 +121,11 @@ class MavlinkServer:
                 (component is not None and component not in (0, AUTOPILOT_COMPID)):
             self.counters.wrong_target += 1
             return []
+        if kind == "COMMAND_INT" and m.command == mav.MAV_CMD_DO_REPOSITION and m.frame != mav.MAV_FRAME_GLOBAL_INT:
+            # PX4 v1.17 SIH answers DO_REPOSITION in MAV_FRAME_GLOBAL and the relative-altitude frames so
+            self.counters.commands_refused += 1
+            return [self.telemetry.command_ack(m.command, RESULT_UNSUPPORTED_MAV_FRAME,
+                                               m.get_srcSystem(), m.get_srcComponent())]
         if kind in _COMMAND_PARAMS:
             return self._command(m, _COMMAND_PARAMS[kind](m), streams)
         handler = _HANDLERS.get(kind)
@@ -174,6 +180,21 @@ class MavlinkServer:
         if mode is None:
             return mav.MAV_RESULT_DENIED, []
         return self.commander.request_mode(mode), []
+
+    def _reposition(self, p: list[float], _streams: StreamSchedule) -> tuple[int, Replies]:
+        """DO_REPOSITION: param2 must ask for the mode change (bit 0, nothing else), as PX4's
+        commander requires; lat/lon/alt AMSL in params 5-7 and the heading (NED rad) in param 4,
+        each NaN (or out of range) to keep the current one."""
+        if not math.isfinite(p[1]) or int(p[1]) != 1:
+            return mav.MAV_RESULT_UNSUPPORTED, []
+        home = self.commander.home
+        here_lat, here_lon, here_alt = self.commander.geodetic()
+        lat = p[4] if math.isfinite(p[4]) and abs(p[4]) <= 90.0 else here_lat
+        lon = p[5] if math.isfinite(p[5]) and abs(p[5]) <= 180.0 else here_lon
+        alt = p[6] if math.isfinite(p[6]) else here_alt
+        x, y, z = ned_to_enu(*geodetic_to_ned(lat, lon, alt, home.lat_deg, home.lon_deg, home.alt_m))
+        yaw = yaw_ned_to_enu(p[3]) if math.isfinite(p[3]) else None
+        return self.commander.reposition((x, y, z), yaw), []
 
     def _request_message(self, p: list[float], _streams: StreamSchedule) -> tuple[int, Replies]:
         if not math.isfinite(p[0]):
@@ -273,6 +294,7 @@ _COMMANDS: dict[int, CommandHandler] = {
     mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: _mode_request(Mode.RTL),
     mav.MAV_CMD_NAV_LOITER_UNLIM: _mode_request(Mode.LOITER),
     mav.MAV_CMD_DO_SET_MODE: MavlinkServer._set_mode,
+    mav.MAV_CMD_DO_REPOSITION: MavlinkServer._reposition,
     mav.MAV_CMD_REQUEST_MESSAGE: MavlinkServer._request_message,
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: MavlinkServer._autopilot_capabilities,
     mav.MAV_CMD_GET_HOME_POSITION: MavlinkServer._get_home_position,

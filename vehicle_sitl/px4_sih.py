@@ -57,7 +57,6 @@ DEFAULT_SPACING_M = 3.0             # as `mlcs sitl`
 DEFAULT_PARAMS = {
     "SDLOG_BACKEND": "0",     # no ULog files (SDLOG_MODE=-1 does not stop them in v1.17)
     "COM_OBL_RC_ACT": "5",    # offboard loss: hold, as `mlcs sitl` (PX4's 0, position mode, is refused by mlcs check)
-    "EKF2_GPS_P_NOISE": "0.2",   # SIH's GPS: 0.2 m white noise (sensor_gps_sim), not EKF2's default 0.5 m
 }
 START_TIMEOUT_S = 60.0
 PR_SET_PDEATHSIG = 1
