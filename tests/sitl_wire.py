@@ -140,7 +140,9 @@ def global_setpoints_as_px4(c: StreamingClient, tol: float) -> None:
     n, e = here.x - home.x, here.y - home.y + 1.0                 # 1 m east, 2.5 m above home
     lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
     c.stream = dict(lat=lat, lon=lon, alt=2.5, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-    assert c.wait_position(n + home.x, e + home.y, home.z - 2.5, tol, SETTLE_WALL_S) is not None, "relative-alt"
+    # PX4 v1.17 sets z = (home alt - 2.5) - origin alt, i.e. -2.5 - home.z (mavlink_receiver.cpp): home's
+    # offset from the local origin with its sign reversed (0 for mlcs sitl, whose home is its origin)
+    assert c.wait_position(n + home.x, e + home.y, -2.5 - home.z, tol, SETTLE_WALL_S) is not None, "relative-alt"
     lat, lon, _ = ned_to_geodetic(n + 1.0, e, 0.0, *origin)       # 1 m further north, 2.0 m above home (AMSL)
     c.stream = dict(lat=lat, lon=lon, alt=origin[2] + 2.0, frame=mav.MAV_FRAME_GLOBAL_INT)
     assert c.wait_position(n + 1.0 + home.x, e + home.y, home.z - 2.0, tol, SETTLE_WALL_S) is not None, "AMSL"

@@ -17,7 +17,8 @@ from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
 
 @pytest.fixture(scope="module")
 def px4_fleet():
-    """One fresh PX4 SIH instance (a PX4 that has just landed can take longer to re-arm)."""
+    """One fresh PX4 SIH instance (a PX4 that has just landed can take longer to re-arm than a
+    test waits, so not test_px4_sih's fleet)."""
     with Px4SihFleet(count=1, root=px4_dir()) as fleet:
         yield fleet
 

@@ -27,14 +27,15 @@ from bridge.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
 from bridge.px4 import SITL_HOME
 from sitl_fleet import MavClient
 from vehicle_sitl import px4_sih
-from vehicle_sitl.px4_sih import Px4SihError, Px4SihFleet, home_of, px4_dir, truth_from_hil, udp_binds
+from vehicle_sitl.px4_sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
+from vehicle_sitl.sih_relay import truth_from_hil
 from zenoh_helpers import open_router
 
 ROOT = Path(__file__).resolve().parents[1]
 HAVE_PX4 = bool(os.environ.get(px4_sih.PX4_DIR_ENV))
 needs_px4 = pytest.mark.skipif(
     not HAVE_PX4, reason="PX4_DIR is unset: build PX4 SITL (README: real PX4 SITL) and set PX4_DIR to run it")
-TRIANGLE = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # homes: the positioning triangle (it only translates)
+TRIANGLE = [(0.0, 0.0), (-3.0, 0.0), (-1.5, -2.598)]   # homes: the 3 m positioning triangle, translated
 
 
 def test_without_a_px4_build_it_says_what_to_do(tmp_path, monkeypatch):
@@ -116,7 +117,7 @@ def truth_router():
 
 @pytest.fixture(scope="module")
 def px4_fleet(truth_router):
-    """Three PX4 SIH instances on the positioning triangle, SIH's truth on the router."""
+    """Three PX4 SIH instances on a 3 m triangle, SIH's truth on the router."""
     with Px4SihFleet(count=3, root=px4_dir(), positions=TRIANGLE, truth=True, truth_endpoint=truth_router) as fleet:
         yield fleet
 
@@ -202,9 +203,18 @@ def test_mlcs_check_reads_px4s_own_parameters_and_refuses_its_default_offboard_l
 @needs_px4
 def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, truth_router, tmp_path):
     """The ground station unchanged against real PX4: the mission completes, PX4 itself reports
-    every vehicle on the ground and disarmed, and the report is judged on SIH's truth."""
+    every vehicle on the ground and disarmed, and the report is judged on SIH's truth.
+    The positioning mission at 3 m sides, not 2: on SIH's GPS (eph 0.9 m) the separation margin is
+    0.86 m and the robots' errors reach 0.4 m, so the 2 m triangle is aborted for separation in
+    some runs (benchmarks.px4_vs_sitl flies the shipped one)."""
+    text = (ROOT / "ground_station" / "missions" / "positioning.toml").read_text()
+    wide = text.replace("[formation.p_F]\noffset = 2.0", "[formation.p_F]\noffset = 3.0").replace(
+        "[formation.q_F]\noffset = 2.0", "[formation.q_F]\noffset = 3.0")
+    assert wide.count("offset = 3.0") == 2
+    mission = tmp_path / "positioning-3m.toml"
+    mission.write_text(wide)
     urls = [a for inst in px4_fleet.instances for a in ("--vehicle", inst.vehicle_url)]
-    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "positioning", *urls, "--connect",
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", str(mission), *urls, "--connect",
                         truth_router, "--runs", str(tmp_path), "--no-mcap"], cwd=ROOT, capture_output=True,
                        text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
@@ -221,3 +231,16 @@ def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, t
             assert ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND
         finally:
             c.close()
+
+
+def test_the_relays_clock_takes_the_least_delayed_system_time_and_never_goes_back():
+    from vehicle_sitl.sih_relay import _VehicleClock
+    c = _VehicleClock(speed_factor=2.0)
+    assert c.at(100.0) is None
+    c.heard(10_000, 100.003)                 # boot 10 s, heard 3 ms late
+    c.heard(10_200, 100.100)                 # boot 10.2 s, heard on time: the better offset
+    assert c.at(100.1) == pytest.approx(10.2)
+    t1 = c.at(100.2)
+    assert t1 == pytest.approx(10.4)
+    c.heard(10_390, 100.2)                   # a later, more delayed SYSTEM_TIME changes nothing
+    assert c.at(100.2) > t1 and c.at(100.2) - t1 < 1e-5   # never back, never a jump

@@ -9,7 +9,7 @@ previous run), a home SPACING metres east of the last like `mlcs sitl`, and its 
 group, so stopping kills exactly what was started. A PX4 that binds a MAVLink socket anywhere
 but loopback (unpatched: INADDR_ANY, and it adopts any sender as its partner) is refused.
 
-SIH sends its true state as HIL_STATE_QUATERNION to 127.0.0.1:19410+i; `TruthRelay` republishes
+SIH sends its true state as HIL_STATE_QUATERNION to 127.0.0.1:19410+i; `SihRelay` republishes
 it as mlcs/sim/<id>/truth so a flight is judged on ground truth, as with `mlcs sitl`.
 """
 
@@ -19,7 +19,6 @@ import argparse
 import ctypes
 import math
 import os
-import selectors
 import shutil
 import signal
 import socket
@@ -32,14 +31,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import zenoh
-from pymavlink.dialects.v20 import common as mav
 
-from bridge import telemetry as tm
-from bridge.frames import attitude_ned_to_enu, body_rates_flu_to_frd, geodetic_to_ned, ned_to_enu, ned_to_geodetic
-from bridge.px4 import AUTOPILOT_COMPID, SITL_HOME
-from bridge.resolution import METRES, RADIANS, rounded
+from bridge.frames import ned_to_geodetic
+from bridge.px4 import SITL_HOME
 from .cli import parse_positions
+from .sih_relay import SIH_LINK_BASE, SihRelay
 
 PX4_DIR_ENV = "PX4_DIR"
 BINARY = Path("build/px4_sitl_default/bin/px4")
@@ -48,8 +44,6 @@ AIRFRAME = "10040"                  # sihsim_quadx
 API_REMOTE_BASE = 14540             # where an instance's API/offboard link sends (the ground station)
 API_LOCAL_BASE = 14580
 GCS_LOCAL_BASE = 18570
-SIH_TRUTH_BASE = 19410              # where SIH's display link sends HIL_STATE_QUATERNION
-SIH_LINK_BASE = 19450               # that link's own port
 LOCAL_PORT_BASES = (API_LOCAL_BASE, GCS_LOCAL_BASE, 14280, 13030, SIH_LINK_BASE)   # px4-rc.mavlink's binds
 MAX_INSTANCES = 10                  # PX4 shares API ports beyond ten instances
 READY_LINE = "Ready for takeoff!"   # commander, once the pre-arm checks first pass
@@ -174,7 +168,7 @@ class Px4SihFleet:
     truth: bool = False
     instances: list[Px4Instance] = field(default_factory=list)
     _base: Path | None = None
-    _relay: TruthRelay | None = None
+    _relay: SihRelay | None = None
 
     def check(self) -> None:
         """Refuse before starting anything: a bad count or speed, or a PX4 port already taken."""
@@ -200,8 +194,8 @@ class Px4SihFleet:
             for inst in self.instances:
                 self._check_loopback(inst)
             if self.truth:
-                self._relay = TruthRelay([(inst.sysid, inst.home) for inst in self.instances],
-                                         self.truth_endpoint, self.speed_factor)
+                self._relay = SihRelay([(inst.sysid, inst.home) for inst in self.instances], self.truth_endpoint,
+                                       self.speed_factor)
         except BaseException:
             self.stop()
             raise
@@ -281,119 +275,6 @@ def _die_with_parent() -> None:
 
 def _tail(text: str, lines: int = 15) -> str:
     return "\n".join(text.splitlines()[-lines:])
-
-
-def truth_from_hil(msg: mav.MAVLink_hil_state_quaternion_message, sysid: int,
-                   home: tuple[float, float, float], t: float, wall: float) -> tm.Truth:
-    """SIH's true state (HIL_STATE_QUATERNION: NED, FRD body) as mlcs.Truth in the home's ENU frame.
-    Its position is in 1e-7 deg and mm, so truth is good to about a centimetre horizontally."""
-    n, e, d = geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *home)
-    w, x, y, z = msg.attitude_quaternion
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    rates_flu = body_rates_flu_to_frd(msg.rollspeed, msg.pitchspeed, msg.yawspeed)   # its own inverse
-    return tm.Truth(sysid=sysid, t=t, wall=wall, origin=home,
-                    local_position=rounded(ned_to_enu(n, e, d), METRES),
-                    velocity=rounded(ned_to_enu(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01), METRES),
-                    attitude=rounded(attitude_ned_to_enu(roll, pitch, yaw), RADIANS),
-                    body_rates=rounded(rates_flu, METRES), wind=None, motor_speeds=None)
-
-
-class _VehicleClock:
-    """The vehicle time (PX4's boot clock) of a wall instant on one SIH link. HIL_STATE_QUATERNION
-    carries no time (PX4 v1.17 leaves time_usec 0), so the relay asks that link for SYSTEM_TIME
-    and carries its latest time_boot_ms forward at the speed factor."""
-
-    def __init__(self, speed_factor: float) -> None:
-        self.speed_factor = speed_factor
-        self.boot_s: float | None = None
-        self.at_wall = 0.0
-
-    def heard(self, time_boot_ms: int, wall: float) -> None:
-        self.boot_s, self.at_wall = time_boot_ms * 1e-3, wall
-
-    def at(self, wall: float) -> float | None:
-        return None if self.boot_s is None else self.boot_s + (wall - self.at_wall) * self.speed_factor
-
-
-class TruthRelay:
-    """Listens on 127.0.0.1:19410+i for each instance's HIL_STATE_QUATERNION and publishes it as
-    mlcs/sim/<sysid>/truth from one thread, stamped with the vehicle time of its arrival (loopback:
-    well under a millisecond after SIH sent it). Like `mlcs sitl`'s truth, it waits for a router:
-    PX4 is usually started before `mlcs fly`, which is the router."""
-
-    def __init__(self, vehicles: list[tuple[int, tuple[float, float, float]]], endpoint: str | None,
-                 speed_factor: float = 1.0) -> None:
-        self.endpoint = endpoint
-        self.published = 0
-        self._selector = selectors.DefaultSelector()
-        self._gcs = mav.MAVLink(None, srcSystem=255, srcComponent=mav.MAV_COMP_ID_MISSIONPLANNER)
-        for sysid, home in vehicles:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind(("127.0.0.1", SIH_TRUTH_BASE + sysid - 1))
-            sock.setblocking(False)
-            self._selector.register(sock, selectors.EVENT_READ,
-                                    (sysid, home, mav.MAVLink(None), _VehicleClock(speed_factor)))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sih-truth", daemon=True)
-        self._thread.start()
-
-    def _open(self) -> zenoh.Session | None:
-        while not self._stop.is_set():
-            try:
-                return tm.open_session("client", endpoint=self.endpoint)
-            except (zenoh.ZError, tm.ConfigError):
-                self._stop.wait(1.0)
-        return None
-
-    def _ask_time(self) -> None:
-        """SET_MESSAGE_INTERVAL(SYSTEM_TIME, 10 Hz) to every link whose clock is not known yet."""
-        for key in self._selector.get_map().values():
-            sysid, _, _, clock = key.data
-            if clock.boot_s is None:
-                cmd = self._gcs.command_long_encode(sysid, AUTOPILOT_COMPID, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                    mav.MAVLINK_MSG_ID_SYSTEM_TIME, 100_000, 0, 0, 0, 0, 0)
-                key.fileobj.sendto(cmd.pack(self._gcs), ("127.0.0.1", SIH_LINK_BASE + sysid - 1))
-
-    def _run(self) -> None:
-        session = self._open()
-        if session is None:
-            return
-        pubs = tm.Publishers(session)
-        asked = 0.0
-        try:
-            while not self._stop.is_set():
-                if time.monotonic() - asked > 1.0:
-                    self._ask_time()
-                    asked = time.monotonic()
-                for key, _ in self._selector.select(0.2):
-                    self._relay(key.fileobj, *key.data, pubs)
-        finally:
-            pubs.close()
-            session.close()
-
-    def _relay(self, sock: socket.socket, sysid: int, home: tuple[float, float, float], parser: mav.MAVLink,
-               clock: _VehicleClock, pubs: tm.Publishers) -> None:
-        try:
-            data = sock.recv(4096)
-            wall = time.time()
-            msgs = parser.parse_buffer(data) or []
-        except (OSError, mav.MAVError):
-            return
-        for m in msgs:
-            if m.get_type() == "SYSTEM_TIME":
-                clock.heard(m.time_boot_ms, wall)
-            elif m.get_type() == "HIL_STATE_QUATERNION" and (t := clock.at(wall)) is not None:
-                if pubs.put(tm.sim_truth(sysid), truth_from_hil(m, sysid, home, t, wall)):
-                    self.published += 1
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        for key in list(self._selector.get_map().values()):
-            key.fileobj.close()
-        self._selector.close()
 
 
 def main(argv: list[str] | None = None) -> int:
