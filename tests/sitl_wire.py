@@ -128,17 +128,24 @@ def force_bit_as_px4(c: StreamingClient, tol: float, hold_s: float = 1.0) -> Non
     c.stream = dict(n=n, e=e, d=d, mask=DRONEKIT_POSITION)
 
 
-def global_setpoints_as_px4(c: StreamingClient, tol: float) -> None:
-    """In OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT is flown in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-    (above home) and MAV_FRAME_GLOBAL_INT (AMSL), as PX4 flies it; another frame is refused."""
+def _east_of_here(c: StreamingClient, east_m: float):
+    """HOME_POSITION, its geodetic point, and the point east_m east of here: north and east of
+    home (m) and its latitude and longitude."""
     c.mav.command_long_send(c.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HOME_POSITION,
                             0, 0, 0, 0, 0, 0)
     home = c.wait("HOME_POSITION", timeout=5.0)
     assert home is not None
     origin = (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
     here = c.fresh("LOCAL_POSITION_NED")
-    n, e = here.x - home.x, here.y - home.y + 1.0                 # 1 m east, 2.5 m above home
+    n, e = here.x - home.x, here.y - home.y + east_m
     lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
+    return home, origin, n, e, lat, lon
+
+
+def global_setpoints_as_px4(c: StreamingClient, tol: float) -> None:
+    """In OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT is flown in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    (above home) and MAV_FRAME_GLOBAL_INT (AMSL), as PX4 flies it; another frame is refused."""
+    home, origin, n, e, lat, lon = _east_of_here(c, 1.0)           # 1 m east, 2.5 m above home
     c.stream = dict(lat=lat, lon=lon, alt=2.5, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
     # PX4 v1.17 sets z = (home alt - 2.5) - origin alt, i.e. -2.5 - home.z (mavlink_receiver.cpp): home's
     # offset from the local origin with its sign reversed (0 for mlcs sitl, whose home is its origin)
@@ -158,14 +165,7 @@ def reposition_as_px4(c: StreamingClient, tol: float) -> None:
     PX4 v1.17 answers it (MAV_FRAME_GLOBAL: unsupported frame; no mode-change flag: unsupported)
     and flown in MAV_FRAME_GLOBAL_INT, in AUTO.LOITER: 1.5 m east of here, 2.5 m above home."""
     c.stream = None
-    c.mav.command_long_send(c.sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HOME_POSITION,
-                            0, 0, 0, 0, 0, 0)
-    home = c.wait("HOME_POSITION", timeout=5.0)
-    assert home is not None
-    origin = (home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3)
-    here = c.fresh("LOCAL_POSITION_NED")
-    n, e = here.x - home.x, here.y - home.y + 1.5
-    lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
+    home, origin, n, e, lat, lon = _east_of_here(c, 1.5)
 
     def go(frame: int, flags: float) -> int | None:
         c.drain()
