@@ -52,7 +52,8 @@ COMMAND_BUDGET_WALL_S = 5.0
 ROUND_TRIP_WAIT_WALL_S = 2.0  # wall time for TIMESYNC answers before the clock is set (else no delay known)
 ROUND_TRIPS_NEEDED = 3
 ESTIMATOR_STATUS_WAIT_S = 2.5  # vehicle time for every ESTIMATOR_STATUS (PX4 and mlcs sitl send it at >= 0.5 Hz)
-AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (retried inside) in the pre-flight audit
+AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (re-sent 3 times inside) in the pre-flight audit
+AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way one read fails 13 % of the time
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
 
@@ -184,7 +185,7 @@ class MavlinkFleet:
         """`mlcs check` on the open links (home and state are there by now; GPS_RAW_INT streams at
         1 Hz, so up to a second of vehicle time is waited for it): PreflightRefusal unless force."""
         text, refusals = audit_links(self.links, self.urls, mission, AUDIT_PARAM_TIMEOUT_WALL_S,
-                                     AUDIT_STATE_WAIT_S / self.speed_factor + 0.1)
+                                     AUDIT_STATE_WAIT_S / self.speed_factor + 0.1, AUDIT_PARAM_TRIES)
         lines = [f"REFUSED: {r}" for r in refusals]
         if refusals and self.force:
             lines.append("--force: refusals reported, not enforced")

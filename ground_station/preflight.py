@@ -85,15 +85,20 @@ def read(url: str, key: bytes | None, timeout_s: float) -> Reading:
     return r
 
 
-def read_link(link: VehicleLink, r: Reading, timeout_s: float, state_wait_s: float | None = None) -> Reading:
-    """Fill `r` from an open link: each parameter (None when unanswered), then home, GPS and
-    battery as last streamed, waiting up to state_wait_s (default timeout_s) for home and GPS."""
+def read_link(link: VehicleLink, r: Reading, timeout_s: float, state_wait_s: float | None = None,
+              tries: int = 1) -> Reading:
+    """Fill `r` from an open link: each parameter (None when unanswered after `tries` reads, each
+    re-sent within it: a lossy link needs several), then home, GPS and battery as last streamed,
+    waiting up to state_wait_s (default timeout_s) for home and GPS."""
     r.sysid = link.sysid
     for name in PARAMS:
-        try:
-            r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
-        except LinkError:
-            r.params[name] = None
+        r.params[name] = None
+        for _ in range(tries):
+            try:
+                r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
+                break
+            except LinkError:
+                continue
     deadline = time.monotonic() + (timeout_s if state_wait_s is None else state_wait_s)
     while time.monotonic() < deadline and (link.latest("HOME_POSITION") is None or link.latest("GPS_RAW_INT") is None):
         time.sleep(0.05)
@@ -106,20 +111,20 @@ def read_link(link: VehicleLink, r: Reading, timeout_s: float, state_wait_s: flo
 
 
 def audit_links(links: list[VehicleLink], urls: list[str], mission: Mission, timeout_s: float,
-                state_wait_s: float) -> tuple[str, list[str]]:
+                state_wait_s: float, tries: int = 1) -> tuple[str, list[str]]:
     """The table and refusals of `mlcs check` for links a flight already holds, read in parallel."""
     readings = [Reading(u) for u in urls]
 
     def one(k: int) -> None:
         try:
-            read_link(links[k], readings[k], timeout_s, state_wait_s)
+            read_link(links[k], readings[k], timeout_s, state_wait_s, tries)
         except (LinkError, OSError, ValueError) as e:
             readings[k].error = str(e)
     threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(links))]
     for t in threads:
         t.start()
     for t in threads:
-        t.join(timeout=timeout_s * (len(PARAMS) + 2))
+        t.join(timeout=timeout_s * (len(PARAMS) * tries + 2))
     homes = homes_enu(readings, mission)
     pts = commanded_positions(mission)[1]
     findings = [[] if r.error else audit(r, mission, h, pts) for r, h in zip(readings, homes)]
