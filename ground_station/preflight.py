@@ -19,6 +19,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,16 +121,26 @@ def audit_links(links: list[VehicleLink], urls: list[str], mission: Mission, tim
             read_link(links[k], readings[k], timeout_s, state_wait_s, tries)
         except (LinkError, OSError, ValueError) as e:
             readings[k].error = str(e)
-    threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(links))]
+    _in_parallel(one, len(links), timeout_s * (len(PARAMS) * tries + 2))
+    findings = _audited(readings, mission)
+    text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
+    return text, refusals + [f"{r.url}: could not be read: {r.error}" for r in readings if r.error]
+
+
+def _in_parallel(work: Callable[[int], None], n: int, join_s: float) -> None:
+    """work(0) … work(n-1), one thread each (a vehicle's link waits on the vehicle, not on the others)."""
+    threads = [threading.Thread(target=work, args=(k,), daemon=True) for k in range(n)]
     for t in threads:
         t.start()
     for t in threads:
-        t.join(timeout=timeout_s * (len(PARAMS) * tries + 2))
+        t.join(timeout=join_s)
+
+
+def _audited(readings: list[Reading], mission: Mission | None) -> list[list[Finding]]:
+    """Each reading's findings (none for one that could not be read), homes in the mission's frame."""
     homes = homes_enu(readings, mission)
-    pts = commanded_positions(mission)[1]
-    findings = [[] if r.error else audit(r, mission, h, pts) for r, h in zip(readings, homes)]
-    text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
-    return text, refusals + [f"{r.url}: could not be read: {r.error}" for r in readings if r.error]
+    pts = None if mission is None else commanded_positions(mission)[1]     # once for every vehicle
+    return [[] if r.error else audit(r, mission, h, pts) for r, h in zip(readings, homes)]
 
 
 def _named(table: dict[int, str], value: float | None) -> str:
@@ -226,15 +237,9 @@ def check(urls: list[str], mission: Mission | None, key: bytes | None, timeout_s
 
     def one(k: int) -> None:
         readings[k] = read(urls[k], key, timeout_s)
-    threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(len(urls))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=timeout_s * 3 + 30)
+    _in_parallel(one, len(urls), timeout_s * 3 + 30)
     done = [r if r is not None else Reading(u, error="no answer in time") for r, u in zip(readings, urls)]
-    homes = homes_enu(done, mission)
-    pts = None if mission is None else commanded_positions(mission)[1]     # once for every vehicle
-    return done, [[] if r.error else audit(r, mission, h, pts) for r, h in zip(done, homes)]
+    return done, _audited(done, mission)
 
 
 def main(argv: list[str] | None = None) -> int:
