@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import os
 import random
 import signal
@@ -17,19 +16,15 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
+from vehicle_sitl.px4_sih import die_with_parent  # noqa: E402
+
 HOST = "127.0.0.1"
 LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
 GLOBAL_INT = mav.MAV_FRAME_GLOBAL_INT
 
 
-_LIBC = ctypes.CDLL(None, use_errno=True)
-_PR_SET_PDEATHSIG = 1
-
-
-def die_with_tests() -> None:
-    """preexec_fn: the child gets SIGTERM when this test process dies, so a killed pytest run
-    leaves no vehicle flying (the children run in their own session, out of reach of Ctrl-C)."""
-    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+die_with_tests = die_with_parent
+"""preexec_fn: a killed pytest run leaves no vehicle flying."""
 
 
 def _ports_free(ports: list[int]) -> bool:

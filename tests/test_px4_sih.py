@@ -29,7 +29,6 @@ from sitl_fleet import MavClient
 from vehicle_sitl import px4_sih
 from vehicle_sitl.px4_sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
 from vehicle_sitl.sih_relay import truth_from_hil
-from zenoh_helpers import open_router
 
 ROOT = Path(__file__).resolve().parents[1]
 HAVE_PX4 = bool(os.environ.get(px4_sih.PX4_DIR_ENV))
@@ -109,16 +108,9 @@ def test_stop_ends_every_process_and_leaves_nothing_behind(tmp_path):
 # The tests below share one fleet (module scope): PX4's ports are fixed, so nothing else can
 # start a PX4 until it stops at the module's end; test_stop_... above runs before it.
 @pytest.fixture(scope="module")
-def truth_router():
-    session, endpoint = open_router()
-    yield endpoint
-    session.close()
-
-
-@pytest.fixture(scope="module")
-def px4_fleet(truth_router):
+def px4_fleet(router):
     """Three PX4 SIH instances on a 3 m triangle, SIH's truth on the router."""
-    with Px4SihFleet(count=3, root=px4_dir(), positions=TRIANGLE, truth=True, truth_endpoint=truth_router) as fleet:
+    with Px4SihFleet(count=3, root=px4_dir(), positions=TRIANGLE, truth=True, truth_endpoint=router) as fleet:
         yield fleet
 
 
@@ -145,9 +137,9 @@ def test_px4_sih_lays_out_ports_sysids_and_homes_on_loopback(px4_fleet):
 
 @pytest.mark.px4
 @needs_px4
-def test_sih_truth_is_published_on_the_vehicles_clock(truth_router, px4_fleet):
+def test_sih_truth_is_published_on_the_vehicles_clock(router, px4_fleet):
     got: dict[int, list[tm.Truth]] = {}
-    session = zenoh.open(tm.client_config(truth_router))
+    session = zenoh.open(tm.client_config(router))
     sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, lambda s: got.setdefault((m := tm.decode(s)).sysid, []).append(m))
     c = MavClient(px4_fleet.instances[1].api_port, sysid=2)
     try:
@@ -201,7 +193,7 @@ def test_mlcs_check_reads_px4s_own_parameters_and_refuses_its_default_offboard_l
 
 @pytest.mark.px4
 @needs_px4
-def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, truth_router, tmp_path):
+def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, router, tmp_path):
     """The ground station unchanged against real PX4: the mission completes, PX4 itself reports
     every vehicle on the ground and disarmed, and the report is judged on SIH's truth.
     The positioning mission at 3 m sides, not 2: on SIH's GPS (eph 0.9 m) the separation margin is
@@ -215,7 +207,7 @@ def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, t
     mission.write_text(wide)
     urls = [a for inst in px4_fleet.instances for a in ("--vehicle", inst.vehicle_url)]
     r = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", str(mission), *urls, "--connect",
-                        truth_router, "--runs", str(tmp_path), "--no-mcap"], cwd=ROOT, capture_output=True,
+                        router, "--runs", str(tmp_path), "--no-mcap"], cwd=ROOT, capture_output=True,
                        text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     report = json.loads((tmp_path / "latest" / "report.json").read_text())

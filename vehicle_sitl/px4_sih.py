@@ -54,6 +54,7 @@ DEFAULT_PARAMS = {
 }
 START_TIMEOUT_S = 60.0
 PR_SET_PDEATHSIG = 1
+_LIBC = ctypes.CDLL(None, use_errno=True)
 STOP_TIMEOUT_S = 5.0
 
 
@@ -215,7 +216,7 @@ class Px4SihFleet:
         with open(log_path, "wb") as log:
             proc = subprocess.Popen([str(self.root / BINARY), "-i", str(i), "-d", str(self.root / ETC)],
                                     cwd=workdir, env=env, stdin=subprocess.DEVNULL, stdout=log,
-                                    stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+                                    stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent)
         return Px4Instance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
 
     def _wait_ready(self, timeout_s: float) -> None:
@@ -267,10 +268,11 @@ class Px4SihFleet:
         self.stop()
 
 
-def _die_with_parent() -> None:
-    """preexec_fn: PX4 gets SIGTERM when the process that started it dies, however it dies (its
-    own session keeps it out of reach of a terminal's Ctrl-C, so nothing else would stop it)."""
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM when the process that started it dies, however it dies
+    (its own session keeps it out of reach of a terminal's Ctrl-C, so nothing else would stop
+    it). libc is loaded at import: nothing is loaded between fork and exec."""
+    _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _tail(text: str, lines: int = 15) -> str:
