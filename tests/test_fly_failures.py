@@ -28,6 +28,7 @@ SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check
 LOSSY_SPEED = 2.0
 
 
+@pytest.mark.slow     # 47 s; benchmarks/lossy_links.py measures the same flight at 10-40 % loss
 @pytest.mark.timeout(240)
 def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path):
     port = free_tcp_port()
@@ -74,7 +75,8 @@ def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
 
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize("phase", [pytest.param("takeoff", marks=pytest.mark.slow),
-                                   pytest.param("assemble", marks=pytest.mark.slow), "mission",
+                                   pytest.param("assemble", marks=pytest.mark.slow),
+                                   pytest.param("mission", marks=pytest.mark.slow),   # test_fly kills it mid-flight
                                    pytest.param("return", marks=pytest.mark.slow),
                                    pytest.param("land", marks=pytest.mark.slow)])
 def test_ground_station_killed_in_each_phase_leaves_every_vehicle_safe(fleet_factory, tmp_path, phase):
