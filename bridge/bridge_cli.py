@@ -1,7 +1,7 @@
 """`mlcs bridge URL [URL...]`: publish MAVLink vehicles' telemetry on zenoh, standalone.
 
-The telemetry bridge (`bridge.mav2zenoh`) without a ground station: one `VehicleLink` per URL
-feeds one `TelemetryBridge`, which publishes each vehicle's State, Health and liveliness on
+The telemetry bridge (`bridge.mav2zenoh`) without a ground station: one `VehicleLink` per vehicle
+(a URL carries every system heard on it, `URL#sysid=N` one of them) feeds one `TelemetryBridge`, which publishes each vehicle's State, Health and liveliness on
 the keys of docs/design.md §8 until Ctrl-C/SIGTERM (or --duration). The fleet frame's origin
 is --origin, else the home of --origin-sysid, else the home of the vehicle on the first URL.
 """
@@ -20,7 +20,8 @@ from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink2 import mavlink
-from bridge.mavlink_url import parse_url
+from bridge.mavlink_url import parse_url, url_sysid
+from bridge.systems_heard import SystemsHeard
 
 MSG_ID_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION   # 242
 
@@ -40,7 +41,8 @@ def _parser() -> argparse.ArgumentParser:
         f"${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT}); --router runs one instead."))
     p.add_argument("urls", nargs="+", metavar="URL",
                    help="MAVLink URL: udpin://0.0.0.0:14540, udpout://host:port, tcp://host:port, "
-                        "serial:///dev/ttyUSB0:57600")
+                        "serial:///dev/ttyUSB0:57600; every system heard on it is bridged, "
+                        "URL#sysid=N only that one")
     p.add_argument("--connect", default=None, metavar="ENDPOINT", help="zenoh router endpoint to connect to")
     p.add_argument("--router", action="store_true",
                    help="run a router-mode session listening on the endpoint instead of connecting")
@@ -57,28 +59,68 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _open_links(a: argparse.Namespace, bridge: TelemetryBridge, links: dict[int, VehicleLink],
-                opened: list[VehicleLink], first_url: bool, stop: threading.Event) -> int | None:
-    """Open a link per URL into `links` (by sysid) and `opened`; an exit status if main must stop now."""
-    for i, url in enumerate(a.urls):
-        link = VehicleLink(url)
-        link.add_listener(bridge.listener(None))     # the link passes only its vehicle's messages
+class _Links:
+    """The vehicles bridged, by sysid: one link per URL that names a vehicle (`URL#sysid=N`, or the
+    only one on it) and one per system heard on a URL that names none, whenever it is first heard
+    (a drone switched on later joins), all on the URL's one connection."""
+
+    def __init__(self, a: argparse.Namespace, bridge: TelemetryBridge, first_url: bool) -> None:
+        self._a = a
+        self._bridge = bridge
+        self._origin_url = a.urls[0] if first_url else None
+        self.by_sysid: dict[int, VehicleLink] = {}
+        self._opened: list[VehicleLink] = []
+        self._heard = SystemsHeard(a.urls)        # listens on the URLs that name no sysid
+
+    def open(self, stop: threading.Event) -> str | None:
+        """Open what is known now (a URL naming none: every system heard within --wait); the error if any."""
         try:
-            link.open(timeout=a.wait)
+            self._heard.open(self._a.wait)
+        except (OSError, LinkError, ValueError) as exc:
+            return str(exc)
+        named = [u for u in self._a.urls if url_sysid(u) is not None]
+        for url in named:
+            if (why := self._open(url)) is not None:
+                return why
+        listened = set(self._heard.heard())
+        deadline = time.monotonic() + self._a.wait
+        while not stop.is_set() and not all(self._heard.heard()[u] for u in listened):
+            if time.monotonic() >= deadline:
+                silent = [u for u, s in self._heard.heard().items() if not s]
+                return f"{', '.join(silent)}: no heartbeat from any autopilot within {self._a.wait:g}s"
+            stop.wait(0.05)
+        return self.add_heard()
+
+    def add_heard(self) -> str | None:
+        """Open a link for every system heard since the last call; the error if one fails."""
+        for url in self._heard.vehicle_urls([u for u in self._a.urls if url_sysid(u) is None]):
+            if url_sysid(url) not in self.by_sysid and (why := self._open(url)) is not None:
+                return why
+        return None
+
+    def _open(self, url: str) -> str | None:
+        link = VehicleLink(url)
+        link.add_listener(self._bridge.listener(None))     # the link passes only its vehicle's messages
+        try:
+            link.open(timeout=self._a.wait)
         except (OSError, LinkError, ValueError) as exc:
             link.close()
-            print(f"mlcs bridge: {url}: {exc}", file=sys.stderr)
-            return 1
-        opened.append(link)
-        if link.sysid in links:
-            print(f"mlcs bridge: {url}: sysid {link.sysid} is already bridged from another URL", file=sys.stderr)
-            return 1
-        links[link.sysid] = link
-        if first_url and i == 0:
-            bridge.set_origin_sysid(link.sysid)
-        if stop.is_set():
-            return 0
-    return None
+            return f"{url}: {exc}"
+        self._opened.append(link)
+        if link.sysid in self.by_sysid:
+            return f"{url}: sysid {link.sysid} is already bridged from another URL"
+        if self._origin_url is not None and url.split("#")[0] == self._origin_url.split("#")[0]:
+            self._bridge.set_origin_sysid(link.sysid)
+            self._origin_url = None
+        if self.by_sysid:
+            print(f"mlcs bridge: vehicle {link.sysid} ({url}) -> zenoh", file=sys.stderr, flush=True)
+        self.by_sysid[link.sysid] = link
+        return None
+
+    def close(self) -> None:
+        for link in self._opened:
+            link.close()
+        self._heard.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,30 +140,34 @@ def main(argv: list[str] | None = None) -> int:
     except tm.ConfigError as exc:
         print(f"mlcs bridge: {exc}", file=sys.stderr)
         return 1
-    links: dict[int, VehicleLink] = {}
+    links: _Links | None = None
 
     def request_home(sysid: int) -> None:
-        link = links.get(sysid)
+        link = None if links is None else links.by_sysid.get(sysid)
         if link is not None:
             link.request_message(MSG_ID_HOME_POSITION)
 
     first_url = a.origin is None and a.origin_sysid is None
     bridge = TelemetryBridge(session, fleet=a.origin, request_home=request_home, alive_timeout=a.timeout,
                              origin_sysid=a.origin_sysid, defer_origin=first_url)
-    opened: list[VehicleLink] = []
+    links = _Links(a, bridge, first_url)
     try:
-        status = _open_links(a, bridge, links, opened, first_url, stop)
-        if status is not None:
-            return status
-        print(f"mlcs bridge: vehicles {', '.join(map(str, links))} -> zenoh "
+        if (why := links.open(stop)) is not None:
+            print(f"mlcs bridge: {why}", file=sys.stderr)
+            return 1
+        if stop.is_set():
+            return 0
+        print(f"mlcs bridge: vehicles {', '.join(map(str, links.by_sysid))} -> zenoh "
               f"({'router' if a.router else 'client'}, {tm.config_source(a.zenoh_config)}); Ctrl-C to stop",
               file=sys.stderr, flush=True)
         deadline = None if a.duration is None else time.monotonic() + a.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
+            if (why := links.add_heard()) is not None:
+                print(f"mlcs bridge: {why}", file=sys.stderr)
+                return 1
     finally:
-        for link in opened:
-            link.close()
+        links.close()
         bridge.close()
         session.close()
     print(f"mlcs bridge: stopped ({bridge.states_published} states published)", file=sys.stderr, flush=True)

@@ -31,7 +31,7 @@ from bridge.link_errors import VehicleAddress, command_name
 from bridge.link_stats import LinkStats
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_connection import MavlinkConnection
-from bridge.mavlink_url import parse_url
+from bridge.mavlink_url import parse_url, url_sysid
 from bridge.offboard import NedSetpoint, SetpointStream
 from bridge.params import ParamProtocol
 from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode
@@ -47,7 +47,8 @@ COMMAND_RETRIES = 9
 
 
 class VehicleLink:
-    """One vehicle over one MAVLink connection, as a PX4 ground station talks to it."""
+    """One vehicle over a MAVLink connection (which other vehicles may share: `URL#sysid=N`),
+    as a PX4 ground station talks to it."""
 
     def __init__(self, url: str, sysid: int | None = None, *, source_system: int = 255,
                  source_component: int = 190, signing_key: bytes | None = None,
@@ -57,8 +58,12 @@ class VehicleLink:
         needs COMMAND_TIMEOUT_S / K: PX4's timers, e.g. the pre-flight auto-disarm, run K times
         faster); command_retries: how many re-sends before giving up."""
         conn_str = parse_url(url)
+        named = url_sysid(url)
         if sysid is not None and not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be 1..255, got {sysid}")
+        if named is not None and sysid not in (None, named):
+            raise ValueError(f"{url} names sysid {named}, not {sysid}")
+        sysid = named if named is not None else sysid
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("MAVLink 2 signing key must be 32 bytes")
         self._address = VehicleAddress(url, sysid)
@@ -201,13 +206,13 @@ class VehicleLink:
         Not the current state: PX4's heartbeat after a command may still show the old mode
         (e.g. AUTO.LOITER right after a take-off is accepted).
         """
-        return self.wait_for(lambda m: _is_heartbeat_of(m) and Mode.from_custom_mode(m.custom_mode) is mode,
+        return self.wait_for(lambda m: is_autopilot_heartbeat(m) and Mode.from_custom_mode(m.custom_mode) is mode,
                              timeout) is not None
 
     def wait_armed(self, armed: bool, timeout: float) -> bool:
         """True once a heartbeat received after this call reports armed == `armed`."""
         flag = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        return self.wait_for(lambda m: _is_heartbeat_of(m) and bool(m.base_mode & flag) == armed,
+        return self.wait_for(lambda m: is_autopilot_heartbeat(m) and bool(m.base_mode & flag) == armed,
                              timeout) is not None
 
     # ----- what the reader hands over -----------------------------------------------------
@@ -220,7 +225,7 @@ class VehicleLink:
             return
         src = m.get_srcSystem()
         if self._address.sysid is None:
-            if not (_is_heartbeat_of(m)):
+            if not (is_autopilot_heartbeat(m)):
                 self.stats.rx_other += 1
                 return
             self._address.sysid = src
@@ -236,7 +241,7 @@ class VehicleLink:
             self._commands.deliver(m)
         elif kind == "TIMESYNC":
             self.round_trip.note(m)
-        if _is_heartbeat_of(m):
+        if is_autopilot_heartbeat(m):
             with self._state:
                 self._heartbeat = m
                 self._heartbeat_at = time.monotonic()
@@ -391,7 +396,7 @@ class VehicleLink:
         self._setpoints.stop(JOIN_TIMEOUT_S)
 
 
-def _is_heartbeat_of(m: MAVLinkMessage) -> bool:
+def is_autopilot_heartbeat(m: MAVLinkMessage) -> bool:
     """A HEARTBEAT from an autopilot component (not a GCS, gimbal, camera or companion)."""
     return (m.get_type() == "HEARTBEAT" and m.get_srcComponent() == AUTOPILOT_COMPID
             and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID

@@ -1,12 +1,19 @@
-"""The wire under a vehicle link: one pymavlink connection, its reader thread, our GCS heartbeat
-and TIMESYNC requests.
+"""The wire under vehicle links: one pymavlink connection, its reader thread, our GCS heartbeat
+and TIMESYNC requests — shared by every vehicle that connection carries.
+
+A mesh or telemetry radio, or a mavlink-router endpoint, delivers several vehicles on one port
+or device, so the connection (`_Wire`) is opened once per connection string and each vehicle
+link holds a `MavlinkConnection` on it: opening a second link on the same connection joins the
+first's wire, and the wire closes when its last link does. What we send goes to every peer of
+the connection (pymavlink's udpin writes to every address it has heard, as QGroundControl does);
+each vehicle takes only what is addressed to it.
 
 pymavlink's sending is not thread-safe (sequence numbers, signing state), so every send goes
-through one lock. The reader parses frames in batches and hands each to the owner, sends our
-GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start talking to us), a
-TIMESYNC request at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlog once a
-second. With a signing key every frame we send is signed and unsigned
-ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
+through the wire's lock. The reader parses frames in batches and hands each to every link on
+the wire, sends our GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start
+talking to us), a TIMESYNC request per link at 4 Hz (bridge.round_trip: the link's round trip)
+and flushes the tlogs once a second. With a signing key every frame we send is signed and
+unsigned ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
 """
 
 from __future__ import annotations
@@ -29,111 +36,173 @@ READER_POLL_S = 0.05               # longest the reader sleeps in select()
 TLOG_FLUSH_S = 1.0
 RADIO_STATUS_ID = 109              # the one message MAVLink signing lets through unsigned
 
+_wires: dict[str, "_Wire"] = {}    # the open connections of this process, by connection string
+_wires_lock = threading.Lock()
+
 
 class MavlinkConnection:
-    """One mavutil connection (conn_str from bridge.mavlink_url) and its reader thread.
+    """One vehicle link's hold on a shared connection (conn_str from bridge.mavlink_url).
 
-    `on_message(msg)` gets every parsed frame on the reader thread; the reader runs until the
-    owner sets `stop` (cleared again by open()). What comes from the vehicle is logged by the
-    owner (log_received), which alone knows which frames are the vehicle's.
+    `on_message(msg)` gets every frame the connection parses, on its reader thread, from open()
+    until close(); the link picks its vehicle's frames and logs them (log_received), since it
+    alone knows which are its vehicle's. `stop` is the link's: open() clears it.
     """
 
     def __init__(self, address: VehicleAddress, conn_str: str, *, source_system: int, source_component: int,
                  signing_key: bytes | None, tlog: Tlog | None, stats: LinkStats,
                  on_message: Callable[[MAVLinkMessage], None], stop: threading.Event,
                  round_trip: RoundTrip | None = None) -> None:
-        self._address = address
-        self._round_trip = round_trip
-        self._conn_str = conn_str
-        self._source_system = source_system
-        self._source_component = source_component
-        self._signing_key = signing_key
-        self._tlog = tlog
-        self._stats = stats
-        self._on_message = on_message
+        self.address = address
+        self.round_trip = round_trip
+        self.conn_str = conn_str
+        self.source_system = source_system
+        self.source_component = source_component
+        self.signing_key = signing_key
+        self.tlog = tlog
+        self.stats = stats
+        self.on_message = on_message
         self._stop = stop
-        self._conn: Any = None
-        self._send_lock = threading.Lock()      # one writer on the wire (seq numbers, signing)
-        self._reader: threading.Thread | None = None
+        self._wire: _Wire | None = None
 
     @property
     def is_open(self) -> bool:
-        return self._conn is not None
+        return self._wire is not None
 
     @property
     def reader(self) -> threading.Thread | None:
-        """The reader thread (None while closed)."""
-        return self._reader
+        """The reader thread (None while closed); shared with the other links on the connection."""
+        wire = self._wire
+        return None if wire is None else wire.reader
 
     def open(self, timeout: float) -> None:
-        """Connect (tcp: retrying for about `timeout` s), set up signing and the tlog, start the reader."""
-        kwargs: dict[str, Any] = {}
-        if self._conn_str.startswith("tcp:"):
-            kwargs.update(autoreconnect=True, retries=max(1, int(timeout)), reconnect_delay=1.0)
-        try:
-            self._conn = mavutil.mavlink_connection(self._conn_str, source_system=self._source_system,
-                                                    source_component=self._source_component, **kwargs)
-        except Exception as e:  # noqa: BLE001 - socket, serial or import errors alike
-            self._conn = None
-            raise self._address.error(f"cannot open {self._conn_str!r}: {type(e).__name__}: {e}") from e
-        if self._signing_key is not None:
-            self._conn.setup_signing(self._signing_key, sign_outgoing=True,
-                                     allow_unsigned_callback=_allow_unsigned)
-            signature_check.install(self._conn.mav)   # forged frames must not move the replay window
-        if self._tlog is not None:
-            self._tlog.open()
-        self._stop.clear()
-        self._reader = threading.Thread(target=self._read_loop, name=f"mavlink-reader {self._address.url}",
-                                        daemon=True)
-        self._reader.start()
+        """Join the connection's wire, opening it (tcp: retrying for about `timeout` s) if none is open."""
+        with _wires_lock:
+            wire = _wires.get(self.conn_str)
+            if wire is None:
+                wire = _Wire(self)
+                wire.open(timeout)
+                _wires[self.conn_str] = wire
+            elif wire.signing_key != self.signing_key or wire.source != (self.source_system, self.source_component):
+                raise self.address.error(f"{self.conn_str!r} is already open with another signing key or "
+                                         "source id: every vehicle on one connection shares them")
+            if self.tlog is not None:
+                self.tlog.open()
+            self._stop.clear()
+            self._wire = wire
+            wire.join(self)
 
     def close(self, join_timeout: float) -> None:
-        """After the owner set `stop`: join the reader (bounded), close the connection and the tlog."""
-        if self._reader is not None and self._reader is not threading.current_thread():
-            self._reader.join(join_timeout)
-        self._reader = None
-        if self._conn is not None:
-            with self._send_lock:
-                try:
-                    self._conn.close()
-                except Exception:  # noqa: BLE001 - closing must not fail
-                    pass
-                self._conn = None
-        if self._tlog is not None:
-            self._tlog.close()
+        """Leave the wire (closing it, with a bounded join of its reader, if this was its last link)
+        and close the tlog."""
+        with _wires_lock:
+            wire, self._wire = self._wire, None
+            last = wire is not None and wire.leave(self)
+            if last:
+                _wires.pop(self.conn_str, None)
+        if last:
+            wire.close(join_timeout)
+        if self.tlog is not None:
+            self.tlog.close()
 
     def send(self, msg: MAVLinkMessage) -> None:
         """Send one message (serialized: pymavlink's seq and signing state are not thread-safe)."""
-        with self._send_lock:
-            conn = self._conn
-            if conn is None:
-                raise self._address.error("link is closed")
-            conn.mav.send(msg)
-            self._stats.tx_messages += 1
-            if self._tlog is not None:
-                self._tlog.write(msg, sent=True)
+        wire = self._wire
+        if wire is None:
+            raise self.address.error("link is closed")
+        wire.send(msg)
+        self.stats.tx_messages += 1
+        if self.tlog is not None:
+            self.tlog.write(msg, sent=True)
+
+    def send_quietly(self, msg: MAVLinkMessage) -> None:
+        """What the reader sends on its own: a failure is counted, never raised into the loop."""
+        try:
+            self.send(msg)
+        except Exception:  # noqa: BLE001 - e.g. udpout before the network is up
+            self.stats.read_errors += 1
 
     def log_received(self, msg: MAVLinkMessage) -> None:
         """Put a frame from the vehicle into the tlog."""
-        if self._tlog is not None:
-            self._tlog.write(msg, sent=False)
+        if self.tlog is not None:
+            self.tlog.write(msg, sent=False)
+
+
+class _Wire:
+    """One mavutil connection, its reader and our heartbeat, for every link that holds it."""
+
+    def __init__(self, first: MavlinkConnection) -> None:
+        self.conn_str = first.conn_str
+        self.address = first.address
+        self.signing_key = first.signing_key
+        self.source = (first.source_system, first.source_component)
+        self.reader: threading.Thread | None = None
+        self._conn: Any = None
+        self._holders: tuple[MavlinkConnection, ...] = ()   # replaced, never mutated: the reader's snapshot
+        self._stop = threading.Event()
+        self._send_lock = threading.Lock()      # one writer on the wire (seq numbers, signing)
+
+    def join(self, holder: MavlinkConnection) -> None:
+        self._holders = (*self._holders, holder)
+
+    def leave(self, holder: MavlinkConnection) -> bool:
+        """Drop a holder; True when none is left."""
+        self._holders = tuple(h for h in self._holders if h is not holder)
+        return not self._holders
+
+    def open(self, timeout: float) -> None:
+        kwargs: dict[str, Any] = {}
+        if self.conn_str.startswith("tcp:"):
+            kwargs.update(autoreconnect=True, retries=max(1, int(timeout)), reconnect_delay=1.0)
+        try:
+            self._conn = mavutil.mavlink_connection(self.conn_str, source_system=self.source[0],
+                                                    source_component=self.source[1], **kwargs)
+        except Exception as e:  # noqa: BLE001 - socket, serial or import errors alike
+            self._conn = None
+            raise self.address.error(f"cannot open {self.conn_str!r}: {type(e).__name__}: {e}") from e
+        if self.signing_key is not None:
+            self._conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=_allow_unsigned)
+            signature_check.install(self._conn.mav)   # forged frames must not move the replay window
+        self.reader = threading.Thread(target=self._read_loop, name=f"mavlink-reader {self.conn_str}", daemon=True)
+        self.reader.start()
+
+    def close(self, join_timeout: float) -> None:
+        self._stop.set()
+        if self.reader is not None and self.reader is not threading.current_thread():
+            self.reader.join(join_timeout)
+        with self._send_lock:
+            try:
+                self._conn.close()
+            except Exception:  # noqa: BLE001 - closing must not fail
+                pass
+            self._conn = None
+
+    def send(self, msg: MAVLinkMessage) -> None:
+        with self._send_lock:
+            if self._conn is None:
+                raise self.address.error("link is closed")
+            self._conn.mav.send(msg)
 
     def _read_loop(self) -> None:
         conn = self._conn
         next_hb = next_sync = time.monotonic()
         next_flush = next_hb + TLOG_FLUSH_S
         while not self._stop.is_set():
+            holders = self._holders
             now = time.monotonic()
-            if now >= next_hb:
+            if now >= next_hb and holders:
                 next_hb = now + HEARTBEAT_PERIOD_S
-                self._send_heartbeat()
-            if self._round_trip is not None and now >= next_sync:
+                holders[0].send_quietly(mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+            if now >= next_sync:
                 next_sync = now + ROUND_TRIP_PERIOD_S
-                self._send_quietly(self._round_trip.request(self._address.sysid))
+                for h in holders:
+                    if h.round_trip is not None:
+                        h.send_quietly(h.round_trip.request(h.address.sysid))
             if now >= next_flush:
                 next_flush = now + TLOG_FLUSH_S
-                if self._tlog is not None:
-                    self._tlog.flush()
+                for h in holders:
+                    if h.tlog is not None:
+                        h.tlog.flush()
             drained = False
             try:
                 for _ in range(READ_BATCH):
@@ -141,31 +210,23 @@ class MavlinkConnection:
                     if m is None:
                         drained = True
                         break
-                    self._on_message(m)
+                    for h in self._holders:
+                        h.on_message(m)
             except Exception:  # noqa: BLE001 - socket errors, a closed connection
-                self._stats.read_errors += 1
+                for h in holders:
+                    h.stats.read_errors += 1
                 if self._stop.wait(READER_POLL_S):
                     break
                 continue
-            if self._signing_key is not None:
-                self._stats.unsigned_dropped = conn.mav.signing.reject_count
+            if self.signing_key is not None:
+                for h in holders:
+                    h.stats.unsigned_dropped = conn.mav.signing.reject_count
             if drained:
                 wait = min(READER_POLL_S, max(0.0, min(next_hb, next_sync) - time.monotonic()))
                 try:
                     conn.select(wait)
                 except Exception:  # noqa: BLE001
                     self._stop.wait(wait)
-
-    def _send_heartbeat(self) -> None:
-        self._send_quietly(mavlink.MAVLink_heartbeat_message(
-            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-
-    def _send_quietly(self, msg: MAVLinkMessage) -> None:
-        """What the reader sends on its own: a failure is counted, never raised into the loop."""
-        try:
-            self.send(msg)
-        except Exception:  # noqa: BLE001 - e.g. udpout before the network is up
-            self._stats.read_errors += 1
 
 
 def _allow_unsigned(mav: Any, msg_id: int) -> bool:

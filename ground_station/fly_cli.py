@@ -42,7 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("mission", help="shipped mission name (e.g. circle-yaw) or path to a TOML file")
     p.add_argument("--vehicle", action="append", dest="vehicles", metavar="URL",
                    help="MAVLink URL of a vehicle (udpin://, udpout://, tcp://, serial://); "
-                        "give three, default the PX4-SITL API ports 14540-14542")
+                        "give three, or fewer that carry three between them (URL#sysid=N picks one of "
+                        "several on a link; a URL without it stands for every system heard on it); "
+                        "default the PX4-SITL API ports 14540-14542")
     p.add_argument("--speed-factor", type=float, default=1.0,
                    help="the vehicles' simulation speed factor (must match mlcs sitl's)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go")
@@ -153,8 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     urls = a.vehicles or DEFAULT_VEHICLES
     try:
-        if len(urls) != 3:
-            raise ValueError(f"the formation needs exactly 3 vehicles, got {len(urls)}")
+        if len(urls) > 3:
+            raise ValueError(f"the formation needs exactly 3 vehicles, got {len(urls)} URLs")
         if not a.speed_factor > 0:
             raise ValueError("--speed-factor must be > 0")
         key = signing_key.from_arguments(a)

@@ -27,6 +27,7 @@ from bridge.link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, VehicleLink
 from bridge.link_errors import CommandError, LinkError
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.offboard import NedSetpoint
+from bridge.systems_heard import SystemsHeard
 from bridge.px4 import Mode
 from ground_station.fleet import FleetError, Target
 from ground_station.fleet_view import FleetView
@@ -55,21 +56,24 @@ ESTIMATOR_STATUS_WAIT_S = 2.5  # vehicle time for every ESTIMATOR_STATUS (PX4 an
 AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (re-sent 3 times inside) in the pre-flight audit
 AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way one read fails 13 % of the time
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
+SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
 
 
 class MavlinkFleet:
-    """Vehicles at MAVLink URLs (one each), in formation order (the Fleet interface)."""
+    """Vehicles at MAVLink URLs (one each, `URL#sysid=N` for one of several on a link), in
+    formation order (the Fleet interface)."""
 
     def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float = 1.0,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
                  predict: bool = True, origin: Origin | None = None, tap: tm.Tap | None = None,
-                 audit: Mission | None = None, force: bool = False) -> None:
+                 audit: Mission | None = None, force: bool = False, count: int = 3) -> None:
         """session: an open zenoh session (not closed here); tick_hz: the flight's control rate;
         run_dir: where each vehicle's .tlog goes; tap(key, payload, encoding): every state and
         health sample the bridge puts and every truth sample heard (flight.mcap); audit: the
         mission to audit every vehicle against once healthy (preflight.audit_links; its table
-        goes to the run folder's preflight.txt), refused unless force."""
+        goes to the run folder's preflight.txt), refused unless force; count: the vehicles the
+        formation needs (fewer URLs: the systems heard on them, by sysid)."""
         self.session = session
         self._tap = tap
         self._half_tick = 0.5 / tick_hz
@@ -82,6 +86,7 @@ class MavlinkFleet:
         self.origin = origin
         self.audit = audit
         self.force = force
+        self.count = count
         self.links: list[VehicleLink] = []
         self.view: FleetView | None = None
         self.bridge: TelemetryBridge | None = None
@@ -100,6 +105,31 @@ class MavlinkFleet:
     # ----- before take-off ----------------------------------------------------------------------
     def connect(self) -> list[tuple[int, str]]:
         """Open every link, attach the bridge, wait for every vehicle's state on zenoh."""
+        self.urls, heard = self._vehicle_urls()
+        try:
+            return self._connect()
+        finally:
+            if heard is not None:
+                heard.close()     # the links hold the connections now
+
+    def _vehicle_urls(self) -> tuple[list[str], SystemsHeard | None]:
+        """One URL per vehicle: as given when there are as many as the formation needs, else each
+        one that names no sysid stands for every system heard on it (FleetError unless that makes
+        the count: the message lists what was heard), its connection kept open until the links hold it."""
+        if len(self.urls) >= self.count:
+            return self.urls, None
+        try:
+            heard = SystemsHeard(self.urls, self.signing_key).open(self.connect_timeout_s)
+        except (LinkError, OSError, ValueError) as e:
+            raise FleetError(f"cannot listen for vehicles: {e}") from None
+        urls = heard.wait(self.count, self.connect_timeout_s, SYSTEMS_SETTLE_S / self.speed_factor + 0.2)
+        if len(urls) != self.count:
+            heard.close()
+            raise FleetError(f"the formation needs {self.count} vehicles, {len(urls)} heard "
+                             f"(within {self.connect_timeout_s:g} s): {heard.describe()}")
+        return urls, heard
+
+    def _connect(self) -> list[tuple[int, str]]:
         o = self.origin
         frame = FleetFrame(o.lat_deg, o.lon_deg, o.alt_m) if o is not None else None
         # Fleet origin: the mission's, else the FIRST vehicle's home (not whichever arrives first).

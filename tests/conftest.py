@@ -12,7 +12,7 @@ from sitl_wire import drain_split
 from zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
 
 
-REAL_PROCESS_FIXTURES = {"fleet_factory", "fleet3", "flight", "router", "clients"}
+REAL_PROCESS_FIXTURES = {"fleet_factory", "fleet3", "flight", "router", "clients", "one_link_fleet"}
 """Fixtures that start SITL vehicle processes, zenoh routers or `mlcs bridge`."""
 
 

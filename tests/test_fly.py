@@ -61,6 +61,15 @@ def fleet3(fleet_factory):
     return fleet
 
 
+@pytest.fixture
+def fleet3_on_one_port(fleet_factory):
+    """fleet3, with every vehicle's API link sending to one port (a radio or mavlink-router endpoint)."""
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--one-api-remote-port"])
+    fleet.zenoh_port = port
+    return fleet
+
+
 def run_folder(tmp_path: Path) -> Path:
     return (tmp_path / "runs" / "latest").resolve()
 
@@ -85,10 +94,14 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
 
 
 @pytest.mark.timeout(240)
-def test_formation_flight_end_to_end(fleet3, tmp_path):
+def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
     """A shortened circle-yaw: exit 0, errors within the paper's bounds measured on the SITL
     vehicles' ground truth (what the ground station saw reported beside), a separate zenoh
-    subscriber process sees every vehicle's state and truth and the formation error."""
+    subscriber process sees every vehicle's state and truth and the formation error.
+
+    The three vehicles share one link (issue 10: one `--vehicle URL` carrying three systems, flown
+    in sysid order, one tlog each); the other flights here give one URL per vehicle."""
+    fleet3 = fleet3_on_one_port
     monitor = subprocess.Popen(
         [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3.zenoh_port}",
          "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -107,7 +120,8 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     live.start()
     try:
         r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40",
-                                   "--foxglove", f"127.0.0.1:{live_port}"),
+                                   "--foxglove", f"127.0.0.1:{live_port}",
+                                   urls=[f"udpin://127.0.0.1:{fleet3.api_remote_port(0)}"]),
                            capture_output=True, text=True, timeout=200)
     finally:
         monitor.send_signal(signal.SIGTERM)
@@ -141,6 +155,8 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     for name in ("vehicle1.tlog", "vehicle2.tlog", "vehicle3.tlog", "timeseries.csv", "report.md",
                  "path3d.png", "position_errors.png", "angle_errors.png"):
         assert (folder / name).stat().st_size > 0, name
+    for i in (1, 2, 3):                 # vehicle i's tlog: only its frames, and ours (sysid 255)
+        assert _tlog_sources(folder / f"vehicle{i}.tlog") == {i, 255}, i
     assert {"mlcs/uav/1/state", "mlcs/uav/2/state", "mlcs/uav/3/state", "mlcs/formation/error",
             "mlcs/sim/1/truth", "mlcs/sim/2/truth", "mlcs/sim/3/truth"} <= keys, keys
     _check_flight_mcap(folder, len(series.t))
@@ -148,6 +164,15 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     _check_live_view(live.stop(), "mlcs fly --foxglove")
     states = gcs_states(fleet3)
     assert all(not s.get("armed", True) for s in states.values()), states
+
+
+def _tlog_sources(path: Path) -> set[int]:
+    log = mavutil.mavlink_connection(str(path))
+    sources = set()
+    while (m := log.recv_match()) is not None:
+        sources.add(m.get_srcSystem())
+    log.close()
+    return sources
 
 
 def _check_flight_mcap(folder: Path, ticks: int) -> None:

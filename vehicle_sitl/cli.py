@@ -85,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default --host)")
     p.add_argument("--api-port", type=int, default=14580, help="API link local port of instance 0")
     p.add_argument("--api-remote-port", type=int, default=14540, help="API link remote port of instance 0")
+    p.add_argument("--one-api-remote-port", action="store_true",
+                   help="every instance's API link sends to --api-remote-port (one port for the fleet, "
+                        "as a radio or a mavlink-router endpoint delivers them)")
     p.add_argument("--gcs-port", type=int, default=18570, help="GCS link local port of instance 0")
     p.add_argument("--gcs-remote-port", type=int, default=14550, help="GCS link remote port (all instances)")
     signing_key.add_arguments(p, "MAVLink 2 signing key: unsigned, wrongly signed and replayed input is dropped")
@@ -112,7 +115,7 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
     return VehicleConfig(
         instance=instance, home=Home(lat, lon, alt), yaw_enu=yaw_ned_to_enu(math.radians(a.yaw)),
         speed_factor=a.speed_factor, host=a.host, partner=a.partner or a.host, api_port=a.api_port + instance,
-        api_remote_port=a.api_remote_port + instance, gcs_port=a.gcs_port + instance,
+        api_remote_port=a.api_remote_port + (0 if a.one_api_remote_port else instance), gcs_port=a.gcs_port + instance,
         gcs_remote_port=a.gcs_remote_port,
         wind_mean=ned_to_enu(mean * math.cos(heading), mean * math.sin(heading), 0.0), gust_sigma=gust,
         seed=a.seed, shared_gusts=a.shared_gusts, turbulence=a.turbulence, drag=a.drag, params_file=a.params,

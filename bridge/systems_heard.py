@@ -1,0 +1,95 @@
+"""Which vehicles a connection carries: the autopilots heard on it, by sysid.
+
+A mesh or telemetry radio or a mavlink-router endpoint delivers several vehicles on one URL.
+To fly or bridge them the ground station first listens for their heartbeats; the connection
+stays open meanwhile (bridge.mavlink_connection shares it), so the links opened afterwards
+with `URL#sysid=N` lose nothing that was said in between.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from bridge.link import is_autopilot_heartbeat
+from bridge.link_errors import VehicleAddress
+from bridge.link_stats import LinkStats
+from bridge.mavlink2 import MAVLinkMessage
+from bridge.mavlink_connection import MavlinkConnection
+from bridge.mavlink_url import parse_url, url_sysid, with_sysid
+
+
+class SystemsHeard:
+    """Listen on each URL that names no sysid for its autopilots' heartbeats, until close()."""
+
+    def __init__(self, urls: list[str], signing_key: bytes | None = None, *, source_system: int = 255,
+                 source_component: int = 190) -> None:
+        self._urls_given = list(urls)
+        self._urls = [u for u in dict.fromkeys(urls) if url_sysid(u) is None]
+        self._heard: dict[str, list[int]] = {u: [] for u in self._urls}
+        self._changed = threading.Condition()
+        self._listening = [
+            MavlinkConnection(VehicleAddress(u), parse_url(u), source_system=source_system,
+                              source_component=source_component, signing_key=signing_key, tlog=None,
+                              stats=LinkStats(), on_message=lambda m, u=u: self._note(u, m),
+                              stop=threading.Event())
+            for u in self._urls]
+
+    def open(self, timeout: float) -> "SystemsHeard":
+        """Open every connection listened to (tcp: retried for about `timeout` s)."""
+        try:
+            for c in self._listening:
+                c.open(timeout)
+        except Exception:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        for c in self._listening:
+            c.close(1.0)
+
+    def __enter__(self) -> "SystemsHeard":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def heard(self) -> dict[str, list[int]]:
+        """Every listened URL and the sysids heard on it, in the order first heard."""
+        with self._changed:
+            return {u: list(s) for u, s in self._heard.items()}
+
+    def vehicle_urls(self, urls: list[str]) -> list[str]:
+        """`urls` with each listened one replaced by a `URL#sysid=N` per system heard on it, in sysid order."""
+        heard = self.heard()
+        return [v for u in urls for v in ([with_sysid(u, s) for s in sorted(heard[u])] if u in heard else [u])]
+
+    def wait(self, count: int, wall_s: float, settle_s: float) -> list[str]:
+        """Until `count` vehicles are known (a URL that names a sysid counts one) and none new has
+        been heard for settle_s, or wall_s passes; then the vehicle URLs (vehicle_urls)."""
+        deadline = time.monotonic() + wall_s
+        with self._changed:
+            while (left := deadline - time.monotonic()) > 0:
+                known = len(self._urls_given) - len(self._urls) + sum(len(s) for s in self._heard.values())
+                if known < count:
+                    self._changed.wait(left)
+                elif not self._changed.wait(min(settle_s, left)):
+                    break
+        return self.vehicle_urls(self._urls_given)
+
+    def describe(self) -> str:
+        """What is known, for an operator: 'udpin://…:14540: sysids 1, 2; udpin://…:14541#sysid=3: named'."""
+        heard = self.heard()
+        return "; ".join(f"{u}: named" if u not in heard else
+                         f"{u}: {'sysids ' + ', '.join(map(str, sorted(heard[u]))) if heard[u] else 'no autopilot heard'}"
+                         for u in dict.fromkeys(self._urls_given))
+
+    def _note(self, url: str, m: MAVLinkMessage) -> None:
+        if not is_autopilot_heartbeat(m):
+            return
+        with self._changed:
+            heard = self._heard[url]
+            if m.get_srcSystem() not in heard:
+                heard.append(m.get_srcSystem())
+                self._changed.notify_all()

@@ -1,0 +1,123 @@
+"""Many vehicles on one link (issue 10 item 4): three `mlcs sitl` vehicles send their API link
+to one port, as a telemetry radio or a mavlink-router endpoint delivers a fleet; `URL#sysid=N`
+picks one, a URL without it stands for every system heard on it (mlcs fly, mlcs bridge).
+test_fly's end-to-end flight flies such a fleet through one `--vehicle URL`."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from pymavlink import mavutil
+
+from bridge import telemetry as tm
+from bridge.link import VehicleLink
+from bridge.mavlink2 import mavlink
+from bridge.mavlink_url import parse_url, url_sysid, with_sysid
+from sitl_fleet import Fleet
+from zenoh_helpers import Collector, py, stop_proc
+
+SPEED = 5.0
+
+
+def test_a_url_names_one_vehicle_of_a_link():
+    assert url_sysid("udpin://127.0.0.1:14540") is None
+    assert url_sysid("udpin://127.0.0.1:14540#sysid=2") == 2
+    assert parse_url("udpin://127.0.0.1:14540#sysid=2") == parse_url("udpin://127.0.0.1:14540") == "udpin:127.0.0.1:14540"
+    assert parse_url("serial:///dev/ttyUSB0:57600#sysid=7") == "/dev/ttyUSB0,57600"
+    assert with_sysid("tcp://10.0.0.2:5760#sysid=1", 4) == "tcp://10.0.0.2:5760#sysid=4"
+    for bad in ("udpin://:14540#sysid=0", "udpin://:14540#sysid=256", "udpin://:14540#id=3", "udpin://:14540#"):
+        with pytest.raises(ValueError, match="sysid=N"):
+            parse_url(bad)
+    with pytest.raises(ValueError, match="names sysid 2, not 3"):
+        VehicleLink("udpin://127.0.0.1:14540#sysid=2", sysid=3)
+
+
+@pytest.fixture(scope="module")
+def one_link_fleet():
+    """Three vehicles whose API links all send to one port, truth to the router `mlcs fly` opens."""
+    port = free_tcp_port()
+    fleet = Fleet(3, speed_factor=SPEED, extra=["--one-api-remote-port", "--zenoh", f"tcp/127.0.0.1:{port}"]).start()
+    fleet.zenoh_port = port
+    fleet.url = f"udpin://127.0.0.1:{fleet.api_remote_port(0)}"
+    yield fleet
+    fleet.stop()
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_links_to_two_vehicles_share_one_connection(one_link_fleet):
+    """Two links on one port: each hears only its vehicle, gets its own command ACKs, and keeps
+    working when the other closes (the connection closes with its last link)."""
+    one, three = (VehicleLink(with_sysid(one_link_fleet.url, s)) for s in (1, 3))
+    try:
+        one.open(timeout=10)
+        three.open(timeout=10)
+        assert (one.sysid, three.sysid) == (1, 3)
+        for link in (one, three):
+            home = link.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION, timeout=3.0)
+            assert home is None or home.get_srcSystem() == link.sysid
+            assert link.wait_for(lambda m: m.get_type() == "HOME_POSITION", 3.0).get_srcSystem() == link.sysid
+        assert one.stats.rx_messages > 0 and three.stats.rx_messages > 0
+        assert one.stats.rx_other > 0          # the other two vehicles' frames, passed over
+        one.close()
+        time.sleep(0.5)
+        assert three.alive(1.0) and three.wait_for(lambda m: m.get_type() == "HEARTBEAT", 3.0) is not None
+    finally:
+        one.close()
+        three.close()
+    free = mavutil.mavlink_connection(parse_url(one_link_fleet.url))   # the port is free again
+    free.close()
+
+
+def _bridged(url: str, router: str, seconds: float) -> tuple[set[int], str]:
+    got = Collector()
+    s = zenoh.open(tm.client_config(router))
+    sub = s.declare_subscriber(tm.UAV_STATE_ALL, got)
+    bridge = py("import sys; from bridge.bridge_cli import main; "
+                f"sys.exit(main([{url!r}, '--connect', {router!r}, '--duration', {str(seconds)!r}]))")
+    try:
+        bridge.wait(timeout=seconds + 20)
+    finally:
+        stop_proc(bridge)
+        sub.undeclare()
+        s.close()
+    return {int(k.split("/")[2]) for _, k, *_ in got.items}, bridge.stderr.read()
+
+
+def test_the_bridge_publishes_every_vehicle_heard_on_a_link(one_link_fleet, router):
+    sysids, err = _bridged(one_link_fleet.url, router, 4.0)
+    assert sysids == {1, 2, 3}, err
+    sysids, err = _bridged(with_sysid(one_link_fleet.url, 2), router, 3.0)
+    assert sysids == {2}, err
+
+
+def _fly(fleet, tmp_path, *urls: str, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """`mlcs fly positioning` at these URLs (no vehicle is armed in these tests)."""
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", "positioning", "--speed-factor", str(SPEED),
+           "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", *extra]
+    for u in urls:
+        cmd += ["--vehicle", u]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=150)
+
+
+def test_fly_refuses_when_the_links_carry_too_few_vehicles(one_link_fleet, tmp_path):
+    silent = f"udpin://127.0.0.1:{free_udp_port()}"
+    r = _fly(one_link_fleet, tmp_path, with_sysid(one_link_fleet.url, 1), silent, extra=("--connect-timeout", "2"))
+    assert r.returncode != 0
+    assert (f"the formation needs 3 vehicles, 1 heard (within 2 s): {with_sysid(one_link_fleet.url, 1)}: named; "
+            f"{silent}: no autopilot heard") in r.stdout + r.stderr, r.stdout + r.stderr
