@@ -1,7 +1,8 @@
 """`mlcs bridge URL [URL...]`: publish MAVLink vehicles' telemetry on zenoh, standalone.
 
 The telemetry bridge (`bridge.mav2zenoh`) without a ground station: one `VehicleLink` per vehicle
-(a URL carries every system heard on it, `URL#sysid=N` one of them) feeds one `TelemetryBridge`, which publishes each vehicle's State, Health and liveliness on
+(a URL carries every system heard on it, `URL#sysid=N` one of them) feeds one `TelemetryBridge`,
+which publishes each vehicle's State, Health and liveliness on
 the keys of docs/design.md §8 until Ctrl-C/SIGTERM (or --duration). The fleet frame's origin
 is --origin, else the home of --origin-sysid, else the home of the vehicle on the first URL.
 """
@@ -20,7 +21,7 @@ from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink2 import mavlink
-from bridge.mavlink_url import parse_url, url_sysid
+from bridge.mavlink_url import parse_url, url_sysid, with_sysid
 from bridge.systems_heard import SystemsHeard
 
 MSG_ID_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION   # 242
@@ -93,9 +94,10 @@ class _Links:
 
     def add_heard(self) -> str | None:
         """Open a link for every system heard since the last call; the error if one fails."""
-        for url in self._heard.vehicle_urls([u for u in self._a.urls if url_sysid(u) is None]):
-            if url_sysid(url) not in self.by_sysid and (why := self._open(url)) is not None:
-                return why
+        for url, sysids in self._heard.heard().items():
+            for sysid in sysids:
+                if sysid not in self.by_sysid and (why := self._open(with_sysid(url, sysid))) is not None:
+                    return why
         return None
 
     def _open(self, url: str) -> str | None:

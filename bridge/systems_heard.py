@@ -18,6 +18,8 @@ from bridge.mavlink2 import MAVLinkMessage
 from bridge.mavlink_connection import MavlinkConnection
 from bridge.mavlink_url import parse_url, url_sysid, with_sysid
 
+HEARD_SETTLE_S = 1.1    # wall s without a new heartbeat (1 Hz each) before a link's vehicles are all known
+
 
 class SystemsHeard:
     """Listen on each URL that names no sysid for its autopilots' heartbeats, until close()."""
@@ -55,24 +57,35 @@ class SystemsHeard:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def count(self) -> int:
+        """The vehicles known: one per URL that names a sysid, and every system heard."""
+        with self._changed:
+            return len(self._urls_given) - len(self._urls) + sum(map(len, self._heard.values()))
+
     def heard(self) -> dict[str, list[int]]:
         """Every listened URL and the sysids heard on it, in the order first heard."""
         with self._changed:
             return {u: list(s) for u, s in self._heard.items()}
 
     def vehicle_urls(self, urls: list[str]) -> list[str]:
-        """`urls` with each listened one replaced by a `URL#sysid=N` per system heard on it, in sysid order."""
+        """`urls` with each listened one that carries several systems replaced by a `URL#sysid=N`
+        for each, in sysid order (one that carries one, or none heard, stays as it is)."""
         heard = self.heard()
-        return [v for u in urls for v in ([with_sysid(u, s) for s in sorted(heard[u])] if u in heard else [u])]
+        return [v for u in urls
+                for v in ([with_sysid(u, s) for s in sorted(heard[u])] if len(heard.get(u, ())) > 1 else [u])]
 
-    def wait(self, count: int, wall_s: float, settle_s: float) -> list[str]:
-        """Until `count` vehicles are known (a URL that names a sysid counts one) and none new has
-        been heard for settle_s, or wall_s passes; then the vehicle URLs (vehicle_urls)."""
+    def wait(self, wall_s: float, settle_s: float, count: int | None = None) -> list[str]:
+        """Until enough is heard — `count` vehicles in all (a URL that names a sysid counts one),
+        or without a count one on every URL listened to — and nothing new for settle_s, or until
+        wall_s passes; then the vehicle URLs (vehicle_urls)."""
         deadline = time.monotonic() + wall_s
         with self._changed:
             while (left := deadline - time.monotonic()) > 0:
-                known = len(self._urls_given) - len(self._urls) + sum(len(s) for s in self._heard.values())
-                if known < count:
+                if count is None:
+                    enough = all(self._heard.values())
+                else:
+                    enough = self.count() >= count
+                if not enough:
                     self._changed.wait(left)
                 elif not self._changed.wait(min(settle_s, left)):
                     break

@@ -3,7 +3,8 @@ station is gone (killed, crashed, its machine lost) and the vehicles are left to
 
 They need nothing of the flight: no zenoh, no run folder, no mission. Each vehicle gets its own
 `VehicleLink` and thread, so a vehicle that never answers costs only its own line and the others
-are still commanded. A command is judged on what the vehicle then reports (its HEARTBEAT and
+are still commanded; a URL that names no sysid stands for every vehicle heard on it (a radio or
+a mavlink-router endpoint carrying several), `URL#sysid=N` for one. A command is judged on what the vehicle then reports (its HEARTBEAT and
 EXTENDED_SYS_STATE), not on its COMMAND_ACK: PX4 accepts NAV_LAND long before it is down.
 Every wait is bounded by `--timeout` in wall seconds, and at that deadline the links still
 waiting are closed, which ends their commands too. See docs/design.md §10.
@@ -20,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from bridge.link import JOIN_TIMEOUT_S, VehicleLink
+from bridge.systems_heard import HEARD_SETTLE_S, SystemsHeard
 from bridge.link_errors import LinkError, VehicleAddress
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_url import parse_url
@@ -208,8 +210,19 @@ def main(name: str, argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return EXIT_USAGE
-    vehicles = [_Vehicle(k + 1, url, VehicleLink(url, signing_key=key)) for k, url in enumerate(urls)]
-    return 0 if _run(cmd, vehicles, a.timeout) else EXIT_FAILED
+    try:
+        heard = SystemsHeard(urls, key).open(a.timeout)
+    except (LinkError, OSError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    # Every vehicle on a URL that names none (heard within about two heartbeats: a silent URL
+    # keeps its own line, and its link its own --timeout); the connections stay open for the links.
+    try:
+        urls = heard.wait(min(a.timeout, 2 * HEARD_SETTLE_S), HEARD_SETTLE_S)
+        vehicles = [_Vehicle(k + 1, url, VehicleLink(url, signing_key=key)) for k, url in enumerate(urls)]
+        return 0 if _run(cmd, vehicles, a.timeout) else EXIT_FAILED
+    finally:
+        heard.close()
 
 
 def land_main(argv: list[str] | None = None) -> int:

@@ -122,10 +122,10 @@ class MavlinkFleet:
             heard = SystemsHeard(self.urls, self.signing_key).open(self.connect_timeout_s)
         except (LinkError, OSError, ValueError) as e:
             raise FleetError(f"cannot listen for vehicles: {e}") from None
-        urls = heard.wait(self.count, self.connect_timeout_s, SYSTEMS_SETTLE_S / self.speed_factor + 0.2)
-        if len(urls) != self.count:
+        urls = heard.wait(self.connect_timeout_s, SYSTEMS_SETTLE_S / self.speed_factor + 0.2, self.count)
+        if heard.count() != self.count:
             heard.close()
-            raise FleetError(f"the formation needs {self.count} vehicles, {len(urls)} heard "
+            raise FleetError(f"the formation needs {self.count} vehicles, {heard.count()} heard "
                              f"(within {self.connect_timeout_s:g} s): {heard.describe()}")
         return urls, heard
 

@@ -29,6 +29,7 @@ from bridge.frames import FleetFrame
 from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
 from bridge.px4 import OBL_HOLD, OBL_LAND, SITL_API_URLS
+from bridge.systems_heard import HEARD_SETTLE_S, SystemsHeard
 from ground_station.environment import commanded_positions
 from ground_station.planner.mission import Mission, MissionError, load_mission
 
@@ -259,7 +260,14 @@ def main(argv: list[str] | None = None) -> int:
     except (MissionError, ValueError) as e:
         print(f"mlcs check: {e}", file=sys.stderr)
         return EXIT_REFUSED
-    readings, findings = check(a.vehicles or SITL_API_URLS, mission, key, a.timeout)
+    try:     # a URL that names no sysid: every vehicle heard on it within about two heartbeats
+        heard = SystemsHeard(a.vehicles or SITL_API_URLS, key).open(a.timeout)
+    except (LinkError, OSError) as e:
+        print(f"mlcs check: {e}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    with heard:
+        urls = heard.wait(min(a.timeout, 2 * HEARD_SETTLE_S), HEARD_SETTLE_S)
+        readings, findings = check(urls, mission, key, a.timeout)
     text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
     print(text)
     for r in readings:

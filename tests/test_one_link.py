@@ -121,3 +121,18 @@ def test_fly_refuses_when_the_links_carry_too_few_vehicles(one_link_fleet, tmp_p
     assert r.returncode != 0
     assert (f"the formation needs 3 vehicles, 1 heard (within 2 s): {with_sysid(one_link_fleet.url, 1)}: named; "
             f"{silent}: no autopilot heard") in r.stdout + r.stderr, r.stdout + r.stderr
+
+
+def test_fleet_commands_and_the_audit_reach_every_vehicle_on_a_link(one_link_fleet):
+    """`mlcs disarm` and `mlcs check` with one URL: every vehicle heard on it, each on its own line."""
+    url = one_link_fleet.url
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "disarm", "--vehicle", url, "--timeout", "5"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(r.stdout.splitlines()) == [f"vehicle {s} ({with_sysid(url, s)}): disarmed" for s in (1, 2, 3)], \
+        r.stdout
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli", "check", "--vehicle", url, "--timeout", "5"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "every vehicle passes" in r.stdout, r.stdout + r.stderr
+    header = r.stdout.splitlines()[0]
+    assert [c.strip() for c in header.split("|")[1:]] == ["vehicle 1", "vehicle 2", "vehicle 3"], header
