@@ -174,9 +174,11 @@ def _set_int_param(port: int, sysid: int, name: str, value: int) -> None:
 @pytest.mark.px4
 @needs_px4
 def test_mlcs_check_reads_px4s_own_parameters_and_refuses_its_default_offboard_loss(px4_fleet):
-    def check() -> subprocess.CompletedProcess:
-        urls = [a for inst in px4_fleet.instances for a in ("--vehicle", inst.vehicle_url)]
-        return subprocess.run([sys.executable, "-m", "ground_station.cli", "check", "positioning", *urls],
+    """On each API link, then on the GCS port where all three PX4s send (one URL, three vehicles)."""
+    def check(urls: list[str] | None = None) -> subprocess.CompletedProcess:
+        urls = urls or [inst.vehicle_url for inst in px4_fleet.instances]
+        return subprocess.run([sys.executable, "-m", "ground_station.cli", "check", "positioning",
+                               *[a for u in urls for a in ("--vehicle", u)]],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
     ok = check()
     assert ok.returncode == 0, ok.stdout + ok.stderr
@@ -184,8 +186,9 @@ def test_mlcs_check_reads_px4s_own_parameters_and_refuses_its_default_offboard_l
     second = px4_fleet.instances[1]
     _set_int_param(second.api_port, second.sysid, "COM_OBL_RC_ACT", 0)                # PX4's own default
     try:
-        bad = check()
+        bad = check(["udpin://127.0.0.1:14550"])
         assert bad.returncode == 2, bad.stdout + bad.stderr
+        assert [c.strip() for c in bad.stdout.splitlines()[0].split("|")[1:]] == ["vehicle 1", "vehicle 2", "vehicle 3"]
         assert "REFUSED: vehicle 2: COM_OBL_RC_ACT is 0 (Position)" in bad.stderr, bad.stderr
     finally:
         _set_int_param(second.api_port, second.sysid, "COM_OBL_RC_ACT", 5)
