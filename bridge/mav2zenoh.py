@@ -30,9 +30,11 @@ from __future__ import annotations
 
 import math
 import os
+import statistics
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -43,11 +45,13 @@ from bridge.resolution import METRES, RADIANS, rounded  # noqa: E402
 from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
+from bridge.round_trip import RoundTrip, VehicleClock  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 
 
+LATENCY_WINDOW = 50   # states whose age on arrival Health.latency_ms and state_latency_s are taken over
 SEQ_REORDER = 128     # a sequence number this far "ahead" is an old message arriving late
 
 
@@ -83,7 +87,9 @@ class _Vehicle:
     seq_missed: int = 0                  # messages the sequence numbers say never arrived
     loss_mark: tuple[int, int] = (0, 0)
     loss: float | None = None
-    round_trip: Callable[[], float | None] | None = None   # the link's TIMESYNC median, s
+    round_trip: RoundTrip | None = None  # the link's TIMESYNC: round trip and the vehicle's clock
+    clock: VehicleClock | None = None    # round_trip.clock(), refreshed with each Health
+    latencies: deque = field(default_factory=lambda: deque(maxlen=LATENCY_WINDOW))   # states' age on arrival, s
     mode: str = "UNKNOWN"
     armed: bool = False
     landed: str = "UNDEFINED"
@@ -137,7 +143,7 @@ class TelemetryBridge:
         self.publish_events = publish_events
         self.states_published = 0
         self._vehicles: dict[int, _Vehicle] = {}
-        self._round_trips: dict[int, Callable[[], float | None]] = {}
+        self._round_trips: dict[int, RoundTrip] = {}
         self._asking: set[int] = set()
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -147,15 +153,22 @@ class TelemetryBridge:
 
     # ----- wiring -----
     def attach(self, sysid: int | None, add_listener: Callable[[Callable[[Any], None]], Any],
-               round_trip: Callable[[], float | None] | None = None) -> None:
+               round_trip: RoundTrip | None = None) -> None:
         """Register with a link's add_listener(cb); cb(msg) is then fed to on_message(sysid, msg).
-        round_trip: the link's TIMESYNC round trip, s (Health.rtt_ms), if it measures one."""
+        round_trip: the link's TIMESYNC (Health.rtt_ms, the vehicle's clock), if it measures one."""
         if sysid is not None and round_trip is not None:
             with self._lock:
                 self._round_trips[sysid] = round_trip
                 if sysid in self._vehicles:
                     self._vehicles[sysid].round_trip = round_trip
         add_listener(self.listener(sysid))
+
+    def state_latency_s(self, sysid: int) -> float | None:
+        """How old the vehicle's least-delayed recent state was on arrival (wall s, on its TIMESYNC
+        clock; None before that clock is known)."""
+        with self._lock:
+            v = self._vehicles.get(sysid)
+            return min(v.latencies) if v is not None and v.latencies else None
 
     def link_loss(self, sysid: int) -> tuple[int, int]:
         """(received, missed) of the vehicle's messages over the whole link, by sequence number."""
@@ -272,6 +285,8 @@ class TelemetryBridge:
                       velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=rounded(v.attitude, RADIANS),
                       local_ned=local, received=wall)
         v.state = st
+        if v.clock is not None and v.clock.steady:
+            v.latencies.append(now - v.clock.our_time(st.t))
         out.append((tm.uav_state(v.sysid), st))
 
     def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
@@ -339,12 +354,18 @@ class TelemetryBridge:
         v.health_key = (v.mode, v.armed, v.landed, v.prearm_ok)
         v.next_health = now + self.health_period
         link_age = now - v.last_hb if v.last_hb is not None else now - v.last_rx
-        rtt = v.round_trip() if v.round_trip is not None else None
+        rtt = v.round_trip.median_s() if v.round_trip is not None else None
+        clock = v.clock = v.round_trip.clock() if v.round_trip is not None else None
+        if clock is None or not clock.steady:
+            v.latencies.clear()          # ages taken on a clock that no longer holds
         out.append((tm.uav_health(v.sysid), tm.Health(
             sysid=v.sysid, t=v.t, mode=v.mode, armed=v.armed, landed_state=v.landed,
             battery_remaining=v.battery, link_age=link_age, rx_rate_hz=v.rx_rate,
             prearm_ok=v.prearm_ok, origin_enu=v.offset, loss=v.loss,
             rtt_ms=None if rtt is None else 1000.0 * rtt,
+            clock_skew=None if clock is None else clock.rate,
+            clock_offset_ms=None if clock is None else 1000.0 * (clock.vehicle_time(now) - time.time()),
+            latency_ms=1000.0 * statistics.median(v.latencies) if v.latencies else None,
             fleet_origin=None if self.fleet is None else (self.fleet.origin_lat, self.fleet.origin_lon,
                                                           self.fleet.origin_alt))))
 

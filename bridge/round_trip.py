@@ -1,4 +1,4 @@
-"""A link's round-trip time, measured with MAVLink TIMESYNC as PX4 and MAVSDK do.
+"""A link's round-trip time and the vehicle's clock, measured with MAVLink TIMESYNC as PX4 and MAVSDK do.
 
 We send TIMESYNC with tc1 = 0 and ts1 = our monotonic clock (ns); the vehicle answers with its
 own time in tc1 and our ts1 echoed (PX4's timesync, `mlcs sitl` alike), so the round trip is
@@ -7,6 +7,13 @@ because telemetry stamped by the vehicle's clock says nothing of how long it too
 a radio's one-way delay is about half the round trip (docs/design.md §5.3). Only answers to
 requests of ours still pending count (the vehicle's own TIMESYNC requests to us, tc1 = 0, and
 forged or stale echoes are ignored). Times are wall seconds.
+
+Each answer also reads the vehicle's clock (tc1) at about the middle of its round trip, as
+NTP and PX4's own timesync do. `clock()` fits those readings, the least-delayed ones only,
+with a line: its slope is the vehicle's rate (the speed factor of a SITL; 1 for a drone, to a
+few ppm) and it maps a vehicle stamp onto our clock, so a state's true age on arrival can be
+measured instead of assumed to be half a round trip. A vehicle clock that goes back (a reboot)
+starts the fit again.
 """
 
 from __future__ import annotations
@@ -15,6 +22,9 @@ import statistics
 import threading
 import time
 from collections import OrderedDict, deque
+from dataclasses import dataclass
+
+import numpy as np
 
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 
@@ -22,6 +32,32 @@ PERIOD_S = 0.25          # wall seconds between requests (PX4 itself sends TIMES
 WINDOW = 16              # round trips the statistics are taken over (the last 4 s)
 PENDING = 32             # requests remembered; an answer to an older one is ignored
 MAX_RTT_S = 5.0          # an "answer" later than this is not a round trip of this link
+CLOCK_FIT_SLACK_S = 0.002  # readings within this (+ half the shortest round trip) of the least-delayed one are fitted
+CLOCK_MIN_SPAN_S = 0.5   # our seconds the fitted readings must span before a rate is trusted
+CLOCK_MAX_RESIDUAL_S = 0.005   # a clock whose readings lie further off its line is not used to age states
+
+
+@dataclass(frozen=True)
+class VehicleClock:
+    """vehicle seconds = at_vehicle + rate * (our monotonic seconds - at_ours); residual_s: how far
+    (RMS, our seconds) the fitted readings lie off that line — a SITL that cannot keep its speed
+    factor on a loaded machine has a clock too irregular to map states with (`steady`)."""
+
+    rate: float
+    at_ours: float
+    at_vehicle: float
+    residual_s: float = 0.0
+
+    @property
+    def steady(self) -> bool:
+        return self.residual_s <= CLOCK_MAX_RESIDUAL_S
+
+    def vehicle_time(self, ours: float) -> float:
+        return self.at_vehicle + self.rate * (ours - self.at_ours)
+
+    def our_time(self, vehicle: float) -> float:
+        """Our monotonic time when the vehicle's clock read `vehicle`."""
+        return self.at_ours + (vehicle - self.at_vehicle) / self.rate
 
 
 class RoundTrip:
@@ -31,6 +67,7 @@ class RoundTrip:
         self._lock = threading.Lock()
         self._pending: OrderedDict[int, None] = OrderedDict()
         self._rtts: deque[float] = deque(maxlen=WINDOW)
+        self._readings: deque[tuple[float, float, float]] = deque(maxlen=WINDOW)   # (ours mid, vehicle, rtt)
         self.answered = 0
 
     def request(self, target_system: int | None) -> MAVLinkMessage:
@@ -52,10 +89,15 @@ class RoundTrip:
             if m.ts1 not in self._pending:
                 return
             del self._pending[m.ts1]
-            rtt = (time.monotonic_ns() - m.ts1) / 1e9
+            now_ns = time.monotonic_ns()
+            rtt = (now_ns - m.ts1) / 1e9
             if 0.0 <= rtt <= MAX_RTT_S:
                 self._rtts.append(rtt)
                 self.answered += 1
+                vehicle = m.tc1 / 1e9
+                if self._readings and vehicle < self._readings[-1][1]:
+                    self._readings.clear()         # the vehicle rebooted: its clock starts again
+                self._readings.append(((m.ts1 + now_ns) / 2e9, vehicle, rtt))
 
     def samples(self) -> int:
         with self._lock:
@@ -70,3 +112,22 @@ class RoundTrip:
         """The shortest recent round trip: the link's fixed delay without its jitter or queueing."""
         with self._lock:
             return min(self._rtts) if self._rtts else None
+
+    def clock(self) -> VehicleClock | None:
+        """The vehicle's clock against ours (None until the least-delayed readings span
+        CLOCK_MIN_SPAN_S): the slope of a line through them, anchored at the newest of them."""
+        with self._lock:
+            readings = list(self._readings)
+        if len(readings) < 3:
+            return None
+        best = min(r[2] for r in readings)
+        good = np.array([r for r in readings if r[2] <= best + max(CLOCK_FIT_SLACK_S, 0.5 * best)])
+        if len(good) < 2 or np.ptp(good[:, 0]) < CLOCK_MIN_SPAN_S:
+            return None
+        ours, vehicle = good[:, 0] - good[0, 0], good[:, 1] - good[0, 1]
+        rate, start = np.polyfit(ours, vehicle, 1)
+        if not rate > 0:
+            return None
+        residual = float(np.sqrt(np.mean((vehicle - (rate * ours + start)) ** 2)) / rate)
+        anchor = good[-1]          # the newest: mapping recent stamps extrapolates the least
+        return VehicleClock(float(rate), float(anchor[0]), float(anchor[1]), residual)

@@ -21,11 +21,7 @@ otherwise. Floats must be finite: JSON has no NaN (msgspec writes null, which fa
 
 Sessions: one process runs a router-mode session listening on ``tcp/127.0.0.1:7447`` (the
 ground station or `mlcs router`); every other process connects there as a client. Multicast
-scouting and gossip are off, so nothing leaves loopback. Config precedence (`load_config`):
-an explicit JSON5 file > the ``ZENOH_CONFIG`` environment variable (a JSON5 file path, as
-zenoh's own tools use) > our defaults. The defaults' endpoint is the ``endpoint`` argument,
-else the ``MLCS_ZENOH_ENDPOINT`` environment variable, else ``tcp/127.0.0.1:7447``; a file
-from either source is used as written (its endpoints win).
+scouting and gossip are off, so nothing leaves loopback. Config precedence: `load_config`.
 
 QoS: telemetry (state, health, setpoint, formation, truth) uses congestion control DROP and express
 (a stale sample is worth less than the next one), events BLOCK (none may be lost).
@@ -86,6 +82,10 @@ class Health(_Msg):
     origin_enu: the vehicle's local-frame origin in the fleet ENU frame, m (None before home).
     loss: fraction of its messages lost since the last Health, by MAVLink sequence numbers.
     rtt_ms: the link's TIMESYNC round trip, median of the last 16, wall ms (None: not measured).
+    clock_skew, clock_offset_ms: the vehicle's clock from TIMESYNC (bridge.round_trip): vehicle
+    seconds per ground-station second (≈ the speed factor), and vehicle minus wall clock now.
+    latency_ms: how old its states are on arrival, wall ms, median of the last 50 (on that clock,
+    when steady: None for a SITL that cannot hold its speed factor).
     fleet_origin: the fleet ENU frame's geodetic origin (lat, lon deg, alt m AMSL) for maps.
     """
 
@@ -103,6 +103,9 @@ class Health(_Msg):
     loss: float | None = None
     rtt_ms: float | None = None
     fleet_origin: Vec3 | None = None
+    clock_skew: float | None = None
+    clock_offset_ms: float | None = None
+    latency_ms: float | None = None
 
 
 class SetpointMsg(_Msg):
@@ -292,28 +295,14 @@ SIM_TRUTH_ALL = "mlcs/sim/*/truth"
 SIM_CONDITIONS_ALL = "mlcs/sim/*/conditions"
 
 
-def uav_state(sysid: int) -> str:
-    return f"mlcs/uav/{int(sysid)}/state"
+def _vehicle_key(kind: str, leaf: str) -> Callable[[int], str]:
+    """The key function of one per-vehicle topic: sysid -> "mlcs/<kind>/<sysid>/<leaf>"."""
+    return lambda sysid: f"{PREFIX}/{kind}/{int(sysid)}/{leaf}"
 
 
-def uav_health(sysid: int) -> str:
-    return f"mlcs/uav/{int(sysid)}/health"
-
-
-def uav_setpoint(sysid: int) -> str:
-    return f"mlcs/uav/{int(sysid)}/setpoint"
-
-
-def uav_alive(sysid: int) -> str:
-    return f"mlcs/uav/{int(sysid)}/alive"
-
-
-def sim_truth(sysid: int) -> str:
-    return f"mlcs/sim/{int(sysid)}/truth"
-
-
-def sim_conditions(sysid: int) -> str:
-    return f"mlcs/sim/{int(sysid)}/conditions"
+uav_state, uav_health, uav_setpoint, uav_alive = (_vehicle_key("uav", leaf)
+                                                  for leaf in ("state", "health", "setpoint", "alive"))
+sim_truth, sim_conditions = _vehicle_key("sim", "truth"), _vehicle_key("sim", "conditions")
 
 
 _VEHICLE_KEY = re.compile(r"^mlcs/(uav|sim)/(\d+)/([^/]+)$")

@@ -158,7 +158,7 @@ class MavlinkFleet:
                                     tap=self._tap)
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
-            self.bridge.attach(link.sysid, link.add_listener, link.round_trip.median_s)
+            self.bridge.attach(link.sysid, link.add_listener, link.round_trip)
             # The formation needs LOCAL_POSITION_NED and ATTITUDE at full rate, not the rest:
             # slowing what we never use halves the parsing and logging load (as MAVSDK does).
             for msg_id, hz in SLOW_STREAMS_HZ.items():
@@ -176,12 +176,15 @@ class MavlinkFleet:
         return reached
 
     def _measure_delays(self) -> None:
-        """Each link's one-way delay, half its shortest recent round trip, into the fleet view
-        (vehicle seconds): what the least-delayed states took to arrive."""
+        """Each vehicle's one-way delay into the fleet view (vehicle seconds): how old its
+        least-delayed recent states were on arrival, measured on the vehicle's TIMESYNC clock
+        (bridge.round_trip), else half the link's shortest round trip (no clock yet)."""
         for link in self.links:
-            rtt = link.round_trip.min_s()
-            if rtt is not None:
-                self.view.set_delay(link.sysid, self.speed_factor * rtt / 2.0)
+            age = self.bridge.state_latency_s(link.sysid)
+            if age is None and (rtt := link.round_trip.min_s()) is not None:
+                age = rtt / 2.0
+            if age is not None:
+                self.view.set_delay(link.sysid, self.speed_factor * age)
 
     def _request_home(self, sysid: int) -> None:
         """The bridge asks for a vehicle's HOME_POSITION until it has one (bridge thread)."""
@@ -443,13 +446,18 @@ class MavlinkFleet:
 
     def performance(self) -> dict[str, object]:
         """Each link's TIMESYNC round trip (wall ms, over its last WINDOW answers), the one-way
-        delay the clock and the prediction used (ms of vehicle time), the command re-sends and
-        the fraction of the vehicle's messages lost on the way."""
+        delay the clock and the prediction used (ms of vehicle time), the least-delayed state's
+        age on arrival (wall ms) and the vehicle clock's rate, both from TIMESYNC, the command
+        re-sends and the fraction of the vehicle's messages lost on the way."""
         def ms(x: float | None) -> float | None:
             return None if x is None else round(1000.0 * x, 3)
         return {"round_trip_ms": {str(lk.sysid): {"median": ms(lk.round_trip.median_s()), "min": ms(lk.round_trip.min_s()),
                                                   "answers": lk.round_trip.answered} for lk in self.links},
                 "one_way_delay_ms": {str(s): ms(self.view.delay(s)) for s in self.sysids} if self.view else {},
+                "state_latency_ms": {str(s): ms(self.bridge.state_latency_s(s)) for s in self.sysids}
+                if self.bridge else {},
+                "clock_rate": {str(lk.sysid): None if (c := lk.round_trip.clock()) is None else round(c.rate, 6)
+                               for lk in self.links},
                 "commands_retried": {str(lk.sysid): lk.stats.commands_retried for lk in self.links},
                 "link_loss": {str(s): self._loss(s) for s in self.sysids} if self.bridge else {}}
 

@@ -47,7 +47,7 @@ def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
     bridge = TelemetryBridge(session)
     try:
         link.open(timeout=10.0)
-        bridge.attach(link.sysid, link.add_listener, link.round_trip.median_s)
+        bridge.attach(link.sysid, link.add_listener, link.round_trip)
         time.sleep(seconds)
         health = [h for h in seen.decoded("health") if isinstance(h, tm.Health)]
         assert health, "no Health published"
@@ -61,15 +61,21 @@ def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
 
 
 def test_health_reports_the_loss_and_round_trip_of_a_bad_link(fleet_factory):
+    """Loss, round trip, and the vehicle's clock from TIMESYNC: its rate (the speed factor) and
+    how old its states are on arrival, on that clock (the vehicle delays each way by 40 ms)."""
     lossy = fleet_factory(1, extra=["--link-loss", "0.3", "--link-delay", "40", "--seed", "2"])
     h, (got, missed) = _health_of(lossy, 3.0)
     assert 0.2 < h.loss < 0.4, h
     assert 0.25 < missed / (got + missed) < 0.35
     assert 70.0 < h.rtt_ms < 130.0, h                          # 2 x 40 ms, each way
-    clean = fleet_factory(1)
+    assert abs(h.clock_skew - 1.0) < 0.01 and 35.0 < h.latency_ms < 65.0, h
+    clean = fleet_factory(1, speed_factor=5.0)
     h, (got, missed) = _health_of(clean, 2.0)
     assert h.loss == 0.0 and missed == 0 and got > 100
     assert h.rtt_ms < 30.0
+    # on loopback a state is a fraction of a ms old; the clock's reading is as good as the two
+    # ways are alike (a request waits for the vehicle's next step, its answer does not)
+    assert abs(h.clock_skew - 5.0) < 0.05 and -2.0 < h.latency_ms < 5.0, h
 
 
 def test_health_without_link_quality_still_decodes():

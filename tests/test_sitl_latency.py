@@ -66,3 +66,26 @@ def test_round_trip_counts_only_answers_to_its_own_requests():
     rt.note(mavlink.MAVLink_timesync_message(123, req.ts1))
     rt.note(mavlink.MAVLink_timesync_message(123, req.ts1))              # replayed
     assert rt.samples() == 1 and rt.answered == 1 and 0.0 <= rt.min_s() == rt.median_s() < 1.0
+
+
+def _answer(request, rate: float, start: float, extra_down_s: float = 0.0):
+    """A vehicle's TIMESYNC answer: its clock (rate x ours + start) read at the round trip's middle,
+    then `extra_down_s` more on the way back."""
+    time.sleep(extra_down_s)
+    mid = (request.ts1 + time.monotonic_ns()) / 2e9 - extra_down_s / 2.0
+    return mavlink.MAVLink_timesync_message(int((rate * mid + start) * 1e9), request.ts1)
+
+
+def test_the_vehicles_clock_is_fitted_from_its_least_delayed_timesync_answers():
+    rt = RoundTrip()
+    assert rt.clock() is None
+    for i in range(12):
+        rt.note(_answer(rt.request(1), 5.0, 100.0, extra_down_s=0.03 if i % 4 == 3 else 0.0))   # some late
+        time.sleep(0.06)
+    clock = rt.clock()
+    assert clock is not None and abs(clock.rate - 5.0) < 1e-3, clock
+    now = time.monotonic()
+    assert abs(clock.vehicle_time(now) - (5.0 * now + 100.0)) < 5e-3          # the late ones are left out
+    assert abs(clock.our_time(clock.vehicle_time(now)) - now) < 1e-9
+    rt.note(_answer(rt.request(1), 5.0, -1e4))                                 # a reboot: the fit starts again
+    assert rt.clock() is None
