@@ -1,6 +1,8 @@
 """The paper's missions on three real PX4 SITL (SIH) vehicles and on three `mlcs sitl` vehicles,
 with and without the adaptive compensation: peak formation errors after T0, side by side.
 
+PX4 navigates on SIH's GPS (PX4's default EKF2 set-up) or on motion capture made of SIH's truth
+(`mlcs px4-sih --navigation mocap`), `mlcs sitl` on its ideal estimate or its mocap preset.
 Both fleets start from the same homes (the positioning triangle, which that mission only translates) at the same speed
 factor, and `mlcs fly` runs unchanged against each. Errors are on ground truth (SIH's
 HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth) and, beside them, on
@@ -27,15 +29,17 @@ from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
 HOMES = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # the positioning triangle: it only translates
 SITL_POSITIONS = ";".join(f"{e:g},{n:g}" for e, n in HOMES)
 MISSION_S = {"positioning": 60.0, "line-pitch": 100.0, "circle-yaw": 200.0}
+LABELS = {"px4": "PX4 SIH, GPS", "px4-mocap": "PX4 SIH, mocap", "sitl": "mlcs sitl", "sitl-mocap": "mlcs sitl, mocap"}
 VARS = ("x_F", "y_F", "z_F", "psi_F", "p_F", "q_F")
 
 
-def fly_px4(mission: str, k: float, compensation: str, runs: Path) -> dict:
-    """One flight of `mlcs fly` against three fresh PX4 SIH instances; the report.json dict."""
+def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: str = "gps") -> dict:
+    """One flight of `mlcs fly` against three fresh PX4 SIH instances navigating on `navigation`
+    (px4_sih.NAVIGATION_PARAMS); the report.json dict."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     runs.mkdir(parents=True, exist_ok=True)
     with Px4SihFleet(count=3, root=px4_dir(), positions=HOMES, speed_factor=k, truth=True,
-                     truth_endpoint=endpoint) as fleet:
+                     truth_endpoint=endpoint, navigation=navigation) as fleet:
         cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
                *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
                "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
@@ -65,7 +69,9 @@ def _peaks(errors: dict | None) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_vs_sitl", description=__doc__.split("\n\n")[0])
     ap.add_argument("--missions", default="positioning,line-pitch,circle-yaw")
-    ap.add_argument("--vehicles", default="px4,sitl")
+    ap.add_argument("--vehicles", default="px4,px4-mocap,sitl,sitl-mocap",
+                    help="px4 (EKF2 on SIH's GPS), px4-mocap (on motion capture), sitl (ideal estimate), "
+                         "sitl-mocap (mlcs sitl --sensors mocap)")
     ap.add_argument("--compensation", default="none,adaptive")
     ap.add_argument("--speed-factor", type=float, default=1.0)
     a = ap.parse_args(argv)
@@ -80,14 +86,15 @@ def main(argv: list[str] | None = None) -> int:
         for i, (mission, vehicles, comp) in enumerate(jobs):
             runs = Path(tmp) / str(i)
             t0 = time.monotonic()
-            if vehicles == "px4":
-                rep = fly_px4(mission, a.speed_factor, comp, runs)
+            if vehicles.startswith("px4"):
+                rep = fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps")
             else:
-                rep = fly(mission, a.speed_factor, None, runs, sitl_flags=("--positions", SITL_POSITIONS),
+                sensors = ("--sensors", "mocap") if vehicles == "sitl-mocap" else ()
+                rep = fly(mission, a.speed_factor, None, runs, sitl_flags=("--positions", SITL_POSITIONS, *sensors),
                           fly_flags=("--compensation", comp, "--no-mcap"), mission_s=MISSION_S[mission])
             truth = rep["errors"] if rep.get("errors_source") == "truth" else None
             cells = [c for pair in zip(_peaks(truth), _peaks(rep.get("errors_estimated"))) for c in pair]
-            print(f"| {mission} | {'PX4 SIH' if vehicles == 'px4' else 'mlcs sitl'} | {comp} | {' | '.join(cells)} "
+            print(f"| {mission} | {LABELS[vehicles]} | {comp} | {' | '.join(cells)} "
                   f"| {rep['ended'][:48]} | {time.monotonic() - t0:.0f} |", flush=True)
     return 0
 

@@ -10,7 +10,9 @@ group, so stopping kills exactly what was started. A PX4 that binds a MAVLink so
 but loopback (unpatched: INADDR_ANY, and it adopts any sender as its partner) is refused.
 
 SIH sends its true state as HIL_STATE_QUATERNION to 127.0.0.1:19410+i; `SihRelay` republishes
-it as mlcs/sim/<id>/truth so a flight is judged on ground truth, as with `mlcs sitl`.
+it as mlcs/sim/<id>/truth so a flight is judged on ground truth, as with `mlcs sitl`. Navigation
+is SIH's GPS (PX4's default EKF2 set-up) or, with `navigation="mocap"`, a motion-capture system
+the relay makes of the same truth (EKF2 on external vision only: NAVIGATION_PARAMS).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import numpy as np
 from bridge.frames import ned_to_geodetic
 from bridge.px4 import SITL_HOME
 from .cli import parse_positions
+from .sensors import PRESETS
 from .sih_relay import SIH_LINK_BASE, SihRelay
 
 PX4_DIR_ENV = "PX4_DIR"
@@ -51,6 +54,17 @@ DEFAULT_SPACING_M = 3.0             # as `mlcs sitl`
 DEFAULT_PARAMS = {
     "SDLOG_BACKEND": "0",     # no ULog files (SDLOG_MODE=-1 does not stop them in v1.17)
     "COM_OBL_RC_ACT": "5",    # offboard loss: hold, as `mlcs sitl` (PX4's 0, position mode, is refused by mlcs check)
+}
+# EKF2 on external vision alone, as a mocap lab flies PX4 (PX4 docs: "Using Vision or Motion
+# Capture Systems"): EV position, velocity and yaw fused (EV_CTRL 15) and EV the height reference;
+# GPS, magnetometer, barometer and range finder off, so nothing outside the lab's frame pulls.
+# The EV noise floors (defaults 0.1 m, 0.1 m/s, 0.05 rad) down to a mocap's: on PX4 SIH hovering
+# that took EKF2's error against the truth from 2.5/6.0/3.0 cm (N/E/D, std) to 1.3/4.3/2.1 cm.
+NAVIGATION_PARAMS = {
+    "gps": {},
+    "mocap": {"EKF2_EV_CTRL": "15", "EKF2_HGT_REF": "3", "EKF2_GPS_CTRL": "0", "EKF2_MAG_TYPE": "5",
+              "EKF2_BARO_CTRL": "0", "EKF2_RNG_CTRL": "0", "EKF2_EVP_NOISE": "0.005", "EKF2_EVV_NOISE": "0.02",
+              "EKF2_EVA_NOISE": "0.01"},
 }
 START_TIMEOUT_S = 60.0
 PR_SET_PDEATHSIG = 1
@@ -167,6 +181,7 @@ class Px4SihFleet:
     params: dict[str, str] = field(default_factory=dict)
     truth_endpoint: str | None = None       # zenoh router for mlcs/sim/<id>/truth; None: no truth
     truth: bool = False
+    navigation: str = "gps"                 # NAVIGATION_PARAMS: SIH's GPS, or mocap from SIH's truth
     instances: list[Px4Instance] = field(default_factory=list)
     _base: Path | None = None
     _relay: SihRelay | None = None
@@ -177,6 +192,8 @@ class Px4SihFleet:
             raise Px4SihError(f"--count must be 1..{MAX_INSTANCES} (PX4 shares its API ports beyond that)")
         if self.positions is not None and len(self.positions) < self.count:
             raise Px4SihError(f"--positions has {len(self.positions)} entries for {self.count} instances")
+        if self.navigation not in NAVIGATION_PARAMS:
+            raise Px4SihError(f"navigation must be one of {', '.join(NAVIGATION_PARAMS)}, not {self.navigation!r}")
         if not (self.speed_factor > 0 and math.isfinite(self.speed_factor)):
             raise Px4SihError("--speed-factor must be a positive number")
         for i in range(self.count):
@@ -191,12 +208,14 @@ class Px4SihFleet:
         try:
             for i in range(self.count):
                 self.instances.append(self._launch(i))
+            if self.truth or self.navigation == "mocap":     # mocap: PX4 is not ready before it navigates
+                self._relay = SihRelay([(inst.sysid, inst.home) for inst in self.instances], self.truth_endpoint,
+                                       self.speed_factor, truth=self.truth,
+                                       mocap_noise_m=PRESETS["mocap"].horizontal.noise_m
+                                       if self.navigation == "mocap" else None)
             self._wait_ready(timeout_s)
             for inst in self.instances:
                 self._check_loopback(inst)
-            if self.truth:
-                self._relay = SihRelay([(inst.sysid, inst.home) for inst in self.instances], self.truth_endpoint,
-                                       self.speed_factor)
         except BaseException:
             self.stop()
             raise
@@ -211,7 +230,8 @@ class Px4SihFleet:
         env = {**os.environ, "PX4_SYS_AUTOSTART": AIRFRAME, "PX4_SIM_MODEL": "sihsim_quadx",
                "PX4_SIMULATOR": "sihsim", "PX4_HOME_LAT": repr(home[0]), "PX4_HOME_LON": repr(home[1]),
                "PX4_HOME_ALT": repr(home[2]), "PX4_SIM_SPEED_FACTOR": f"{self.speed_factor:g}"}
-        env.update({f"PX4_PARAM_{k}": str(v) for k, v in {**DEFAULT_PARAMS, **self.params}.items()})
+        params = {**DEFAULT_PARAMS, **NAVIGATION_PARAMS[self.navigation], **self.params}
+        env.update({f"PX4_PARAM_{k}": str(v) for k, v in params.items()})
         log_path = workdir / "px4.log"
         with open(log_path, "wb") as log:
             proc = subprocess.Popen([str(self.root / BINARY), "-i", str(i), "-d", str(self.root / ETC)],
@@ -291,13 +311,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="a PX4 parameter at start (PX4_PARAM_<NAME>), repeatable")
     p.add_argument("--truth", action="store_true", help="publish SIH's true state on mlcs/sim/<id>/truth")
+    p.add_argument("--navigation", choices=tuple(NAVIGATION_PARAMS), default="gps",
+                   help="EKF2 on SIH's GPS (PX4's default), or on a motion-capture system made of SIH's truth "
+                        "(1 mm noise, as mlcs sitl --sensors mocap)")
     p.add_argument("--connect", default=None, help="zenoh router for --truth (default tcp/127.0.0.1:7447)")
     a = p.parse_args(argv)
     try:
         params = dict(_name_value(t) for t in a.param)
         fleet = Px4SihFleet(count=a.count, root=px4_dir(a.px4_dir), spacing_m=a.spacing, positions=a.positions,
                             speed_factor=a.speed_factor, params=params, truth=a.truth,
-                            truth_endpoint=a.connect)
+                            truth_endpoint=a.connect, navigation=a.navigation)
         fleet.start()
     except (Px4SihError, ValueError) as e:
         print(f"mlcs px4-sih: {e}", file=sys.stderr)

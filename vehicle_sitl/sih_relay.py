@@ -1,13 +1,17 @@
 """SIH's link of each PX4 SITL instance (127.0.0.1:19450+i → 19410+i): its ground truth on zenoh
-(vehicle_sitl.px4_sih, `mlcs px4-sih --truth`).
+(vehicle_sitl.px4_sih, `mlcs px4-sih --truth`), and a motion-capture system (`--navigation mocap`).
 
 SIH sends its true state there as HIL_STATE_QUATERNION. A flight is judged on ground truth, so
-it is republished as mlcs/sim/<id>/truth like `mlcs sitl`'s.
+it is republished as mlcs/sim/<id>/truth like `mlcs sitl`'s. The formation labs the paper's
+scheme is flown in navigate on motion capture, not GPS: `Mocap` turns the same truth, plus a
+Vicon-class millimetre of noise, into the ODOMETRY (estimator type VISION) a mocap bridge sends
+PX4, on the same link, after setting the EKF's origin at the instance's home.
 """
 
 from __future__ import annotations
 
 import math
+import random
 import selectors
 import socket
 import threading
@@ -24,6 +28,10 @@ from bridge.resolution import METRES, RADIANS, rounded
 
 SIH_TRUTH_BASE = 19410              # where SIH's link sends HIL_STATE_QUATERNION
 SIH_LINK_BASE = 19450               # that link's own port
+ORIGIN_S = 1.0                      # wall s of SET_GPS_GLOBAL_ORIGIN before the first ODOMETRY
+ORIGIN_PERIOD_S = 0.2
+MOCAP_COMPID = mav.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+MOCAP_VELOCITY_NOISE_M_S = 0.01     # a mocap's velocity is differentiated position (assumed)
 
 
 def truth_from_hil(msg: mav.MAVLink_hil_state_quaternion_message, sysid: int,
@@ -73,6 +81,50 @@ class _VehicleClock:
         return self._last
 
 
+class Mocap:
+    """A motion-capture system for one PX4: SIH's truth + white noise as ODOMETRY (LOCAL_NED,
+    estimator VISION: PX4 sends MOCAP-typed odometry to a topic EKF2 never reads), after a second
+    of SET_GPS_GLOBAL_ORIGIN at its home (without GPS the EKF has no origin; set once EV is fused
+    it would move the vehicle). PX4 v1.17's EKF2 takes the EV height, as its height reference, for
+    minus the altitude (it resets the altitude to -z), so z is sent as minus the altitude AMSL."""
+
+    def __init__(self, sysid: int, home: tuple[float, float, float], noise_m: float, seed: int = 0) -> None:
+        self.sysid = sysid
+        self.home = home
+        self.noise_m = noise_m
+        self.sent = 0
+        self._rng = random.Random(seed + sysid)
+        self._out = mav.MAVLink(None, srcSystem=sysid, srcComponent=MOCAP_COMPID)
+        self._first: float | None = None
+        self._origin_at = -math.inf
+
+    def answer(self, m: mav.MAVLink_hil_state_quaternion_message, now: float) -> bytes | None:
+        """What to send SIH's link for this truth sample (now: monotonic s), if anything."""
+        if self._first is None:
+            self._first = now
+        if now - self._first < ORIGIN_S:
+            if now - self._origin_at < ORIGIN_PERIOD_S:
+                return None
+            self._origin_at = now
+            lat, lon, alt = self.home
+            return self._out.set_gps_global_origin_encode(self.sysid, round(lat * 1e7), round(lon * 1e7),
+                                                          round(alt * 1000), 0).pack(self._out)
+        n, e, _ = geodetic_to_ned(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, *self.home)
+        jitter = [self._rng.gauss(0.0, self.noise_m) for _ in range(3)]
+        var = self.noise_m ** 2
+        pose_cov = [0.0] * 21
+        pose_cov[0] = pose_cov[6] = pose_cov[11] = var
+        pose_cov[15] = pose_cov[18] = pose_cov[20] = 1e-4              # 0.01 rad, about 0.6 degrees
+        vel_cov = [0.0] * 21
+        vel_cov[0] = vel_cov[6] = vel_cov[11] = 1e-4
+        self.sent += 1
+        return self._out.odometry_encode(
+            int(now * 1e6), mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_NED,
+            n + jitter[0], e + jitter[1], -m.alt * 1e-3 + jitter[2], list(m.attitude_quaternion),
+            *(v * 0.01 + self._rng.gauss(0.0, MOCAP_VELOCITY_NOISE_M_S) for v in (m.vx, m.vy, m.vz)), math.nan, math.nan, math.nan, pose_cov, vel_cov, 0,
+            mav.MAV_ESTIMATOR_TYPE_VISION, 100).pack(self._out)
+
+
 class SihRelay:
     """The SIH link of each instance (127.0.0.1:19450+i → 19410+i), from one thread: its
     HIL_STATE_QUATERNION is SIH's truth, published as mlcs/sim/<sysid>/truth stamped with the
@@ -83,8 +135,12 @@ class SihRelay:
     started before `mlcs fly`, which is one."""
 
     def __init__(self, vehicles: list[tuple[int, tuple[float, float, float]]], endpoint: str | None,
-                 speed_factor: float = 1.0) -> None:
+                 speed_factor: float = 1.0, truth: bool = True, mocap_noise_m: float | None = None) -> None:
+        """truth: publish mlcs/sim/<id>/truth (to the router at endpoint); mocap_noise_m: also be
+        every vehicle's motion capture (Mocap), with that white noise (None: no mocap)."""
         self.endpoint = endpoint
+        self.mocap = {sysid: Mocap(sysid, home, mocap_noise_m) for sysid, home in vehicles} \
+            if mocap_noise_m is not None else {}
         self.published = 0
         self._pubs: tm.Publishers | None = None
         self._session: zenoh.Session | None = None
@@ -97,8 +153,9 @@ class SihRelay:
             self._selector.register(sock, selectors.EVENT_READ,
                                     (sysid, home, mav.MAVLink(None), _VehicleClock(speed_factor)))
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._run, name="sih-relay", daemon=True),
-                         threading.Thread(target=self._connect, name="sih-truth-session", daemon=True)]
+        self._threads = [threading.Thread(target=self._run, name="sih-relay", daemon=True)]
+        if truth:
+            self._threads.append(threading.Thread(target=self._connect, name="sih-truth-session", daemon=True))
         for t in self._threads:
             t.start()
 
@@ -140,7 +197,16 @@ class SihRelay:
         for m in msgs:
             if m.get_type() == "SYSTEM_TIME":
                 clock.heard(m.time_boot_ms, wall)
-            elif m.get_type() == "HIL_STATE_QUATERNION" and (t := clock.at(wall)) is not None:
+                continue
+            if m.get_type() != "HIL_STATE_QUATERNION":
+                continue
+            mocap = self.mocap.get(sysid)
+            if mocap is not None and (out := mocap.answer(m, time.monotonic())) is not None:
+                try:
+                    sock.sendto(out, ("127.0.0.1", SIH_LINK_BASE + sysid - 1))
+                except OSError:
+                    pass
+            if (t := clock.at(wall)) is not None:
                 truth = truth_from_hil(m, sysid, home, t, wall)
                 pubs = self._pubs
                 if pubs is not None and pubs.put(tm.sim_truth(sysid), truth):

@@ -1,0 +1,89 @@
+"""PX4 SIH holding a point on its own: how far its position wanders, and how far EKF2's estimate
+is from SIH's truth, on SIH's GPS and on motion capture (`mlcs px4-sih --navigation mocap`).
+
+No formation layer is involved: one PX4 takes off to 2 m and holds (AUTO.LOITER); after it
+settles, HOLD_S seconds of LOCAL_POSITION_NED are compared, sample by sample on arrival, with
+SIH's truth (mlcs/sim/1/truth). What a formation on PX4 SIH can reach is bounded by this.
+Needs PX4_DIR.
+
+    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_hover [--hold S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from bridge import telemetry as tm
+from bridge.link import VehicleLink
+from benchmarks.sitl_flight import free_tcp_port
+from vehicle_sitl.px4_sih import NAVIGATION_PARAMS, Px4SihFleet, px4_dir
+
+SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured
+
+
+def hover(navigation: str, hold_s: float) -> dict[str, np.ndarray]:
+    """One PX4 on `navigation`: per NED axis, the std of the truth, of the estimate and of their
+    difference, and the difference's mean (m)."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = zenoh.open(tm.router_config(endpoint))
+    truth: list[tuple[float, np.ndarray]] = []
+    est: list[tuple[float, np.ndarray]] = []
+    lock = threading.Lock()
+
+    def on_truth(sample) -> None:
+        t = tm.decode(sample.payload.to_bytes(), str(sample.encoding))
+        e, n, u = t.local_position
+        with lock:
+            truth.append((time.monotonic(), np.array([n, e, -u])))
+
+    sub = router.declare_subscriber(tm.SIM_TRUTH_ALL, on_truth)
+    try:
+        with Px4SihFleet(count=1, root=px4_dir(), truth=True, truth_endpoint=endpoint, navigation=navigation) as fleet:
+            link = VehicleLink(fleet.instances[0].vehicle_url)
+            link.open(timeout=10.0)
+            try:
+                link.add_listener(lambda m: est.append((time.monotonic(), np.array([m.x, m.y, m.z])))
+                                  if m.get_type() == "LOCAL_POSITION_NED" else None)
+                link.arm()
+                link.takeoff(2.0)
+                time.sleep(SETTLE_S)
+                start = time.monotonic()
+                time.sleep(hold_s)
+                link.land()
+            finally:
+                link.close()
+    finally:
+        sub.undeclare()
+        router.close()
+    with lock:
+        tt = np.array([t for t, _ in truth])
+        tp = np.array([p for _, p in truth])
+    held = [(t, p) for t, p in est if start <= t <= start + hold_s]
+    et, ep = np.array([t for t, _ in held]), np.array([p for _, p in held])
+    tru = np.stack([np.interp(et, tt, tp[:, k]) for k in range(3)], axis=1)
+    return {"truth_std": tru.std(0), "est_std": ep.std(0), "err_std": (ep - tru).std(0), "err_mean": (ep - tru).mean(0)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_hover", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--hold", type=float, default=20.0, help="seconds of hold measured (default 20)")
+    ap.add_argument("--navigation", default=",".join(NAVIGATION_PARAMS))
+    a = ap.parse_args(argv)
+    px4_dir()
+    print(f"PX4 SIH holding 2 m up in AUTO.LOITER, {a.hold:g} s after {SETTLE_S:g} s to settle; cm, N / E / D")
+    print("| navigation | position wander (truth std) | estimate std | estimate − truth std | estimate − truth mean |")
+    print("|---|---|---|---|---|", flush=True)
+    for nav in a.navigation.split(","):
+        r = hover(nav, a.hold)
+        cells = [" / ".join(f"{100 * v:.1f}" for v in r[k]) for k in ("truth_std", "est_std", "err_std", "err_mean")]
+        print(f"| {nav} | {' | '.join(cells)} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
