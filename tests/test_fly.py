@@ -30,7 +30,7 @@ from bridge.px4 import Mode
 from foxglove_client import FoxgloveClient, Watcher
 from ground_station import foxglove_layout
 from ground_station.run_log import read_timeseries
-from sitl_fleet import MavClient
+from sitl_fleet import MavClient, die_with_tests
 from zenoh_helpers import ROOT
 
 SPEED = 5.0
@@ -104,7 +104,7 @@ def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
     fleet3 = fleet3_on_one_port
     monitor = subprocess.Popen(
         [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3.zenoh_port}",
-         "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+         "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=_observer)
     keys: set[str] = set()
     reader = threading.Thread(target=_keys_of_json_lines, args=(monitor.stdout, keys), daemon=True)
     reader.start()                      # read as it comes: a full pipe would make the monitor drop lines
@@ -112,7 +112,7 @@ def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
     view = subprocess.Popen([sys.executable, "-m", "ground_station.view_cli", "--connect",
                              f"tcp/127.0.0.1:{fleet3.zenoh_port}", "--foxglove", f"127.0.0.1:{view_port}",
                              "--mission", "circle-yaw", "--duration", "150"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=_observer)
     viewer = Watcher(f"ws://127.0.0.1:{view_port}", ["/scene", "/tf", "/errors", "/log", "/location/*",
                                                      "mlcs/uav/1/state", "mlcs/uav/1/health"], 200)
     live = Watcher(f"ws://127.0.0.1:{live_port}", ["/scene", "/tf", "/location/uav2"], 200)
@@ -164,6 +164,14 @@ def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
     _check_live_view(live.stop(), "mlcs fly --foxglove")
     states = gcs_states(fleet3)
     assert all(not s.get("armed", True) for s in states.values()), states
+
+
+def _observer() -> None:
+    """preexec_fn of the flight's onlookers (monitor, viewer): on 2 saturated cores at x5 they
+    must not take the CPU from the vehicles and the ground station (a vehicle's states stalled
+    0.2 s, one second of its time, and it was lost mid-assembly: twice in a day of runs)."""
+    os.nice(10)
+    die_with_tests()
 
 
 def _tlog_sources(path: Path) -> set[int]:

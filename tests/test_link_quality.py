@@ -49,7 +49,10 @@ def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
         link.open(timeout=10.0)
         bridge.attach(link.sysid, link.add_listener, link.round_trip)
         time.sleep(seconds)
-        health = [h for h in seen.decoded("health") if isinstance(h, tm.Health)]
+        deadline = time.monotonic() + 5.0     # through 30 % loss the bridge may wait for a second heartbeat
+        while not (health := [h for h in seen.decoded("health") if isinstance(h, tm.Health)]) \
+                and time.monotonic() < deadline:
+            time.sleep(0.1)
         assert health, "no Health published"
         return health[-1], bridge.link_loss(1)
     finally:
