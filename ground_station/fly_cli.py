@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from bridge import signing_key, telemetry
+from bridge.mavlink_url import parse_url
 from bridge.px4 import SITL_API_URLS
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.flight import Flight, FlightConfig
@@ -157,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if len(urls) > 3:
             raise ValueError(f"the formation needs exactly 3 vehicles, got {len(urls)} URLs")
+        for url in urls:
+            parse_url(url)
         if not a.speed_factor > 0:
             raise ValueError("--speed-factor must be > 0")
         key = signing_key.from_arguments(a)

@@ -136,3 +136,9 @@ def test_fleet_commands_and_the_audit_reach_every_vehicle_on_a_link(one_link_fle
     assert r.returncode == 0 and "every vehicle passes" in r.stdout, r.stdout + r.stderr
     header = r.stdout.splitlines()[0]
     assert [c.strip() for c in header.split("|")[1:]] == ["vehicle 1", "vehicle 2", "vehicle 3"], header
+
+
+def test_a_bad_sysid_suffix_is_a_usage_error_before_any_run_folder(tmp_path, capsys):
+    from ground_station import fly_cli
+    assert fly_cli.main(["positioning", "--vehicle", "udpin://127.0.0.1:14540#id=2", "--runs", str(tmp_path)]) == 2
+    assert "only sysid=N (1..255) is accepted" in capsys.readouterr().err and not any(tmp_path.iterdir())
