@@ -61,15 +61,6 @@ def fleet3(fleet_factory):
     return fleet
 
 
-@pytest.fixture
-def fleet3_on_one_port(fleet_factory):
-    """fleet3, with every vehicle's API link sending to one port (a radio or mavlink-router endpoint)."""
-    port = free_tcp_port()
-    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--one-api-remote-port"])
-    fleet.zenoh_port = port
-    return fleet
-
-
 def run_folder(tmp_path: Path) -> Path:
     return (tmp_path / "runs" / "latest").resolve()
 
@@ -94,14 +85,10 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
 
 
 @pytest.mark.timeout(240)
-def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
+def test_formation_flight_end_to_end(fleet3, tmp_path):
     """A shortened circle-yaw: exit 0, errors within the paper's bounds measured on the SITL
     vehicles' ground truth (what the ground station saw reported beside), a separate zenoh
-    subscriber process sees every vehicle's state and truth and the formation error.
-
-    The three vehicles share one link (issue 10: one `--vehicle URL` carrying three systems, flown
-    in sysid order, one tlog each); the other flights here give one URL per vehicle."""
-    fleet3 = fleet3_on_one_port
+    subscriber process sees every vehicle's state and truth and the formation error."""
     monitor = subprocess.Popen(
         [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3.zenoh_port}",
          "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=_observer)
@@ -120,8 +107,7 @@ def test_formation_flight_end_to_end(fleet3_on_one_port, tmp_path):
     live.start()
     try:
         r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40",
-                                   "--foxglove", f"127.0.0.1:{live_port}",
-                                   urls=[f"udpin://127.0.0.1:{fleet3.api_remote_port(0)}"]),
+                                   "--foxglove", f"127.0.0.1:{live_port}"),
                            capture_output=True, text=True, timeout=200)
     finally:
         monitor.send_signal(signal.SIGTERM)

@@ -1,10 +1,12 @@
 """Many vehicles on one link (issue 10 item 4): three `mlcs sitl` vehicles send their API link
 to one port, as a telemetry radio or a mavlink-router endpoint delivers a fleet; `URL#sysid=N`
 picks one, a URL without it stands for every system heard on it (mlcs fly, mlcs bridge).
-test_fly's end-to-end flight flies such a fleet through one `--vehicle URL`."""
+The flight over one link is slow (`make test-slow`): at x5 on two cores the ground station's
+one reader and its setpoints to every peer of the port saturated a core in a fresh-clone CI run."""
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
@@ -142,3 +144,22 @@ def test_a_bad_sysid_suffix_is_a_usage_error_before_any_run_folder(tmp_path, cap
     from ground_station import fly_cli
     assert fly_cli.main(["positioning", "--vehicle", "udpin://127.0.0.1:14540#id=2", "--runs", str(tmp_path)]) == 2
     assert "only sysid=N (1..255) is accepted" in capsys.readouterr().err and not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(200)
+def test_fly_three_vehicles_on_one_link(one_link_fleet, tmp_path):
+    """`mlcs fly --vehicle URL` flies the three systems it hears on it, in sysid order, one tlog each."""
+    r = _fly(one_link_fleet, tmp_path, one_link_fleet.url, extra=("--duration", "22"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    folder = (tmp_path / "runs" / "latest").resolve()
+    report = json.loads((folder / "report.json").read_text())
+    assert report["ended"] == "completed" and set(report["vehicles"]) == {"1", "2", "3"}
+    for key in ("x_F", "y_F"):
+        assert report["errors"][key]["peak"] < 0.25, report["errors"][key]
+    for i in (1, 2, 3):                 # vehicle i's tlog: only its frames, and ours (sysid 255)
+        log = mavutil.mavlink_connection(str(folder / f"vehicle{i}.tlog"))
+        sources = set()
+        while (m := log.recv_match()) is not None:
+            sources.add(m.get_srcSystem())
+        assert sources == {i, 255}, (i, sources)
