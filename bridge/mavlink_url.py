@@ -3,7 +3,7 @@
 One URL syntax for every transport (udpin://, udpout://, tcp://, serial://) so that a bad URL
 fails at once with the list of accepted forms, before any socket or serial port is opened.
 A link often carries several vehicles (a mesh or telemetry radio, a mavlink-router endpoint):
-`URL#sysid=N` names one of them; every URL naming the same connection shares it (bridge.wire).
+`URL#sysid=N` names one of them; every URL naming the same connection shares it (bridge.mavlink_connection).
 """
 
 from __future__ import annotations

@@ -67,11 +67,11 @@ class SystemsHeard:
         with self._changed:
             return {u: list(s) for u, s in self._heard.items()}
 
-    def vehicle_urls(self, urls: list[str]) -> list[str]:
-        """`urls` with each listened one that carries several systems replaced by a `URL#sysid=N`
+    def vehicle_urls(self) -> list[str]:
+        """The URLs given, with each listened one that carries several systems replaced by a `URL#sysid=N`
         for each, in sysid order (one that carries one, or none heard, stays as it is)."""
         heard = self.heard()
-        return [v for u in urls
+        return [v for u in self._urls_given
                 for v in ([with_sysid(u, s) for s in sorted(heard[u])] if len(heard.get(u, ())) > 1 else [u])]
 
     def wait(self, wall_s: float, settle_s: float, count: int | None = None) -> list[str]:
@@ -89,7 +89,12 @@ class SystemsHeard:
                     self._changed.wait(left)
                 elif not self._changed.wait(min(settle_s, left)):
                     break
-        return self.vehicle_urls(self._urls_given)
+        return self.vehicle_urls()
+
+    def wait_briefly(self, timeout_s: float) -> list[str]:
+        """wait() for about two heartbeats (at most timeout_s): what a fleet command or the audit
+        may spend before acting on every vehicle heard (a silent URL keeps its own timeout)."""
+        return self.wait(min(timeout_s, 2 * HEARD_SETTLE_S), HEARD_SETTLE_S)
 
     def describe(self) -> str:
         """What is known, for an operator: 'udpin://…:14540: sysids 1, 2; udpin://…:14541#sysid=3: named'."""

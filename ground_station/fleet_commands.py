@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from bridge.link import JOIN_TIMEOUT_S, VehicleLink
-from bridge.systems_heard import HEARD_SETTLE_S, SystemsHeard
+from bridge.systems_heard import SystemsHeard
 from bridge.link_errors import LinkError, VehicleAddress
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_url import parse_url
@@ -218,7 +218,7 @@ def main(name: str, argv: list[str] | None = None) -> int:
     # Every vehicle on a URL that names none (heard within about two heartbeats: a silent URL
     # keeps its own line, and its link its own --timeout); the connections stay open for the links.
     try:
-        urls = heard.wait(min(a.timeout, 2 * HEARD_SETTLE_S), HEARD_SETTLE_S)
+        urls = heard.wait_briefly(a.timeout)
         vehicles = [_Vehicle(k + 1, url, VehicleLink(url, signing_key=key)) for k, url in enumerate(urls)]
         return 0 if _run(cmd, vehicles, a.timeout) else EXIT_FAILED
     finally:

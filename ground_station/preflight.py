@@ -29,7 +29,7 @@ from bridge.frames import FleetFrame
 from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
 from bridge.px4 import OBL_HOLD, OBL_LAND, SITL_API_URLS
-from bridge.systems_heard import HEARD_SETTLE_S, SystemsHeard
+from bridge.systems_heard import SystemsHeard
 from ground_station.environment import commanded_positions
 from ground_station.planner.mission import Mission, MissionError, load_mission
 
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mlcs check: {e}", file=sys.stderr)
         return EXIT_UNREADABLE
     with heard:
-        urls = heard.wait(min(a.timeout, 2 * HEARD_SETTLE_S), HEARD_SETTLE_S)
+        urls = heard.wait_briefly(a.timeout)
         readings, findings = check(urls, mission, key, a.timeout)
     text, refusals = report([r for r in readings if not r.error], [f for r, f in zip(readings, findings) if not r.error])
     print(text)
