@@ -59,6 +59,7 @@ class Mode(Enum):
     OFFBOARD = (6, 0)
     TAKEOFF = (4, 2)
     LOITER = (4, 3)
+    MISSION = (4, 4)
     RTL = (4, 5)
     LAND = (4, 6)
 
@@ -69,7 +70,7 @@ class Mode(Enum):
 
     @property
     def label(self) -> str:
-        return {"TAKEOFF": "AUTO.TAKEOFF", "LOITER": "AUTO.LOITER", "RTL": "AUTO.RTL",
+        return {"TAKEOFF": "AUTO.TAKEOFF", "LOITER": "AUTO.LOITER", "MISSION": "AUTO.MISSION", "RTL": "AUTO.RTL",
                 "LAND": "AUTO.LAND"}.get(self.name, self.name)
 
     @classmethod

@@ -36,7 +36,8 @@ def test_modes_are_px4_custom_modes():
     for m in Mode:
         assert Mode.from_custom_mode(m.custom_mode) is m
     assert Mode.from_main_sub(3, 7) is Mode.POSCTL             # PX4 ignores sub modes outside AUTO
-    assert Mode.from_main_sub(4, 4) is None                    # AUTO.MISSION: not one we fly
+    assert Mode.from_main_sub(4, 8) is None                    # AUTO.FOLLOW_TARGET: not one we fly
+    assert Mode.MISSION.label == "AUTO.MISSION"
     assert px4_mode_label(Mode.RTL.custom_mode) == "AUTO.RTL"
     assert px4_mode_label(4 << 16 | 4 << 24) == "AUTO.MISSION"
     assert px4_mode_label(7, autopilot=mav.MAV_AUTOPILOT_ARDUPILOTMEGA) == "custom:7"

@@ -8,6 +8,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from mission_wire import mission_flight_as_px4, mission_protocol_as_px4
 from sitl_fleet import StreamingClient
 from sitl_wire import (ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
                        wait_disarmed)
@@ -42,4 +43,17 @@ def test_px4_answers_dronekit_mavsdk_and_qgc_setpoints_as_mlcs_sitl_does(px4_fle
         assert wait_disarmed(c, timeout=60.0) is not None
     finally:
         c.stream = None
+        c.close()
+
+
+@pytest.mark.px4
+@needs_px4
+def test_px4_answers_the_mission_protocol_and_flies_a_mission_as_mlcs_sitl_does(px4_fleet):
+    """tests/test_sitl_mission.py holds `mlcs sitl` to the same expectations (mission_wire)."""
+    inst = px4_fleet.instances[0]
+    c = StreamingClient(inst.api_port, sysid=inst.sysid)
+    try:
+        mission_protocol_as_px4(c)
+        mission_flight_as_px4(c, tol=0.5)               # GPS: PX4's estimate holds to a few decimetres
+    finally:
         c.close()

@@ -19,6 +19,8 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.frames import enu_to_ned, ned_to_geodetic
 from bridge.px4 import DATALINK_LOSS_MODES, OFFBOARD_ENTRY_MAX_AGE_S, OFFBOARD_LOSS_MODES, Mode
 from .controller import Axis3, Setpoint
+from .mission_transfer import Plans
+from .navigator import MissionFlight
 from .params import Params
 from .vehicle import SimVehicle
 
@@ -94,6 +96,8 @@ class Commander:
         self._ground_since: float | None = 0.0
         self._last_gcs_heartbeat: float | None = None
         self._dll_triggered = False
+        self.plans = Plans()                # what the mission protocol stores
+        self.navigator = MissionFlight(self.plans, params, (home.lat_deg, home.lon_deg, home.alt_m))
 
     # ----- state the streams report ---------------------------------------------------------
     @property
@@ -121,7 +125,8 @@ class Commander:
             return mav.MAV_LANDED_STATE_ON_GROUND
         if self.mode is Mode.TAKEOFF:
             return mav.MAV_LANDED_STATE_TAKEOFF
-        if self.mode is Mode.LAND or (self.mode is Mode.RTL and self._rtl_phase is RtlPhase.LAND):
+        if self.mode is Mode.LAND or (self.mode is Mode.RTL and self._rtl_phase is RtlPhase.LAND) \
+                or (self.mode is Mode.MISSION and self.navigator.landing):
             return mav.MAV_LANDED_STATE_LANDING
         return mav.MAV_LANDED_STATE_IN_AIR
 
@@ -185,6 +190,8 @@ class Commander:
                 self._takeoff_alt = self.params["MIS_TAKEOFF_ALT"]
             self._set_mode(mode, keep_hold=False)
             return ACCEPTED
+        if mode is Mode.MISSION:              # PX4 v1.17 enters it with no mission too, and holds
+            self.navigator.resume()
         if mode is Mode.RTL and not self.armed:
             return TEMPORARILY_REJECTED
         if mode is Mode.LAND and not self.armed:
@@ -202,6 +209,18 @@ class Commander:
             self._hold = Setpoint(position=tuple(h if p is None else p for h, p in zip(here.position, position)),
                                   yaw=here.yaw if yaw is None else yaw)
         return result
+
+    def start_mission(self, first: int | None) -> int:
+        """MAV_CMD_MISSION_START: AUTO.MISSION from item `first` (None: where it stands)."""
+        if first is not None and 0 <= first < len(self.plans.mission):
+            self.plans.start_seq = first
+            self.plans.version += 1
+        return self.request_mode(Mode.MISSION)
+
+    def change_speed(self, ground_speed: float) -> int:
+        """DO_CHANGE_SPEED: the cruise speed of AUTO.MISSION's legs (<= 0: MPC_XY_CRUISE again)."""
+        self.navigator.change_speed(ground_speed, self.now)
+        return ACCEPTED
 
     def takeoff(self, altitude: float | None = None, yaw: float | None = None) -> int:
         """Climb to `altitude` m above home (None: MIS_TAKEOFF_ALT), facing `yaw` (ENU rad; None:
@@ -268,7 +287,7 @@ class Commander:
         self._check_failsafes()
         task = {Mode.OFFBOARD: self._fly_offboard, Mode.TAKEOFF: self._fly_takeoff,
                 Mode.LOITER: self._fly_hold, Mode.POSCTL: self._fly_hold,
-                Mode.LAND: self._fly_land, Mode.RTL: self._fly_rtl}[self.mode]
+                Mode.LAND: self._fly_land, Mode.RTL: self._fly_rtl, Mode.MISSION: self._fly_mission}[self.mode]
         task()
         self._auto_disarm()
 
@@ -295,7 +314,7 @@ class Commander:
                 self._disarm("landed")
         else:
             delay = self.params["COM_DISARM_PRFLT"]
-            climbing = self.mode in (Mode.TAKEOFF, Mode.OFFBOARD)
+            climbing = self.mode in (Mode.TAKEOFF, Mode.OFFBOARD, Mode.MISSION)
             if delay > 0 and not climbing and self.now - self._armed_at > delay:
                 self._disarm("no take-off after arming")
 
@@ -331,6 +350,15 @@ class Commander:
         self.vehicle.setpoint = Setpoint(position=(hold.position[0], hold.position[1], None),
                                          velocity=(None, None, -self.params["MPC_LAND_SPEED"]),
                                          yaw=hold.yaw)
+
+    def _fly_mission(self) -> None:
+        s = self.vehicle.estimate
+        step = self.navigator.step(self.now, (s.x, s.y, s.z), s.psi, self.landed)
+        if step.rtl:                               # an RTL item: PX4's navigator switches to AUTO.RTL
+            self._set_mode(Mode.RTL, keep_hold=False)
+            self._fly_rtl()
+        else:
+            self.vehicle.setpoint = step.setpoint
 
     def _fly_rtl(self) -> None:
         s = self.vehicle.estimate

@@ -21,10 +21,13 @@ from bridge.px4 import (AUTOPILOT_COMPID, FORCE_ARM_MAGIC, RESULT_UNSUPPORTED_MA
                         param_value_bytes)
 from .commander import Commander, Home
 from .controller import Axis3, Setpoint
+from .mission_transfer import MissionTransfer
 from .params import ParamError
 from .streams import StreamSchedule, Telemetry
 
 Replies = list[mav.MAVLink_message]
+MISSION_PROTOCOL = {"MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_REQUEST_LIST", "MISSION_REQUEST",
+                    "MISSION_REQUEST_INT", "MISSION_ACK", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT"}
 
 
 @dataclass
@@ -104,6 +107,7 @@ class MavlinkServer:
         self.params = commander.params     # the parameter protocol reads and sets the commander's
         self.sysid = sysid
         self.counters = Counters()
+        self.mission = MissionTransfer(commander.plans, sysid, commander.announce)
 
     def handle(self, m: mav.MAVLink_message, streams: StreamSchedule) -> Replies:
         """React to one message from a client; returns the replies for the link it came on.
@@ -117,10 +121,14 @@ class MavlinkServer:
             return []
         target = getattr(m, "target_system", None)
         component = getattr(m, "target_component", None)
+        components = (0, AUTOPILOT_COMPID, mav.MAV_COMP_ID_MISSIONPLANNER) if kind in MISSION_PROTOCOL \
+            else (0, AUTOPILOT_COMPID)
         if (target is not None and target not in (0, self.sysid)) or \
-                (component is not None and component not in (0, AUTOPILOT_COMPID)):
+                (component is not None and component not in components):
             self.counters.wrong_target += 1
             return []
+        if kind in MISSION_PROTOCOL:
+            return self.mission.handle(m, self.commander.now, streams)
         if kind == "COMMAND_INT" and m.command == mav.MAV_CMD_DO_REPOSITION and m.frame != mav.MAV_FRAME_GLOBAL_INT:
             # PX4 v1.17 SIH answers DO_REPOSITION in MAV_FRAME_GLOBAL and the relative-altitude frames so
             self.counters.commands_refused += 1
@@ -196,6 +204,13 @@ class MavlinkServer:
         yaw = yaw_ned_to_enu(p[3]) if math.isfinite(p[3]) else None
         return self.commander.reposition((x, y, z), yaw), []
 
+    def _mission_start(self, p: list[float], _streams: StreamSchedule) -> tuple[int, Replies]:
+        first = int(p[0]) if math.isfinite(p[0]) and p[0] >= 0 else None
+        return self.commander.start_mission(first), []
+
+    def _change_speed(self, p: list[float], _streams: StreamSchedule) -> tuple[int, Replies]:
+        return self.commander.change_speed(p[1] if math.isfinite(p[1]) else 0.0), []
+
     def _request_message(self, p: list[float], _streams: StreamSchedule) -> tuple[int, Replies]:
         if not math.isfinite(p[0]):
             return mav.MAV_RESULT_DENIED, []
@@ -262,11 +277,6 @@ class MavlinkServer:
             return []   # a reply, not a request
         return [self.telemetry.timesync(m.ts1, m.get_srcSystem(), m.get_srcComponent())]
 
-    def _on_mission_request_list(self, m: mav.MAVLink_mission_request_list_message) -> Replies:
-        # No missions on board: say so at once so ground stations do not wait for a timeout.
-        return [self.telemetry.mission_count(m.get_srcSystem(), m.get_srcComponent(),
-                                             getattr(m, "mission_type", 0))]
-
     def _ignore(self, m: mav.MAVLink_message) -> Replies:
         return []
 
@@ -295,6 +305,8 @@ _COMMANDS: dict[int, CommandHandler] = {
     mav.MAV_CMD_NAV_LOITER_UNLIM: _mode_request(Mode.LOITER),
     mav.MAV_CMD_DO_SET_MODE: MavlinkServer._set_mode,
     mav.MAV_CMD_DO_REPOSITION: MavlinkServer._reposition,
+    mav.MAV_CMD_MISSION_START: MavlinkServer._mission_start,
+    mav.MAV_CMD_DO_CHANGE_SPEED: MavlinkServer._change_speed,
     mav.MAV_CMD_REQUEST_MESSAGE: MavlinkServer._request_message,
     mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: MavlinkServer._autopilot_capabilities,
     mav.MAV_CMD_GET_HOME_POSITION: MavlinkServer._get_home_position,
@@ -310,7 +322,6 @@ _HANDLERS = {
     "PARAM_SET": MavlinkServer._on_param_set,
     "PING": MavlinkServer._on_ping,
     "TIMESYNC": MavlinkServer._on_timesync,
-    "MISSION_REQUEST_LIST": MavlinkServer._on_mission_request_list,
     # acknowledged silently: what other vehicles' and GCS traffic commonly carries
     "COMMAND_ACK": MavlinkServer._ignore,
     "SYSTEM_TIME": MavlinkServer._ignore,

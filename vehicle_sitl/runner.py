@@ -150,6 +150,13 @@ class VehicleProcess:
             hb = self.telemetry.heartbeat()
             for link, _ in self.links:
                 link.send(hb)
+        for msg in self.telemetry.mission_news():
+            for link, _ in self.links:
+                link.send(msg)
+        for msg in self.server.mission.due(v.time):          # a mission upload's lost request, again
+            for link, streams in self.links:
+                if streams is self.server.mission.route:
+                    link.send(msg)
         while commander.statustexts:
             msg = self.telemetry.statustext(*commander.statustexts.pop(0))
             for link, _ in self.links:

@@ -1,8 +1,9 @@
 """Every message the vehicle sends, built from the commander's state in PX4's frames and units.
 
 The telemetry streams, the replies the MAVLink server decides to send (COMMAND_ACK,
-PARAM_VALUE, PING, ...) and the STATUSTEXT announcements are all built here, so what the
-vehicle puts on the wire is in one module. Stream rates per link follow PX4's mavlink modes:
+PARAM_VALUE, PING, ...), the mission's progress and the STATUSTEXT announcements are all built
+here, so what the vehicle puts on the wire is in one module (the mission protocol's own
+messages are vehicle_sitl.mission_transfer's). Stream rates per link follow PX4's mavlink modes:
 the API/offboard link gets position and attitude at 50 Hz ("onboard"), the GCS link the
 lighter "normal" set; SET_MESSAGE_INTERVAL changes a rate on the link it arrived on. Every
 time field is simulation time since boot. Positions and velocities are the vehicle's estimate,
@@ -19,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from bridge.frames import (attitude_enu_to_ned, axes_enu_to_ned, body_rates_flu_to_frd, enu_to_ned, yaw_enu_to_ned,
                            yaw_rate_enu_to_ned)
-from bridge.px4 import PX4_CAPABILITIES, TYPE_MASK_ALL, TypeMask, px4_sw_version
+from bridge.px4 import PX4_CAPABILITIES, TYPE_MASK_ALL, Mode, TypeMask, px4_sw_version
 from .commander import Commander
 
 ONBOARD_RATES_HZ = {
@@ -27,13 +28,14 @@ ONBOARD_RATES_HZ = {
     "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 50.0, "GLOBAL_POSITION_INT": 50.0,
     "POSITION_TARGET_LOCAL_NED": 10.0, "ALTITUDE": 10.0, "BATTERY_STATUS": 1.0,
     "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0, "ESTIMATOR_STATUS": 1.0,
+    "MISSION_CURRENT": 1.0,
 }
 NORMAL_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 20.0,
     "ATTITUDE_QUATERNION": 10.0, "LOCAL_POSITION_NED": 10.0, "GLOBAL_POSITION_INT": 5.0,
     "POSITION_TARGET_LOCAL_NED": 2.0, "ALTITUDE": 1.0, "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0, "VFR_HUD": 4.0,
-    "ESTIMATOR_STATUS": 0.5,
+    "ESTIMATOR_STATUS": 0.5, "MISSION_CURRENT": 1.0,
 }
 MAX_RATE_HZ = 250.0
 
@@ -50,6 +52,7 @@ CURRENT_ARMED_CA, CURRENT_IDLE_CA = 500, 10   # battery current flying / disarme
 TIME_BOOT_MS_MASK = 0xFFFFFFFF                # time_boot_ms is a uint32: wraps after 49.7 days
 STATUSTEXT_LEN = 50                           # STATUSTEXT.text bytes
 UINT16_UNKNOWN = 65535                        # MAVLink's "not known" in a uint16 field
+MISSION_MODE_UNKNOWN, MISSION_MODE_MISSION, MISSION_MODE_SUSPENDED = 0, 1, 2   # MAVLink's MISSION_CURRENT.mission_mode
 FLIGHT_SW_VERSION = px4_sw_version(1, 15, 0)  # reported as PX4 v1.15.0, official release
 USB_VENDOR_ID, USB_PRODUCT_ID = 0x26AC, 0x0011  # the ids a PX4 FMU v2 board reports
 UID_BASE = 0x4D4C43530000                     # "MLCS" in the high bytes; + sysid: distinct per vehicle
@@ -83,7 +86,9 @@ class Telemetry:
             mav.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
             mav.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
             mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self.estimator_status,
+            mav.MAVLINK_MSG_ID_MISSION_CURRENT: self.mission_current,
         }
+        self._mission_sent = (-1, -1)          # (current, reached) last announced
         self._armed_time = 0.0
         self._last_t = 0.0
 
@@ -234,6 +239,28 @@ class Telemetry:
             int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
             0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.commander.now * 1e6))
 
+    def mission_current(self) -> mav.MAVLink_mission_current_message:
+        """PX4's 1 Hz MISSION_CURRENT: the item flown (or next), the count (65535: none), the state."""
+        c, nav = self.commander, self.commander.navigator
+        in_mission = c.mode is Mode.MISSION
+        count = len(c.plans.mission)
+        mode = MISSION_MODE_UNKNOWN if not count else MISSION_MODE_MISSION if in_mission else MISSION_MODE_SUSPENDED
+        seq = min(nav.current, count - 1) if count else UINT16_UNKNOWN
+        return mav.MAVLink_mission_current_message(seq, count or UINT16_UNKNOWN, nav.mission_state(in_mission), mode)
+
+    def mission_news(self) -> list[mav.MAVLink_message]:
+        """MISSION_CURRENT when the item changes and MISSION_ITEM_REACHED when one is reached,
+        at once, as PX4's mission manager sends them."""
+        nav = self.commander.navigator
+        current, reached = nav.current, nav.reached
+        out: list[mav.MAVLink_message] = []
+        if reached != self._mission_sent[1] and reached >= 0:
+            out.append(mav.MAVLink_mission_item_reached_message(reached))
+        if current != self._mission_sent[0] and self.commander.plans.mission:
+            out.append(self.mission_current())
+        self._mission_sent = (current, reached)
+        return out
+
     # ----- sent on request or on events, never streamed ----------------------------------------
     def autopilot_version(self) -> mav.MAVLink_autopilot_version_message:
         """What PX4 says of itself; MAVSDK and QGroundControl pick their protocol from it."""
@@ -265,10 +292,6 @@ class Telemetry:
         target = (target_system, target_component) \
             if "target_system" in mav.MAVLink_timesync_message.fieldnames else ()
         return mav.MAVLink_timesync_message(int(self.commander.now * 1e9), ts1, *target)
-
-    def mission_count(self, target_system: int, target_component: int, mission_type: int
-                      ) -> mav.MAVLink_mission_count_message:
-        return mav.MAVLink_mission_count_message(target_system, target_component, 0, mission_type)
 
 
 class StreamSchedule:

@@ -1,0 +1,26 @@
+"""The mission protocol and AUTO.MISSION of `mlcs sitl`, held to what PX4 SIH answers (issue 10,
+item 3): tests/mission_wire.py's expectations, which tests/test_px4_clients.py runs against PX4."""
+
+from __future__ import annotations
+
+import pytest
+
+from mission_wire import LEG2_SPEED, mission_flight_as_px4, mission_protocol_as_px4
+from sitl_fleet import streaming_client
+from sitl_wire import K
+
+pytestmark = pytest.mark.usefixtures("split_fleet_lines")
+
+
+@pytest.mark.timeout(120)
+def test_mission_protocol_and_flight_as_px4(fleet_factory):
+    fleet = fleet_factory(1, speed_factor=K)
+    c = streaming_client(fleet)
+    try:
+        mission_protocol_as_px4(c)
+        out = mission_flight_as_px4(c, tol=0.1)
+        assert max(out["leg2_speeds"]) < 1.2 * LEG2_SPEED, out      # our leg's reference cruises at it
+    finally:
+        c.close()
+    fleet.stop()
+    assert "handler errors 0" in "".join(fleet.lines)
