@@ -7,12 +7,13 @@ Each function talks to one vehicle through a StreamingClient and asserts what PX
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import ned_to_geodetic
+from bridge.frames import geodetic_to_ned, ned_to_geodetic
 from bridge.px4 import Mode
 from sitl_fleet import StreamingClient
 
@@ -221,3 +222,91 @@ def mission_flight_as_px4(c: StreamingClient, tol: float, timeout: float = 120.0
     assert last is not None and math.hypot(last.x - wp3[0], last.y - wp3[1]) < tol, out
     assert disarmed, f"not disarmed after landing: {out}"
     return out
+
+
+async def mavsdk_mission_as_px4(port: int, sysid: int, tol: float, timeout: float = 90.0) -> dict:
+    """MAVSDK's MissionRaw plugin, the client QGroundControl-like apps build on: a mission, a
+    fence and rally points up and back down unchanged (fence points in GLOBAL_INT, as PX4 gives
+    them), then the mission flown from the ground with `start_mission`: take-off to 2 m, a
+    waypoint 2 m north, an RTL item: AUTO.MISSION, then AUTO.RTL, landed within tol of home,
+    disarmed, and then in HOLD (AUTO.LOITER), as PX4 ends an RTL."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.mission_raw import MissionItem
+    from mavsdk.plugins.telemetry import FlightMode
+
+    def item(seq, frame, command, p, lat, lon, z, kind):
+        scale = 1e7 if frame != mav.MAV_FRAME_MISSION else 1.0
+        return MissionItem(seq=seq, frame=frame, command=command, current=int(seq == 0), autocontinue=1,
+                           param1=p[0], param2=p[1], param3=p[2], param4=p[3], x=round(lat * scale),
+                           y=round(lon * scale), z=z, mission_type=kind)
+
+    def fields(items) -> list[tuple]:
+        return [(i.frame, i.command, i.x, i.y, round(i.z, 3), round(i.param1, 3)) for i in items]
+
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        deadline = time.monotonic() + 15.0
+        system = None
+        while system is None and time.monotonic() < deadline:
+            for s in await mavsdk.get_systems():
+                if await s.get_system_id() == sysid:
+                    system = s
+            await asyncio.sleep(0.2)
+        assert system is not None, "MAVSDK did not discover the vehicle"
+        mission, telemetry, action = MissionRawAsync(system), TelemetryAsync(system), ActionAsync(system)
+        home = await telemetry.home()
+        while not math.isfinite(home.latitude_deg) and time.monotonic() < deadline + 10.0:
+            await asyncio.sleep(0.2)                       # HOME_POSITION not heard yet
+            home = await telemetry.home()
+        origin = (home.latitude_deg, home.longitude_deg, home.absolute_altitude_m)
+
+        def place(n: float, e: float) -> tuple[float, float]:
+            lat, lon, _ = ned_to_geodetic(n, e, 0.0, *origin)
+            return lat, lon
+        plan = [item(0, REL, mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, NAN), *place(0, 0), 2.0, MISSION),
+                item(1, REL, mav.MAV_CMD_NAV_WAYPOINT, (0, 0.3, 0, NAN), *place(2, 0), 2.0, MISSION),
+                item(2, mav.MAV_FRAME_MISSION, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0), 0, 0, 0, MISSION)]
+        fence = [item(0, REL, mav.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, (80, 0, 0, 0), *place(0, 0), 0, FENCE)]
+        rally = [item(i, REL, mav.MAV_CMD_NAV_RALLY_POINT, (0, 0, 0, 0), *place(-4, 2 * i), 3.0, RALLY)
+                 for i in range(2)]
+        await mission.upload_mission(plan)
+        await mission.upload_geofence(fence)
+        await mission.upload_rally_points(rally)
+        assert fields(await mission.download_mission()) == fields(plan)
+        fence_back = [replace_frame(f, mav.MAV_FRAME_GLOBAL_INT) for f in fields(fence)]
+        assert fields(await mission.download_geofence()) == fence_back
+        assert fields(await mission.download_rallypoints()) == fields(rally)
+
+        deadline = time.monotonic() + 60.0
+        while not await telemetry.health_all_ok() and time.monotonic() < deadline:
+            await asyncio.sleep(0.2)
+        await action.arm()
+        await mission.start_mission()
+        modes: list = []
+        armed_seen, disarmed = False, False
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not disarmed:
+            mode = await telemetry.flight_mode()
+            if not modes or modes[-1] != mode:
+                modes.append(mode)
+            armed = await telemetry.armed()
+            armed_seen |= armed
+            disarmed = armed_seen and not armed
+            await asyncio.sleep(0.1)
+        pos = await telemetry.position()
+        north, east, _ = geodetic_to_ned(pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m, *origin)
+        out = dict(modes=modes, landed_at=(north, east), disarmed=disarmed)
+        assert disarmed, out
+        assert FlightMode.MISSION in modes and modes.index(FlightMode.MISSION) < modes.index(
+            FlightMode.RETURN_TO_LAUNCH), out
+        assert math.hypot(north, east) < tol, out                # landed at home
+        assert modes[-1] == FlightMode.HOLD, out                 # PX4 leaves AUTO.RTL for HOLD on disarming
+        return out
+
+
+def replace_frame(f: tuple, frame: int) -> tuple:
+    return (frame, *f[1:])

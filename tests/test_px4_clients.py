@@ -3,12 +3,13 @@ the same expectations (tests/sitl_wire.py) run against both. Marked px4: `make t
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from mission_wire import mission_flight_as_px4, mission_protocol_as_px4
+from mission_wire import mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
 from sitl_fleet import StreamingClient
 from sitl_wire import (ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
                        wait_disarmed)
@@ -57,3 +58,11 @@ def test_px4_answers_the_mission_protocol_and_flies_a_mission_as_mlcs_sitl_does(
         mission_flight_as_px4(c, tol=0.5)               # GPS: PX4's estimate holds to a few decimetres
     finally:
         c.close()
+
+
+@pytest.mark.px4
+@needs_px4
+def test_px4_answers_mavsdk_mission_raw_as_mlcs_sitl_does(px4_fleet):
+    """tests/test_sitl_mission.py runs the same MAVSDK session against `mlcs sitl`."""
+    inst = px4_fleet.instances[0]
+    asyncio.run(mavsdk_mission_as_px4(inst.api_port, inst.sysid, tol=1.0))   # GPS: lands within ~0.5 m

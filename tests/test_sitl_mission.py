@@ -3,9 +3,11 @@ item 3): tests/mission_wire.py's expectations, which tests/test_px4_clients.py r
 
 from __future__ import annotations
 
+import asyncio
+
 import pytest
 
-from mission_wire import LEG2_SPEED, mission_flight_as_px4, mission_protocol_as_px4
+from mission_wire import LEG2_SPEED, mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
 from sitl_fleet import streaming_client
 from sitl_wire import K
 
@@ -24,3 +26,9 @@ def test_mission_protocol_and_flight_as_px4(fleet_factory):
         c.close()
     fleet.stop()
     assert "handler errors 0" in "".join(fleet.lines)
+
+
+@pytest.mark.timeout(120)
+def test_mavsdk_mission_raw_round_trip_and_flight_as_px4(fleet_factory):
+    fleet = fleet_factory(1, speed_factor=K)
+    asyncio.run(mavsdk_mission_as_px4(fleet.api_remote_port(0), 1, tol=0.15))
