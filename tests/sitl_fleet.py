@@ -180,6 +180,10 @@ class MavClient:
         self.mav.set_position_target_local_ned_send(0, self.sysid, 1, frame, mask, n, e, d, vn, ve, vd,
                                                     0, 0, 0, yaw, 0)
 
+    def attitude_target(self, q: list[float], thrust: float, mask: int, rates=(0.0, 0.0, 0.0)) -> None:
+        """SET_ATTITUDE_TARGET (MAVSDK's set_attitude / set_attitude_rate): q = w, x, y, z (NED/FRD)."""
+        self.mav.set_attitude_target_send(0, self.sysid, 1, mask, q, *rates, thrust)
+
     def global_setpoint(self, lat: float, lon: float, alt: float, frame: int = GLOBAL_INT,
                         mask: int = 0b110111111000) -> None:
         """SET_POSITION_TARGET_GLOBAL_INT (MAVSDK's set_position_global): lat/lon in degrees."""
@@ -205,7 +209,7 @@ class StreamingClient(MavClient):
     """MavClient that keeps an offboard setpoint stream going while it waits (one thread).
 
     `stream` is None or the keyword arguments of `setpoint()` (of `global_setpoint()` when it has
-    `lat`); it is re-sent every `period`
+    `lat`, of `attitude_target()` when it has `q`); it is re-sent every `period`
     wall seconds from inside every wait. `sim_ms` is the newest time_boot_ms seen (sim time).
     Commands drain the socket first, so an ACK is never lost to a full receive buffer.
     """
@@ -221,7 +225,9 @@ class StreamingClient(MavClient):
     def _tick(self) -> None:
         if self.stream is not None and time.monotonic() >= self._next_sp:
             self._next_sp = time.monotonic() + self.period
-            (self.global_setpoint if "lat" in self.stream else self.setpoint)(**self.stream)
+            send = self.global_setpoint if "lat" in self.stream else self.attitude_target if "q" in self.stream \
+                else self.setpoint
+            send(**self.stream)
             self.sp_sent_sim_ms = self.sim_ms   # newest vehicle time known when it was sent
 
     def _note(self, m) -> None:

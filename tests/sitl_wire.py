@@ -178,3 +178,52 @@ def reposition_as_px4(c: StreamingClient, tol: float) -> None:
     assert go(mav.MAV_FRAME_GLOBAL_INT, 1) == ACCEPTED
     assert c.wait_mode(Mode.LOITER, 5) is not None
     assert c.wait_position(n + home.x, e + home.y, home.z - 2.5, tol, SETTLE_WALL_S) is not None, "not flown there"
+
+
+ATTITUDE_AND_THRUST = 0b00000111   # SET_ATTITUDE_TARGET: body rates ignored
+RATES_AND_THRUST = 0b10000000      # attitude ignored
+
+
+def attitude_q(roll: float, pitch: float, yaw: float) -> list[float]:
+    """NED/FRD Euler angles (rad) as SET_ATTITUDE_TARGET's quaternion w, x, y, z."""
+    from scipy.spatial.transform import Rotation
+    x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+    return [w, x, y, z]
+
+
+def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5.0) -> dict:
+    """In OFFBOARD, hovering on a position setpoint: the hover thrust is what ATTITUDE_TARGET
+    reports. SET_ATTITUDE_TARGET with the nose tilt_deg down and that thrust (over the tilt's
+    cosine) for 1 s pitches the vehicle to it (within 2 deg) and speeds it up forward, holding
+    altitude to 0.5 m/s; level for 1 s; then body rates (yaw 30 deg/s, roll and pitch 0) for 2 s
+    turn it by 60 deg (within 20) staying within 4 deg of level; a position setpoint then stops
+    it within tol of where the attitude flight began. MAVSDK's set_attitude and
+    set_attitude_rate send exactly these. Returns what it measured."""
+    start = c.fresh("LOCAL_POSITION_NED")
+    thrusts = [m.thrust for m in collect(c, {"ATTITUDE_TARGET"}, 1.0)["ATTITUDE_TARGET"]]
+    assert thrusts, "no ATTITUDE_TARGET"
+    hover = sorted(thrusts)[len(thrusts) // 2]
+    yaw = c.fresh("ATTITUDE").yaw
+    tilt = math.radians(tilt_deg)
+    c.stream = dict(q=attitude_q(0.0, -tilt, yaw), thrust=hover / math.cos(tilt), mask=ATTITUDE_AND_THRUST)
+    tilted = collect(c, {"ATTITUDE", "LOCAL_POSITION_NED"}, 1.0)
+    c.stream = dict(q=attitude_q(0.0, 0.0, yaw), thrust=hover, mask=ATTITUDE_AND_THRUST)
+    collect(c, set(), 1.0)
+    c.stream = dict(q=[1.0, 0.0, 0.0, 0.0], thrust=hover, mask=RATES_AND_THRUST, rates=(0.0, 0.0, math.radians(30.0)))
+    turning = collect(c, {"ATTITUDE", "LOCAL_POSITION_NED"}, 2.0)
+    c.stream = dict(n=start.x, e=start.y, d=start.z, mask=POS_ONLY, yaw=yaw)
+    back = c.wait_position(start.x, start.y, start.z, tol, SETTLE_WALL_S)
+
+    def forward(m) -> float:
+        return m.vx * math.cos(yaw) + m.vy * math.sin(yaw)
+    pos, att = tilted["LOCAL_POSITION_NED"], turning["ATTITUDE"]
+    out = dict(hover_thrust=hover, pitch_deg=math.degrees(tilted["ATTITUDE"][-1].pitch),
+               forward_gain=forward(pos[-1]) - forward(pos[0]), max_vz=max(abs(m.vz) for m in pos + turning["LOCAL_POSITION_NED"]),
+               turned_deg=math.degrees((att[-1].yaw - att[0].yaw + math.pi) % (2 * math.pi) - math.pi),
+               max_tilt_turning_deg=math.degrees(max(max(abs(a.roll), abs(a.pitch)) for a in att)), back=back is not None)
+    assert 0.2 < hover < 0.9, out
+    assert abs(out["pitch_deg"] + tilt_deg) < 2.0 and out["forward_gain"] > 0.3, out
+    assert out["max_vz"] < 0.5, out
+    assert abs(out["turned_deg"] - 60.0) < 20.0 and out["max_tilt_turning_deg"] < 4.0, out
+    assert out["back"], out
+    return out

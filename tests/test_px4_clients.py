@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from mission_wire import mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
 from sitl_fleet import StreamingClient
-from sitl_wire import (ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
+from sitl_wire import (attitude_offboard_as_px4, ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
                        wait_disarmed)
 from test_px4_sih import needs_px4
 from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
@@ -38,6 +38,7 @@ def test_px4_answers_dronekit_mavsdk_and_qgc_setpoints_as_mlcs_sitl_does(px4_fle
         enter_offboard(c, start.x, start.y, start.z)
         force_bit_as_px4(c, tol=0.5)                   # GPS: PX4's estimate holds to a few decimetres
         global_setpoints_as_px4(c, tol=0.5)
+        attitude_offboard_as_px4(c, tol=0.5)
         reposition_as_px4(c, tol=0.5)
         assert c.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED
         c.stream = None

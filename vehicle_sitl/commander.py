@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge.frames import enu_to_ned, ned_to_geodetic
 from bridge.px4 import DATALINK_LOSS_MODES, OFFBOARD_ENTRY_MAX_AGE_S, OFFBOARD_LOSS_MODES, Mode
-from .controller import Axis3, Setpoint
+from .controller import AttitudeSetpoint, Axis3, Setpoint
 from .mission_transfer import Plans
 from .navigator import MissionFlight
 from .params import Params
@@ -80,7 +80,7 @@ class Commander:
         self.changed = True                 # arm or mode change: send a HEARTBEAT now
         self.statustexts: list[tuple[int, str]] = []
         self.gps_failed = False             # MAV_CMD_INJECT_FAILURE (SITL testing, like PX4)
-        self._offboard_sp: Setpoint | None = None
+        self._offboard_sp: Setpoint | AttitudeSetpoint | None = None
         self.offboard_setpoints = 0          # accepted while in OFFBOARD: what a lossy link let through
         self.offboard_s = 0.0                # sim time spent in OFFBOARD
         self._updated_at: float | None = None
@@ -251,6 +251,20 @@ class Commander:
             return "non-finite value"
         if any(p is not None for p in sp.position) and not self._inside_geofence(sp.position):
             return "outside geofence"
+        self._offboard_sp = sp
+        self._last_setpoint_at = self.now
+        if self.mode is Mode.OFFBOARD:
+            self.offboard_setpoints += 1
+        return None
+
+    def accept_attitude_setpoint(self, sp: AttitudeSetpoint) -> str | None:
+        """Take an attitude or body-rate setpoint (SET_ATTITUDE_TARGET): None if accepted, else
+        why it is never flown. Like a position setpoint it keeps the offboard stream alive."""
+        if not sp.is_finite():
+            return "non-finite value"
+        if not 0.0 <= sp.thrust <= 1.0:
+            return "thrust out of range"
+        self.vehicle.hover_thrust = self.params["MPC_THR_HOVER"]
         self._offboard_sp = sp
         self._last_setpoint_at = self.now
         if self.mode is Mode.OFFBOARD:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from .model import G, ArDroneParams, State
 
 VZ_LOOP_BANDWIDTH = 25.4  # 1/s, firmware vertical-speed loop (docs/design.md §6)
+YAW_RATE_LOOP_GAIN = 8.0  # body-rate offboard: proportional gain on the yaw-rate error
 INTEGRATE_BELOW_VEL_ERR = 0.1  # m/s: integrate position error only once the axis has settled
 
 Axis3 = tuple[float | None, float | None, float | None]
@@ -42,6 +43,27 @@ class Setpoint:
     def is_finite(self) -> bool:
         """True when every given component is a finite number."""
         vals = [*self.position, *self.velocity, *self.acceleration, self.yaw, self.yaw_rate]
+        return all(v is None or math.isfinite(v) for v in vals)
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSetpoint:
+    """Attitude or body-rate offboard (SET_ATTITUDE_TARGET, MAVSDK's set_attitude and
+    set_attitude_rate), ENU/FLU: roll and pitch (rad) with yaw, or body rates (rad/s) where the
+    attitude is None; thrust normalised to [0, 1] (PX4's), MPC_THR_HOVER holding altitude level."""
+
+    roll: float | None = None
+    pitch: float | None = None
+    yaw: float | None = None
+    rates: tuple[float, float, float | None] | None = None   # p, q, r (r None: heading held)
+    thrust: float = 0.0
+
+    @property
+    def attitude(self) -> bool:
+        return self.roll is not None
+
+    def is_finite(self) -> bool:
+        vals = [self.roll, self.pitch, self.yaw, self.thrust, *(self.rates or ())]
         return all(v is None or math.isfinite(v) for v in vals)
 
 
@@ -146,6 +168,29 @@ def control(s: State, sp: Setpoint, gains: Gains = DEFAULT_GAINS,
         yaw_rate_cmd = sp.yaw_rate
     else:
         yaw_rate_cmd = 0.0
+    clip = lambda u: min(1.0, max(-1.0, u))  # noqa: E731
+    return (clip(phi_d / pp.max_tilt), clip(-theta_d / pp.max_tilt),
+            clip(vz_cmd / pp.max_vz), clip(-yaw_rate_cmd / pp.max_yaw_rate))
+
+
+def attitude_control(s: State, sp: AttitudeSetpoint, tilt: tuple[float, float], hover_thrust: float,
+                     gains: Gains = DEFAULT_GAINS, params: ArDroneParams | None = None
+                     ) -> tuple[float, float, float, float]:
+    """The four ArDrone commands for an attitude setpoint: `tilt` is the roll and pitch the
+    firmware is to hold (the setpoint's, or its body rates integrated by the caller); thrust
+    becomes the vertical acceleration it gives at this tilt, through the firmware's
+    vertical-speed loop, as PX4's multicopter turns thrust into lift."""
+    pp = params or _DEFAULT_PARAMS
+    phi_d, theta_d = tilt
+    lift = G * sp.thrust / max(hover_thrust, 1e-3) * math.cos(s.phi) * math.cos(s.theta)
+    vz_cmd = s.vz + (lift - G) / VZ_LOOP_BANDWIDTH
+    if sp.attitude:
+        ff = sp.rates[2] if sp.rates is not None and sp.rates[2] is not None else 0.0
+        yaw_rate_cmd = ff + gains.psi.k1 * math.tanh(gains.psi.k2 * _wrap(sp.yaw - s.psi))
+    else:       # a rate loop around the firmware's sluggish yaw-rate loop (time constant ~1.3 s), as PX4's
+        r_d = sp.rates[2] if sp.rates[2] is not None else 0.0
+        psi_rate = (s.q * math.sin(s.phi) + s.r * math.cos(s.phi)) / math.cos(s.theta)
+        yaw_rate_cmd = r_d + YAW_RATE_LOOP_GAIN * (r_d - psi_rate)
     clip = lambda u: min(1.0, max(-1.0, u))  # noqa: E731
     return (clip(phi_d / pp.max_tilt), clip(-theta_d / pp.max_tilt),
             clip(vz_cmd / pp.max_vz), clip(-yaw_rate_cmd / pp.max_yaw_rate))

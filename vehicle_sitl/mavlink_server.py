@@ -14,13 +14,14 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
+from scipy.spatial.transform import Rotation
 
-from bridge.frames import (axes_ned_to_enu, body_to_local_ned, geodetic_to_ned, ned_to_enu, yaw_enu_to_ned,
+from bridge.frames import (attitude_ned_to_enu, axes_ned_to_enu, body_rates_flu_to_frd, body_to_local_ned, geodetic_to_ned, ned_to_enu, yaw_enu_to_ned,
                            yaw_ned_to_enu, yaw_rate_ned_to_enu)
 from bridge.px4 import (AUTOPILOT_COMPID, FORCE_ARM_MAGIC, RESULT_UNSUPPORTED_MAV_FRAME, Mode, TypeMask, decode_param,
                         param_value_bytes)
 from .commander import Commander, Home
-from .controller import Axis3, Setpoint
+from .controller import AttitudeSetpoint, Axis3, Setpoint
 from .mission_transfer import MissionTransfer
 from .params import ParamError
 from .streams import StreamSchedule, Telemetry
@@ -74,6 +75,35 @@ def decode_setpoint(m: mav.MAVLink_set_position_target_local_ned_message, yaw_en
         yaw=yaw_ned_to_enu(m.yaw) if used.yaw else None,
         yaw_rate=yaw_rate_ned_to_enu(m.yaw_rate) if used.yaw_rate else None,
     )
+
+
+ATTITUDE_IGNORE, THROTTLE_IGNORE, THRUST_BODY_SET = 128, 64, 32   # SET_ATTITUDE_TARGET type_mask bits
+ROLL_RATE_IGNORE, PITCH_RATE_IGNORE, YAW_RATE_IGNORE = 1, 2, 4
+
+
+def decode_attitude(m: mav.MAVLink_set_attitude_target_message) -> AttitudeSetpoint | str | None:
+    """SET_ATTITUDE_TARGET as PX4's mavlink_receiver reads it, in ENU/FLU: the attitude unless
+    ignored, else body rates when roll and pitch rates are both given (else nothing: None);
+    thrust from `thrust`, or the body thrust vector's -z with bit 5, or 0 when ignored."""
+    mask = m.type_mask
+    attitude = not mask & ATTITUDE_IGNORE
+    rates = not mask & ROLL_RATE_IGNORE and not mask & PITCH_RATE_IGNORE
+    if not (attitude or rates):
+        return None
+    if mask & THRUST_BODY_SET:
+        thrust = -m.thrust_body[2] if hasattr(m, "thrust_body") else 0.0
+    else:
+        thrust = 0.0 if mask & THROTTLE_IGNORE else m.thrust
+    yaw_rate = None if mask & YAW_RATE_IGNORE else -m.body_yaw_rate          # FRD -> FLU
+    if attitude:
+        w, x, y, z = m.q
+        if not all(math.isfinite(c) for c in m.q) or abs(w * w + x * x + y * y + z * z - 1.0) > 0.05:
+            return "attitude quaternion invalid"
+        yaw, pitch, roll = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")
+        roll, pitch, yaw = attitude_ned_to_enu(roll, pitch, yaw)
+        return AttitudeSetpoint(roll=roll, pitch=pitch, yaw=yaw, rates=(0.0, 0.0, yaw_rate), thrust=thrust)
+    p, q, _ = body_rates_flu_to_frd(m.body_roll_rate, m.body_pitch_rate, 0.0)
+    return AttitudeSetpoint(rates=(p, q, yaw_rate), thrust=thrust)
 
 
 GLOBAL_FRAMES = (mav.MAV_FRAME_GLOBAL_INT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
@@ -151,6 +181,13 @@ class MavlinkServer:
         """A bad setpoint is counted and never flown; PX4 sends no reply either way."""
         sp = decode_setpoint(m, self.commander.vehicle.estimate.psi)
         refusal = sp if isinstance(sp, str) else self.commander.accept_setpoint(sp)
+        return [] if refusal is None else self._rejected(refusal)
+
+    def _on_attitude_target(self, m: mav.MAVLink_set_attitude_target_message) -> Replies:
+        sp = decode_attitude(m)
+        if sp is None:
+            return []                                    # PX4 acts on neither: not even a keep-alive
+        refusal = sp if isinstance(sp, str) else self.commander.accept_attitude_setpoint(sp)
         return [] if refusal is None else self._rejected(refusal)
 
     def _rejected(self, reason: str) -> Replies:
@@ -317,6 +354,7 @@ _COMMANDS: dict[int, CommandHandler] = {
 _HANDLERS = {
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkServer._on_setpoint,
     "SET_POSITION_TARGET_GLOBAL_INT": MavlinkServer._on_global_setpoint,
+    "SET_ATTITUDE_TARGET": MavlinkServer._on_attitude_target,
     "PARAM_REQUEST_LIST": MavlinkServer._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkServer._on_param_request_read,
     "PARAM_SET": MavlinkServer._on_param_set,

@@ -35,6 +35,7 @@ def _defaults(sysid: int) -> dict[str, Param]:
         "MPC_TKO_SPEED": Param(0.8, f, 0.1, 1.0),
         "MPC_LAND_SPEED": Param(0.5, f, 0.1, 1.0),
         "RTL_RETURN_ALT": Param(3.0, f, 0.5, 50.0),
+        "MPC_THR_HOVER": Param(0.5, f, 0.1, 0.8),       # the thrust of attitude offboard that holds altitude
         "MPC_XY_CRUISE": Param(1.0, f, 0.2, 10.0),       # AUTO.MISSION's leg speed (PX4: 5 m/s)
         "MPC_ACC_HOR": Param(0.5, f, 0.2, 15.0),        # ... accelerating and braking at this (PX4: 3 m/s2)
         "NAV_ACC_RAD": Param(2.0, f, 0.05, 200.0),       # a waypoint is reached this close ...

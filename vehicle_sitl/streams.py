@@ -22,20 +22,22 @@ from bridge.frames import (attitude_enu_to_ned, axes_enu_to_ned, body_rates_flu_
                            yaw_rate_enu_to_ned)
 from bridge.px4 import PX4_CAPABILITIES, TYPE_MASK_ALL, Mode, TypeMask, px4_sw_version
 from .commander import Commander
+from .controller import VZ_LOOP_BANDWIDTH, Setpoint
+from .model import G
 
 ONBOARD_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "ATTITUDE": 50.0,
     "ATTITUDE_QUATERNION": 50.0, "LOCAL_POSITION_NED": 50.0, "GLOBAL_POSITION_INT": 50.0,
     "POSITION_TARGET_LOCAL_NED": 10.0, "ALTITUDE": 10.0, "BATTERY_STATUS": 1.0,
     "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0, "ESTIMATOR_STATUS": 1.0,
-    "MISSION_CURRENT": 1.0,
+    "MISSION_CURRENT": 1.0, "ATTITUDE_TARGET": 10.0,
 }
 NORMAL_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "ATTITUDE": 20.0,
     "ATTITUDE_QUATERNION": 10.0, "LOCAL_POSITION_NED": 10.0, "GLOBAL_POSITION_INT": 5.0,
     "POSITION_TARGET_LOCAL_NED": 2.0, "ALTITUDE": 1.0, "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5, "GPS_RAW_INT": 1.0, "SYSTEM_TIME": 1.0, "VFR_HUD": 4.0,
-    "ESTIMATOR_STATUS": 0.5, "MISSION_CURRENT": 1.0,
+    "ESTIMATOR_STATUS": 0.5, "MISSION_CURRENT": 1.0, "ATTITUDE_TARGET": 2.0,
 }
 MAX_RATE_HZ = 250.0
 
@@ -87,6 +89,7 @@ class Telemetry:
             mav.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
             mav.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self.estimator_status,
             mav.MAVLINK_MSG_ID_MISSION_CURRENT: self.mission_current,
+            mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: self.attitude_target,
         }
         self._mission_sent = (-1, -1)          # (current, reached) last announced
         self._armed_time = 0.0
@@ -164,6 +167,8 @@ class Telemetry:
 
     def position_target_local_ned(self) -> mav.MAVLink_position_target_local_ned_message:
         sp = self.commander.active_setpoint()
+        if not isinstance(sp, Setpoint):
+            sp = None                                  # attitude offboard: no position target
         vals = [0.0] * 9
         yaw = yaw_rate = 0.0
         mask = TYPE_MASK_ALL
@@ -184,6 +189,23 @@ class Telemetry:
                             yaw=sp.yaw is not None, yaw_rate=sp.yaw_rate is not None).encode()
         return mav.MAVLink_position_target_local_ned_message(
             self._boot_ms, mav.MAV_FRAME_LOCAL_NED, mask, *vals, yaw, yaw_rate)
+
+    def attitude_target(self) -> mav.MAVLink_attitude_target_message:
+        """What the firmware is asked to hold, as PX4's attitude setpoint: the roll and pitch of
+        its commands at the current heading, and the normalised thrust that gives the vertical
+        acceleration they ask for (MPC_THR_HOVER when hovering; 0 with the motors idle)."""
+        v = self.commander.vehicle
+        s, pp = v.estimate, v.params
+        u1, u2, u3, u4 = v.commands
+        roll, pitch, yaw = attitude_enu_to_ned(u1 * pp.max_tilt, -u2 * pp.max_tilt, s.psi)
+        qx, qy, qz, qw = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+        thrust = 0.0
+        if v.armed and v.setpoint is not None:
+            lift = G + VZ_LOOP_BANDWIDTH * (u3 * pp.max_vz - s.vz)
+            thrust = self.commander.params["MPC_THR_HOVER"] * lift / (G * math.cos(s.phi) * math.cos(s.theta))
+        yaw_rate_frd = u4 * pp.max_yaw_rate                    # the firmware's psi' is -Ud4 * max, FLU
+        return mav.MAVLink_attitude_target_message(self._boot_ms, 0, [qw, qx, qy, qz], 0.0, 0.0, yaw_rate_frd,
+                                                   min(1.0, max(0.0, thrust)))
 
     def altitude(self) -> mav.MAVLink_altitude_message:
         s = self.commander.vehicle.estimate

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .controller import DEFAULT_GAINS, Gains, Setpoint, control, integral_rates
+from .controller import DEFAULT_GAINS, AttitudeSetpoint, Gains, Setpoint, attitude_control, control, integral_rates
 from .disturbance import DisturbanceObserver
 from .estimator import PositionEstimator
 from .model import ArDroneParams, Firmware, State, Wind, ground_contact, rk4_step
@@ -60,7 +60,9 @@ class SimVehicle:
         self.state = state or State()
         self.time = 0.0
         self.armed = False
-        self.setpoint: Setpoint | None = None
+        self.setpoint: Setpoint | AttitudeSetpoint | None = None
+        self.hover_thrust = 0.5             # MPC_THR_HOVER: the thrust of an AttitudeSetpoint that holds altitude
+        self.tilt_reference: tuple[float, float] | None = None   # roll, pitch the firmware holds in rate mode
         self.commands: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self.integral: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.volts: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -106,6 +108,19 @@ class SimVehicle:
         if not armed:
             self.setpoint = None
 
+    def _tilt(self, dt: float) -> tuple[float, float]:
+        """Roll and pitch to hold: the attitude setpoint's, or body rates integrated from where
+        the vehicle was when they started (its firmware holds attitudes, PX4's rate loop rates)."""
+        sp, s = self.setpoint, self.estimate
+        if sp.attitude:
+            self.tilt_reference = None
+            return sp.roll, sp.pitch
+        roll, pitch = self.tilt_reference if self.tilt_reference is not None else (s.phi, s.theta)
+        limit = self.params.max_tilt
+        self.tilt_reference = (min(limit, max(-limit, roll + sp.rates[0] * dt)),
+                               min(limit, max(-limit, pitch + sp.rates[1] * dt)))
+        return self.tilt_reference
+
     def _integrate(self, dt: float) -> None:
         """Advance the controller's integral term; frozen on the ground so it cannot wind up."""
         if self.on_ground:
@@ -118,7 +133,11 @@ class SimVehicle:
         """Advance by one physics step."""
         dt = self.rates.physics_dt
         if self._steps % self.rates.control_every == 0:
-            if self.armed and self.setpoint is not None:
+            if self.armed and isinstance(self.setpoint, AttitudeSetpoint):
+                self.commands = attitude_control(self.estimate, self.setpoint, self._tilt(self.rates.control_every * dt),
+                                                 self.hover_thrust, self.gains, self.params)
+            elif self.armed and self.setpoint is not None:
+                self.tilt_reference = None
                 self._integrate(self.rates.control_every * dt)
                 added = self.integral
                 if self.observer is not None:      # ask for what the disturbance does not already give
