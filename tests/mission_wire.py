@@ -249,14 +249,8 @@ async def mavsdk_mission_as_px4(port: int, sysid: int, tol: float, timeout: floa
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as mavsdk:
         await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        deadline = time.monotonic() + 15.0
-        system = None
-        while system is None and time.monotonic() < deadline:
-            for s in await mavsdk.get_systems():
-                if await s.get_system_id() == sysid:
-                    system = s
-            await asyncio.sleep(0.2)
-        assert system is not None, "MAVSDK did not discover the vehicle"
+        system = await _system(mavsdk, sysid)
+        deadline = time.monotonic()
         mission, telemetry, action = MissionRawAsync(system), TelemetryAsync(system), ActionAsync(system)
         home = await telemetry.home()
         while not math.isfinite(home.latitude_deg) and time.monotonic() < deadline + 10.0:
@@ -286,17 +280,7 @@ async def mavsdk_mission_as_px4(port: int, sysid: int, tol: float, timeout: floa
             await asyncio.sleep(0.2)
         await action.arm()
         await mission.start_mission()
-        modes: list = []
-        armed_seen, disarmed = False, False
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not disarmed:
-            mode = await telemetry.flight_mode()
-            if not modes or modes[-1] != mode:
-                modes.append(mode)
-            armed = await telemetry.armed()
-            armed_seen |= armed
-            disarmed = armed_seen and not armed
-            await asyncio.sleep(0.1)
+        modes, disarmed = await _modes_until_disarmed(telemetry, timeout)
         pos = await telemetry.position()
         north, east, _ = geodetic_to_ned(pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m, *origin)
         out = dict(modes=modes, landed_at=(north, east), disarmed=disarmed)
@@ -306,6 +290,33 @@ async def mavsdk_mission_as_px4(port: int, sysid: int, tol: float, timeout: floa
         assert math.hypot(north, east) < tol, out                # landed at home
         assert modes[-1] == FlightMode.HOLD, out                 # PX4 leaves AUTO.RTL for HOLD on disarming
         return out
+
+
+async def _system(mavsdk, sysid: int):
+    """The MAVSDK system with this sysid, once discovered (15 s at most)."""
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        for s in await mavsdk.get_systems():
+            if await s.get_system_id() == sysid:
+                return s
+        await asyncio.sleep(0.2)
+    raise AssertionError("MAVSDK did not discover the vehicle")
+
+
+async def _modes_until_disarmed(telemetry, timeout: float) -> tuple[list, bool]:
+    """The flight modes MAVSDK reports, in order, until the vehicle disarms (or the timeout)."""
+    modes: list = []
+    armed_seen, disarmed = False, False
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not disarmed:
+        mode = await telemetry.flight_mode()
+        if not modes or modes[-1] != mode:
+            modes.append(mode)
+        armed = await telemetry.armed()
+        armed_seen |= armed
+        disarmed = armed_seen and not armed
+        await asyncio.sleep(0.1)
+    return modes, disarmed
 
 
 def replace_frame(f: tuple, frame: int) -> tuple:
