@@ -209,7 +209,7 @@ class StreamingClient(MavClient):
     """MavClient that keeps an offboard setpoint stream going while it waits (one thread).
 
     `stream` is None or the keyword arguments of `setpoint()` (of `global_setpoint()` when it has
-    `lat`, of `attitude_target()` when it has `q`); it is re-sent every `period`
+    `lat`, of `attitude_target()` when it has `q`; MANUAL_CONTROL x, y, z, r with `sticks`); it is re-sent every `period`
     wall seconds from inside every wait. `sim_ms` is the newest time_boot_ms seen (sim time).
     Commands drain the socket first, so an ACK is never lost to a full receive buffer.
     """
@@ -225,6 +225,9 @@ class StreamingClient(MavClient):
     def _tick(self) -> None:
         if self.stream is not None and time.monotonic() >= self._next_sp:
             self._next_sp = time.monotonic() + self.period
+            if "sticks" in self.stream:        # MANUAL_CONTROL: QGroundControl's virtual joystick
+                self.mav.manual_control_send(self.sysid, *self.stream["sticks"], 0)
+                return
             send = self.global_setpoint if "lat" in self.stream else self.attitude_target if "q" in self.stream \
                 else self.setpoint
             send(**self.stream)

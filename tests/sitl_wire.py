@@ -196,7 +196,8 @@ def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5
     reports. SET_ATTITUDE_TARGET with the nose tilt_deg down and that thrust (over the tilt's
     cosine) for 1 s pitches the vehicle to it (within 2 deg) and speeds it up forward, holding
     altitude to 0.5 m/s; level for 1 s; then body rates (yaw 30 deg/s, roll and pitch 0) for 2 s
-    turn it by 60 deg (within 20) staying within 4 deg of level; a position setpoint then stops
+    turn it at 30 deg/s (within 8, in the second second: PX4 SIH takes about a second to get
+    there) staying within 4 deg of level; a position setpoint then stops
     it within tol of where the attitude flight began. MAVSDK's set_attitude and
     set_attitude_rate send exactly these. Returns what it measured."""
     start = c.fresh("LOCAL_POSITION_NED")
@@ -217,13 +218,65 @@ def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5
     def forward(m) -> float:
         return m.vx * math.cos(yaw) + m.vy * math.sin(yaw)
     pos, att = tilted["LOCAL_POSITION_NED"], turning["ATTITUDE"]
+    late = sorted(math.degrees(a.yawspeed) for a in att[len(att) // 2:])     # the second second
     out = dict(hover_thrust=hover, pitch_deg=math.degrees(tilted["ATTITUDE"][-1].pitch),
                forward_gain=forward(pos[-1]) - forward(pos[0]), max_vz=max(abs(m.vz) for m in pos + turning["LOCAL_POSITION_NED"]),
                turned_deg=math.degrees((att[-1].yaw - att[0].yaw + math.pi) % (2 * math.pi) - math.pi),
+               yaw_rate_deg_s=late[len(late) // 2],
                max_tilt_turning_deg=math.degrees(max(max(abs(a.roll), abs(a.pitch)) for a in att)), back=back is not None)
     assert 0.2 < hover < 0.9, out
     assert abs(out["pitch_deg"] + tilt_deg) < 2.0 and out["forward_gain"] > 0.3, out
     assert out["max_vz"] < 0.5, out
-    assert abs(out["turned_deg"] - 60.0) < 20.0 and out["max_tilt_turning_deg"] < 4.0, out
+    assert abs(out["yaw_rate_deg_s"] - 30.0) < 8.0 and out["turned_deg"] > 25.0, out
+    assert out["max_tilt_turning_deg"] < 4.0, out
     assert out["back"], out
+    return out
+
+
+CENTRED = (0, 0, 500, 0)           # MANUAL_CONTROL x, y, z (throttle 0..1000), r: sticks at rest
+
+
+def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
+    """Airborne in AUTO.LOITER: POSCTL without manual control input is accepted, but PX4 v1.17
+    stays in AUTO.LOITER; with QGroundControl's virtual joystick (MANUAL_CONTROL at 50 Hz) it
+    is entered and, sticks at rest, holds within tol; pitch stick forward flies forward,
+    throttle up climbs, yaw stick right turns clockwise, and sticks at rest stop it; when the
+    joystick goes silent the vehicle holds in AUTO.LOITER (PX4's manual-control-loss failsafe,
+    NAV_RCL_ACT after COM_FAIL_ACT_T). Returns what it measured."""
+    c.stream = None
+    without = c.set_mode(3)
+    modes_without = {h.custom_mode for h in collect(c, {"HEARTBEAT"}, 2.0)["HEARTBEAT"]}
+    c.stream = dict(sticks=CENTRED)
+    c.sleep(0.3)
+    entered = c.set_mode(3)
+    assert c.wait_mode(Mode.POSCTL, 5) is not None, (without, modes_without, entered)
+
+    def phase(sticks, sim_s):
+        c.stream = dict(sticks=sticks)
+        got = collect(c, {"LOCAL_POSITION_NED", "ATTITUDE"}, sim_s)
+        return got["LOCAL_POSITION_NED"], got["ATTITUDE"]
+    rest, _ = phase(CENTRED, 2.0)
+    yaw = c.fresh("ATTITUDE").yaw
+    fwd, _ = phase((600, 0, 500, 0), 3.0)
+    stopping, _ = phase(CENTRED, 4.0)
+    climb, _ = phase((0, 0, 800, 0), 1.5)
+    _, turning = phase((0, 0, 500, 500), 2.0)
+    phase(CENTRED, 1.0)
+    c.stream = None
+    left = c.wait("HEARTBEAT", lambda h: h.custom_mode != Mode.POSCTL.custom_mode, 20.0)
+    dn, de = fwd[-1].x - fwd[0].x, fwd[-1].y - fwd[0].y
+    speeds = [math.hypot(m.vx, m.vy) for m in stopping[-len(stopping) // 3:]]
+    out = dict(without=without, modes_without=modes_without, entered=entered,
+               rest_drift=max(math.dist((m.x, m.y, m.z), (rest[0].x, rest[0].y, rest[0].z)) for m in rest),
+               forward=dn * math.cos(yaw) + de * math.sin(yaw), sideways=-dn * math.sin(yaw) + de * math.cos(yaw),
+               stopped_speed=sorted(speeds)[len(speeds) // 2], climbed=climb[0].z - climb[-1].z,
+               turned_deg=math.degrees((turning[-1].yaw - turning[0].yaw + math.pi) % (2 * math.pi) - math.pi),
+               after_loss=None if left is None else Mode.from_custom_mode(left.custom_mode))
+    assert without == ACCEPTED and modes_without == {Mode.LOITER.custom_mode} and entered == ACCEPTED, out
+    assert out["rest_drift"] < tol, out
+    assert out["forward"] > 0.5 and abs(out["sideways"]) < 0.5 * out["forward"], out
+    assert out["stopped_speed"] < 0.2, out
+    assert out["climbed"] > 0.3, out
+    assert out["turned_deg"] > 20.0, out
+    assert out["after_loss"] is Mode.LOITER, out
     return out

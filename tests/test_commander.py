@@ -34,7 +34,8 @@ class Rig:
     """One vehicle and its commander, stepped like the runner steps them.
 
     `stream`, when set, is offered to the commander before every update, like a client's
-    setpoint stream at the commander rate; `last_sent` is when it was last offered.
+    setpoint stream at the commander rate; `last_sent` is when it was last offered. `sticks`,
+    when set, are MANUAL_CONTROL's x, y, z, r, offered the same way (a joystick).
     """
 
     def __init__(self, **params: float) -> None:
@@ -44,6 +45,7 @@ class Rig:
         self.vehicle = SimVehicle(state=State(psi=math.pi / 2))
         self.commander = Commander(self.vehicle, self.params, HOME)
         self.stream: Setpoint | None = None
+        self.sticks: tuple[int, int, int, int] | None = None
         self.last_sent = -math.inf
         self._steps = 0
 
@@ -63,6 +65,8 @@ class Rig:
             if self.stream is not None:
                 assert self.commander.accept_setpoint(self.stream) is None
                 self.last_sent = self.now
+            if self.sticks is not None:
+                self.commander.manual_input(*self.sticks)
             self.commander.update()
 
     def run(self, seconds: float) -> None:
@@ -242,12 +246,15 @@ def test_offboard_is_refused_without_a_fresh_setpoint_and_accepted_with_one():
     assert c.active_setpoint() == sp
 
 
-@pytest.mark.parametrize("action, expected", [(OBL_HOLD, Mode.LOITER), (OBL_LAND, Mode.LAND),
-                                              (OBL_RETURN, Mode.RTL), (OBL_POSITION, Mode.POSCTL)],
-                         ids=["hold", "land", "return", "position"])
-def test_offboard_setpoint_loss_runs_com_obl_rc_act(action, expected):
+@pytest.mark.parametrize("action, sticks, expected", [
+    (OBL_HOLD, None, Mode.LOITER), (OBL_LAND, None, Mode.LAND), (OBL_RETURN, None, Mode.RTL),
+    (OBL_POSITION, (0, 0, 500, 0), Mode.POSCTL),
+    (OBL_POSITION, None, Mode.RTL)],            # PX4: position mode needs manual control, else NAV_RCL_ACT (2)
+    ids=["hold", "land", "return", "position", "position without a joystick"])
+def test_offboard_setpoint_loss_runs_com_obl_rc_act(action, sticks, expected):
     loss_t = 1.5
     rig = Rig(COM_OBL_RC_ACT=action, COM_OF_LOSS_T=loss_t).hovering()
+    rig.sticks = sticks
     c = rig.commander
     target = (1.0, 1.0, 2.0)
     rig.offboard_at(Setpoint(position=target))
@@ -273,7 +280,9 @@ def test_offboard_setpoint_loss_runs_com_obl_rc_act(action, expected):
                          ids=["hold", "return", "land"])
 def test_data_link_loss_runs_nav_dll_act(action, expected):
     rig = Rig(NAV_DLL_ACT=action, COM_DL_LOSS_T=5).hovering()
+    rig.sticks = (0, 0, 500, 0)
     c = rig.commander
+    rig.run(0.1)
     assert c.request_mode(Mode.POSCTL) == ACCEPTED
     c.gcs_heartbeat()
     rig.run(4.0)
@@ -290,6 +299,8 @@ def test_data_link_loss_needs_nav_dll_act_and_a_ground_station():
     disabled.commander.gcs_heartbeat()
     no_gcs = Rig(NAV_DLL_ACT=2, COM_DL_LOSS_T=5).hovering()   # never heard a GCS: no link to lose
     for rig in (disabled, no_gcs):
+        rig.sticks = (0, 0, 500, 0)
+        rig.run(0.1)
         assert rig.commander.request_mode(Mode.POSCTL) == ACCEPTED
         rig.run(8.0)
         assert rig.commander.mode is Mode.POSCTL
@@ -381,3 +392,37 @@ def test_setpoints_out_of_range_or_not_finite_are_refused():
     assert c.accept_setpoint(Setpoint(position=(0.0, 0.0, 2.0), yaw=math.inf)) == "non-finite value"
     assert not c.offboard_available
     assert c.accept_setpoint(Setpoint(velocity=(8.0, 6.0, None), acceleration=(20.0, None, None))) is None
+
+
+# ----- POSCTL from MANUAL_CONTROL -----------------------------------------------------------------
+def test_posctl_waits_for_a_joystick_flies_its_sticks_and_fails_safe_when_it_goes():
+    rig = Rig(COM_FAIL_ACT_T=2.0).hovering()
+    c = rig.commander
+    assert c.request_mode(Mode.POSCTL) == ACCEPTED and c.mode is Mode.LOITER   # no joystick: holds
+    rig.sticks = (0, 0, 500, 0)
+    assert rig.run_until(lambda: c.mode is Mode.POSCTL, 1.0) is not None         # it comes: POSCTL
+    rig.run(2.0)                                                                  # the climb brakes, locks
+    start, heading = rig.position, rig.vehicle.state.psi                         # pi/2: facing north
+    rig.sticks = (600, 0, 500, 0)                                                 # pitch stick forward
+    rig.run(3.0)
+    moved = (rig.position[0] - start[0], rig.position[1] - start[1])
+    forward = moved[0] * math.cos(heading) + moved[1] * math.sin(heading)
+    assert forward > 1.0 and abs(moved[0]) < 0.1 * forward, moved
+    rig.sticks = (0, 0, 500, 0)                                                   # let go: brakes, locks
+    rig.run(4.0)
+    here = rig.position
+    rig.run(2.0)
+    assert rig.near(here, 0.1) and abs(rig.position[2] - start[2]) < 0.05, (here, rig.position)
+    rig.sticks = None                                                             # the joystick goes
+    t = rig.run_until(lambda: c.mode is not Mode.POSCTL, 2.0)
+    assert t is not None and c.mode is Mode.LOITER and "Failsafe: manual control lost, AUTO.LOITER" in rig.texts()
+    t_rtl = rig.run_until(lambda: c.mode is Mode.RTL, 4.0)                        # NAV_RCL_ACT = 2 after the hold
+    assert t_rtl is not None and 1.9 < t_rtl - t < 2.1, (t, t_rtl)
+
+
+def test_manual_control_is_ignored_when_com_rc_in_mode_says_rc_only():
+    rig = Rig(COM_RC_IN_MODE=0).hovering()
+    rig.sticks = (0, 0, 500, 0)
+    assert rig.commander.request_mode(Mode.POSCTL) == ACCEPTED
+    rig.run(1.0)
+    assert rig.commander.mode is Mode.LOITER

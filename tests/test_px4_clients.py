@@ -11,7 +11,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from mission_wire import mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
 from sitl_fleet import StreamingClient
-from sitl_wire import (attitude_offboard_as_px4, ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
+from sitl_wire import (attitude_offboard_as_px4, manual_control_as_px4, ACCEPTED, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, reposition_as_px4,
                        wait_disarmed)
 from test_px4_sih import needs_px4
 from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
@@ -67,3 +67,20 @@ def test_px4_answers_mavsdk_mission_raw_as_mlcs_sitl_does(px4_fleet):
     """tests/test_sitl_mission.py runs the same MAVSDK session against `mlcs sitl`."""
     inst = px4_fleet.instances[0]
     asyncio.run(mavsdk_mission_as_px4(inst.api_port, inst.sysid, tol=1.0))   # GPS: lands within ~0.5 m
+
+
+@pytest.mark.px4
+@needs_px4
+def test_px4_flies_qgroundcontrol_virtual_joystick_as_mlcs_sitl_does(px4_fleet):
+    """tests/test_sitl_offboard.py holds `mlcs sitl` to the same expectations (manual_control_as_px4)."""
+    inst = px4_fleet.instances[0]
+    c = StreamingClient(inst.api_port, sysid=inst.sysid)
+    try:
+        assert c.take_off(timeout=40.0), "PX4 did not take off"
+        manual_control_as_px4(c, tol=0.5)             # GPS: PX4's estimate holds to a few decimetres
+        c.stream = None
+        assert c.command(mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED
+        assert wait_disarmed(c, timeout=60.0) is not None
+    finally:
+        c.stream = None
+        c.close()

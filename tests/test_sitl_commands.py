@@ -11,7 +11,7 @@ import pytest
 
 from bridge.px4 import Mode
 from sitl_fleet import StreamingClient, mav, streaming_client
-from sitl_wire import (ACCEPTED, ARM, DENIED, HOME_TOL, IN_AIR, INT32, K, LANDING, NAN, ON_GROUND, POS_ONLY, REAL32,
+from sitl_wire import (ACCEPTED, ARM, CENTRED, DENIED, HOME_TOL, IN_AIR, INT32, K, LANDING, NAN, ON_GROUND, POS_ONLY, REAL32,
                        TAKEOFF, TEMP_REJECTED, bytewise_int, enter_offboard, horizontal, is_armed, track,
                        wait_disarmed)
 
@@ -71,8 +71,10 @@ def _take_off_and_change_modes(c: StreamingClient) -> None:
     assert c.armed() is True
 
     # DO_SET_MODE to each mode
+    c.stream = dict(sticks=CENTRED)                              # POSCTL needs a joystick (sitl_wire.manual_control_as_px4)
     assert c.set_mode(3) == ACCEPTED and c.wait_mode(Mode.POSCTL, 5)
     assert c.set_mode(4, 3) == ACCEPTED and c.wait_mode(Mode.LOITER, 5)
+    c.stream = None
     assert c.set_mode(4, 5) == ACCEPTED and c.wait_mode(Mode.RTL, 5)
     assert c.set_mode(4, 3) == ACCEPTED and c.wait_mode(Mode.LOITER, 5)
     assert c.set_mode(4, 6) == ACCEPTED and c.wait_mode(Mode.LAND, 5)

@@ -11,7 +11,7 @@ import pytest
 
 from bridge.px4 import Mode
 from sitl_fleet import StreamingClient, mav, streaming_client
-from sitl_wire import (attitude_offboard_as_px4, BODY_NED, HOME_TOL, INT32, K, NAN, POS_ONLY, POS_YAW, SETTLE_WALL_S, SETTLED, VEL_ONLY,
+from sitl_wire import (attitude_offboard_as_px4, manual_control_as_px4, BODY_NED, HOME_TOL, INT32, K, NAN, POS_ONLY, POS_YAW, SETTLE_WALL_S, SETTLED, VEL_ONLY,
                        bytewise_int, collect, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, horizontal,
                        reposition_as_px4, track, wait_disarmed)
 
@@ -125,6 +125,7 @@ def test_offboard_setpoints(fleet_factory):
         global_setpoints_as_px4(c, tol=0.1)
         attitude_offboard_as_px4(c, tol=0.1)
         reposition_as_px4(c, tol=0.1)
+        manual_control_as_px4(c, tol=0.1)
     finally:
         c.stream = None
         c.close()

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.frames import enu_to_ned, ned_to_geodetic
 from bridge.px4 import DATALINK_LOSS_MODES, OFFBOARD_ENTRY_MAX_AGE_S, OFFBOARD_LOSS_MODES, Mode
 from .controller import AttitudeSetpoint, Axis3, Setpoint
+from .manual_control import ManualControl
 from .mission_transfer import Plans
 from .navigator import MissionFlight
 from .params import Params
@@ -96,6 +97,9 @@ class Commander:
         self._ground_since: float | None = 0.0
         self._last_gcs_heartbeat: float | None = None
         self._dll_triggered = False
+        self.manual = ManualControl(params)  # MANUAL_CONTROL's sticks, for POSCTL
+        self._wants_posctl = False          # asked for POSCTL, flying AUTO.LOITER until manual control comes
+        self._rcl_action_at: float | None = None   # manual control lost: NAV_RCL_ACT after the hold
         self.plans = Plans()                # what the mission protocol stores
         self.navigator = MissionFlight(self.plans, params, (home.lat_deg, home.lon_deg, home.alt_m))
 
@@ -165,6 +169,7 @@ class Commander:
             return TEMPORARILY_REJECTED
         self.vehicle.arm(True)
         self._armed_at = self.now
+        self.manual.seen_since_arming = self.manual.available(self.now)
         self._airborne_since_arm = False
         self._dll_triggered = False
         self._hold = self._hold_here()
@@ -177,6 +182,12 @@ class Commander:
 
     def request_mode(self, mode: Mode) -> int:
         """A mode change asked for by a client (DO_SET_MODE, NAV_LAND, ...), with PX4's rules."""
+        self._rcl_action_at = None
+        self._wants_posctl = mode is Mode.POSCTL
+        if mode is Mode.POSCTL:
+            # PX4 accepts it, and holds in AUTO.LOITER until there is manual control to fly it with
+            self._set_mode(mode if self.manual.available(self.now) else Mode.LOITER, keep_hold=self.mode is Mode.LOITER)
+            return ACCEPTED
         if mode is Mode.OFFBOARD:
             if not self.offboard_available:
                 self.announce(mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard denied: no setpoint stream")
@@ -271,6 +282,10 @@ class Commander:
             self.offboard_setpoints += 1
         return None
 
+    def manual_input(self, x: int, y: int, z: int, r: int) -> None:
+        """MANUAL_CONTROL (QGroundControl's virtual joystick): POSCTL's sticks."""
+        self.manual.receive(x, y, z, r, self.now)
+
     def gcs_heartbeat(self) -> None:
         """A ground station is alive: restarts the data-link loss timer (NAV_DLL_ACT)."""
         self._last_gcs_heartbeat = self.now
@@ -300,20 +315,42 @@ class Commander:
             self._airborne_since_arm = True
         self._check_failsafes()
         task = {Mode.OFFBOARD: self._fly_offboard, Mode.TAKEOFF: self._fly_takeoff,
-                Mode.LOITER: self._fly_hold, Mode.POSCTL: self._fly_hold,
+                Mode.LOITER: self._fly_hold, Mode.POSCTL: self._fly_posctl,
                 Mode.LAND: self._fly_land, Mode.RTL: self._fly_rtl, Mode.MISSION: self._fly_mission}[self.mode]
         task()
         self._auto_disarm()
 
     def _check_failsafes(self) -> None:
         if self.mode is Mode.OFFBOARD and self.now - self._last_setpoint_at > self.params["COM_OF_LOSS_T"]:
-            action = int(self.params["COM_OBL_RC_ACT"])
-            self._failsafe(OFFBOARD_LOSS_MODES.get(action, Mode.LOITER), "offboard setpoints lost")
+            target = OFFBOARD_LOSS_MODES.get(int(self.params["COM_OBL_RC_ACT"]), Mode.LOITER)
+            if target is Mode.POSCTL and not self.manual.available(self.now):   # PX4: then NAV_RCL_ACT's
+                target = DATALINK_LOSS_MODES.get(int(self.params["NAV_RCL_ACT"]), Mode.LOITER)
+            self._failsafe(target, "offboard setpoints lost")
+        self._check_manual_control()
         dll = int(self.params["NAV_DLL_ACT"])
         if (dll in DATALINK_LOSS_MODES and self._last_gcs_heartbeat is not None and not self._dll_triggered
                 and self.now - self._last_gcs_heartbeat > self.params["COM_DL_LOSS_T"]):
             self._dll_triggered = True
             self._failsafe(DATALINK_LOSS_MODES[dll], "data link lost")
+
+    def _check_manual_control(self) -> None:
+        """POSCTL without manual control holds; losing manual control that was there since
+        arming is PX4's failsafe: hold for COM_FAIL_ACT_T, then NAV_RCL_ACT."""
+        available = self.manual.available(self.now)
+        if self._wants_posctl and self.mode is Mode.LOITER and available:
+            self._set_mode(Mode.POSCTL, keep_hold=False)
+        elif self.mode is Mode.POSCTL and not available:
+            if self.manual.seen_since_arming:
+                self._wants_posctl = False
+                self._rcl_action_at = self.now + self.params["COM_FAIL_ACT_T"]
+                self._failsafe(Mode.LOITER, "manual control lost")
+            else:
+                self._set_mode(Mode.LOITER, keep_hold=False)
+        if self._rcl_action_at is not None and self.now >= self._rcl_action_at:
+            self._rcl_action_at = None
+            target = DATALINK_LOSS_MODES.get(int(self.params["NAV_RCL_ACT"]))
+            if target is not None and target is not Mode.LOITER:
+                self._failsafe(target, "manual control lost")
 
     def _failsafe(self, target: Mode, reason: str) -> None:
         self.announce(mav.MAV_SEVERITY_WARNING, f"Failsafe: {reason}, {target.label}")
@@ -348,6 +385,13 @@ class Commander:
         if not climbing and abs(s.z - self._takeoff_alt) < TAKEOFF_REACHED_M:
             self._hold = self.vehicle.setpoint
             self._set_mode(Mode.LOITER, keep_hold=True)
+
+    def _fly_posctl(self) -> None:
+        throttle = self.manual.sticks[2]
+        if self.landed and throttle <= self.params["MPC_HOLD_DZ"]:
+            self.vehicle.setpoint = None   # on the ground, throttle not up: stays there
+        else:
+            self.vehicle.setpoint = self.manual.setpoint(self.vehicle.estimate)
 
     def _fly_hold(self) -> None:
         hold = self._hold
@@ -407,6 +451,8 @@ class Commander:
             self._rtl_alt = max(self.vehicle.estimate.z, self.params["RTL_RETURN_ALT"])
         if mode is Mode.TAKEOFF and self._takeoff_alt <= 0.0:
             self._takeoff_alt = self.params["MIS_TAKEOFF_ALT"]
+        if mode is Mode.POSCTL and mode is not self.mode:
+            self.manual.start()
         if mode is not self.mode:
             self.mode = mode
             self.changed = True

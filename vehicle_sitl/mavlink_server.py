@@ -183,6 +183,13 @@ class MavlinkServer:
         refusal = sp if isinstance(sp, str) else self.commander.accept_setpoint(sp)
         return [] if refusal is None else self._rejected(refusal)
 
+    def _on_manual_control(self, m: mav.MAVLink_manual_control_message) -> Replies:
+        if m.target in (0, self.sysid):              # PX4 checks its own `target` field
+            self.commander.manual_input(m.x, m.y, m.z, m.r)
+        else:
+            self.counters.wrong_target += 1
+        return []
+
     def _on_attitude_target(self, m: mav.MAVLink_set_attitude_target_message) -> Replies:
         sp = decode_attitude(m)
         if sp is None:
@@ -355,6 +362,7 @@ _HANDLERS = {
     "SET_POSITION_TARGET_LOCAL_NED": MavlinkServer._on_setpoint,
     "SET_POSITION_TARGET_GLOBAL_INT": MavlinkServer._on_global_setpoint,
     "SET_ATTITUDE_TARGET": MavlinkServer._on_attitude_target,
+    "MANUAL_CONTROL": MavlinkServer._on_manual_control,
     "PARAM_REQUEST_LIST": MavlinkServer._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkServer._on_param_request_read,
     "PARAM_SET": MavlinkServer._on_param_set,

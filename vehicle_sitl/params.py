@@ -43,6 +43,18 @@ def _defaults(sysid: int) -> dict[str, Param]:
         "COM_OF_LOSS_T": Param(1.0, f, 0.2, 60.0),
         "COM_OBL_RC_ACT": Param(OBL_HOLD, i, 0, 7),
         "NAV_DLL_ACT": Param(0, i, 0, 6),
+        "NAV_RCL_ACT": Param(2, i, 0, 6),               # manual control lost (after COM_FAIL_ACT_T): 2 = return
+        "COM_RC_IN_MODE": Param(3, i, 0, 4),            # 0 RC only and 4 disabled ignore MAVLink joysticks
+        "COM_RC_LOSS_T": Param(0.5, f, 0.0, 35.0),
+        "COM_FAIL_ACT_T": Param(5.0, f, 0.0, 25.0),     # the hold before a failsafe's action
+        "MPC_VEL_MANUAL": Param(2.0, f, 0.5, 10.0),     # POSCTL: full stick (PX4: 10 m/s)
+        "MPC_Z_VEL_MAX_UP": Param(1.0, f, 0.5, 8.0),
+        "MPC_Z_VEL_MAX_DN": Param(1.0, f, 0.5, 4.0),
+        "MPC_MAN_Y_MAX": Param(100.0, f, 0.0, 400.0),   # deg/s at full yaw stick (PX4: 150)
+        "MPC_XY_MAN_EXPO": Param(0.6, f, 0.0, 1.0),
+        "MPC_Z_MAN_EXPO": Param(0.6, f, 0.0, 1.0),
+        "MPC_YAW_EXPO": Param(0.6, f, 0.0, 1.0),
+        "MPC_HOLD_DZ": Param(0.1, f, 0.0, 1.0),         # a stick inside this is let go
         "COM_DL_LOSS_T": Param(10, i, 5, 300),
         "COM_DISARM_LAND": Param(2.0, f, -1.0, 20.0),
         "COM_DISARM_PRFLT": Param(10.0, f, -1.0, 60.0),
