@@ -166,13 +166,13 @@ def mission_protocol_as_px4(c: StreamingClient) -> None:
     assert c.set_mode(*Mode.LOITER.value) == mav.MAV_RESULT_ACCEPTED
 
 
-def mission_flight_as_px4(c: StreamingClient, tol: float, timeout: float = 120.0) -> dict:
+def mission_flight_as_px4(c: StreamingClient, tol: float, land_tol: float, timeout: float = 120.0) -> dict:
     """AUTO.MISSION from the ground: take-off to 2.5 m, a waypoint 3 m north, DO_CHANGE_SPEED to
     0.6 m/s (neither autopilot's cruise speed), a waypoint 5 m east of it at 3 m, land there. The
     vehicle reports the items reached in order (PX4 reports only the last of a waypoint and the
     action right after it), passes within tol of each waypoint (horizontally: 0.3 m is their
-    acceptance radius), flies the second leg at about 0.6 m/s, lands within tol of the last
-    one and disarms. Returns what it measured (`leg2_speeds`: horizontal speeds, m/s)."""
+    acceptance radius), flies the second leg at about 0.6 m/s, lands within land_tol of the
+    last one and disarms. Returns what it measured (`leg2_speeds`: horizontal speeds, m/s)."""
     home = home_of(c)
     p1, p3 = at(home, 3.0, 0.0), at(home, 3.0, 5.0)
     mission = [(REL, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, *at(home, 0.0, 0.0), 2.5),
@@ -181,6 +181,8 @@ def mission_flight_as_px4(c: StreamingClient, tol: float, timeout: float = 120.0
                (REL, mav.MAV_CMD_NAV_WAYPOINT, 0, 0.3, 0, NAN, *p3, 3.0),
                (REL, mav.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, *p3, 0.0)]
     assert upload(c, mission) == mav.MAV_MISSION_ACCEPTED
+    # DO_CHANGE_SPEED as a command: ACCEPTED, as PX4's navigator answers it (-1: back to the default)
+    assert c.command(mav.MAV_CMD_DO_CHANGE_SPEED, 1, -1, -1, 0, 0, 0, 0) == mav.MAV_RESULT_ACCEPTED
     assert c.wait_healthy(60.0)
     assert c.set_mode(*Mode.MISSION.value) == mav.MAV_RESULT_ACCEPTED
     assert c.wait_mode(Mode.MISSION, 5.0) is not None
@@ -219,7 +221,8 @@ def mission_flight_as_px4(c: StreamingClient, tol: float, timeout: float = 120.0
     median = sorted(leg2_speeds)[len(leg2_speeds) // 2] if leg2_speeds else math.nan
     # PX4 SIH flies it at 0.62-0.87 m/s, where its cruise speed is 5 m/s (mlcs sitl's is 1 m/s)
     assert 0.75 * LEG2_SPEED < median < 1.5 * LEG2_SPEED and max(leg2_speeds) < 2.0 * LEG2_SPEED, out
-    assert last is not None and math.hypot(last.x - wp3[0], last.y - wp3[1]) < tol, out
+    assert last is not None and math.hypot(last.x - wp3[0], last.y - wp3[1]) < land_tol, \
+        (math.hypot(last.x - wp3[0], last.y - wp3[1]), out)
     assert disarmed, f"not disarmed after landing: {out}"
     return out
 

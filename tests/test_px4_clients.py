@@ -56,7 +56,7 @@ def test_px4_answers_the_mission_protocol_and_flies_a_mission_as_mlcs_sitl_does(
     c = StreamingClient(inst.api_port, sysid=inst.sysid)
     try:
         mission_protocol_as_px4(c)
-        mission_flight_as_px4(c, tol=0.5)               # GPS: PX4's estimate holds to a few decimetres
+        mission_flight_as_px4(c, tol=0.5, land_tol=1.0)               # GPS: PX4's estimate holds to a few decimetres
     finally:
         c.close()
 

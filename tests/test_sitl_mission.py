@@ -20,7 +20,7 @@ def test_mission_protocol_and_flight_as_px4(fleet_factory):
     c = streaming_client(fleet)
     try:
         mission_protocol_as_px4(c)
-        out = mission_flight_as_px4(c, tol=0.1)
+        out = mission_flight_as_px4(c, tol=0.1, land_tol=0.1)
         assert max(out["leg2_speeds"]) < 1.2 * LEG2_SPEED, out      # our leg's reference cruises at it
     finally:
         c.close()
