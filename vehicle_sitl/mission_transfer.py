@@ -18,7 +18,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
 
-from .mission_items import ALL_TYPES, CAPACITY, FENCE, MISSION, RALLY, MissionItem, check
+from .mission_items import ALL_TYPES, CAPACITY, FENCE, GLOBAL_FRAMES, MISSION, RALLY, MissionItem, check
 
 RETRY_S = 0.25        # MAVLINK_MISSION_RETRY_TIMEOUT_DEFAULT
 TIMEOUT_S = 5.0       # MAVLINK_MISSION_PROTOCOL_TIMEOUT_DEFAULT
@@ -104,11 +104,11 @@ class MissionTransfer:
 
     def due(self, now: float) -> Replies:
         """A lost request again after RETRY_S; an abandoned transfer given up after TIMEOUT_S."""
-        if self.state is State.GETLIST and now - self._last_sent > RETRY_S:
-            return [self._request_item(now)]
         if self.state is not State.IDLE and now - self._last_recv > TIMEOUT_S:
             self.announce(mav.MAV_SEVERITY_CRITICAL, "Operation timeout")
             self.state = State.IDLE
+        elif self.state is State.GETLIST and now - self._last_sent > RETRY_S:
+            return [self._request_item(now)]
         return []
 
     # ----- upload ---------------------------------------------------------------------------
@@ -206,7 +206,11 @@ class MissionTransfer:
             self.state = State.IDLE
             self.announce(mav.MAV_SEVERITY_CRITICAL, "WPM: REJ. CMD: Req. WP was unexpected")
             return [self._ack(sender, mav.MAV_MISSION_ERROR)]
-        item = self.plans.items[self.mission_type][m.seq]
+        items = self.plans.items[self.mission_type]
+        if m.seq >= len(items):                              # the plan changed under the download
+            self.state = State.IDLE
+            return [self._ack(sender, mav.MAV_MISSION_ERROR)]
+        item = items[m.seq]
         if self.mission_type == FENCE:
             item = replace(item, frame=mav.MAV_FRAME_GLOBAL_INT)   # as PX4 sends fence points back
         msg = item.message(*sender)
@@ -256,8 +260,7 @@ class MissionTransfer:
 
 def _as_float(m: mav.MAVLink_mission_item_int_message) -> mav.MAVLink_mission_item_message:
     """The legacy MISSION_ITEM for a client that asked with MISSION_REQUEST (degrees as floats)."""
-    scale = 1e-7 if m.frame in (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) else 1.0
+    scale = 1e-7 if m.frame in GLOBAL_FRAMES else 1.0
     return mav.MAVLink_mission_item_message(
         m.target_system, m.target_component, m.seq, m.frame, m.command, m.current, m.autocontinue,
         m.param1, m.param2, m.param3, m.param4, m.x * scale, m.y * scale, m.z, m.mission_type)
