@@ -265,8 +265,9 @@ def test_cli_sigterm_lands_the_fleet_and_writes_the_run_folder(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "sim", "circle-yaw", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30.0
-    while _cpu_seconds(proc.pid) < 2.5 and time.monotonic() < deadline:   # imports + set-up ≈ 1.3 s
-        time.sleep(0.05)                              # then well inside the 200 s mission (~7 s of CPU)
+    # imports + set-up take 1.3-3.3 s of CPU by machine, the 200 s mission 7-17 s: 5 s is inside it on both
+    while _cpu_seconds(proc.pid) < 5.0 and time.monotonic() < deadline:
+        time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
