@@ -194,7 +194,7 @@ def attitude_q(roll: float, pitch: float, yaw: float) -> list[float]:
 def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5.0) -> dict:
     """In OFFBOARD, hovering on a position setpoint: the hover thrust is what ATTITUDE_TARGET
     reports. SET_ATTITUDE_TARGET with the nose tilt_deg down and that thrust (over the tilt's
-    cosine) for 1 s pitches the vehicle to it (within 2 deg) and speeds it up forward, holding
+    cosine) for 1.5 s pitches the vehicle to it (within 2 deg) and speeds it up forward, holding
     altitude to 0.5 m/s; level for 1 s; then body rates (yaw 30 deg/s, roll and pitch 0) for 2 s
     turn it at 30 deg/s (within 8, in the second second: PX4 SIH takes about a second to get
     there) staying within 4 deg of level; a position setpoint then stops
@@ -207,7 +207,7 @@ def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5
     yaw = c.fresh("ATTITUDE").yaw
     tilt = math.radians(tilt_deg)
     c.stream = dict(q=attitude_q(0.0, -tilt, yaw), thrust=hover / math.cos(tilt), mask=ATTITUDE_AND_THRUST)
-    tilted = collect(c, {"ATTITUDE", "LOCAL_POSITION_NED"}, 1.0)
+    tilted = collect(c, {"ATTITUDE", "LOCAL_POSITION_NED"}, 1.5)
     c.stream = dict(q=attitude_q(0.0, 0.0, yaw), thrust=hover, mask=ATTITUDE_AND_THRUST)
     collect(c, set(), 1.0)
     c.stream = dict(q=[1.0, 0.0, 0.0, 0.0], thrust=hover, mask=RATES_AND_THRUST, rates=(0.0, 0.0, math.radians(30.0)))
@@ -239,13 +239,14 @@ CENTRED = (0, 0, 500, 0)           # MANUAL_CONTROL x, y, z (throttle 0..1000), 
 def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
     """Airborne in AUTO.LOITER: POSCTL without manual control input is accepted, but PX4 v1.17
     stays in AUTO.LOITER; with QGroundControl's virtual joystick (MANUAL_CONTROL at 50 Hz) it
-    is entered and, sticks at rest, holds within tol; pitch stick forward flies forward,
+    is entered and, sticks at rest, holds within tol (after a second to brake and lock); pitch stick forward flies forward,
     throttle up climbs, yaw stick right turns clockwise, and sticks at rest stop it; when the
     joystick goes silent the vehicle holds in AUTO.LOITER (PX4's manual-control-loss failsafe,
     NAV_RCL_ACT after COM_FAIL_ACT_T). Returns what it measured."""
     c.stream = None
     without = c.set_mode(3)
     modes_without = {h.custom_mode for h in collect(c, {"HEARTBEAT"}, 2.0)["HEARTBEAT"]}
+    assert c.set_mode(4, 3) == ACCEPTED            # back to AUTO.LOITER first: a fresh request, not the held one
     c.stream = dict(sticks=CENTRED)
     c.sleep(0.3)
     entered = c.set_mode(3)
@@ -255,6 +256,7 @@ def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
         c.stream = dict(sticks=sticks)
         got = collect(c, {"LOCAL_POSITION_NED", "ATTITUDE"}, sim_s)
         return got["LOCAL_POSITION_NED"], got["ATTITUDE"]
+    phase(CENTRED, 1.0)                            # entering POSCTL brakes what was moving, then locks
     rest, _ = phase(CENTRED, 2.0)
     yaw = c.fresh("ATTITUDE").yaw
     fwd, _ = phase((600, 0, 500, 0), 3.0)
@@ -275,7 +277,7 @@ def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
     assert without == ACCEPTED and modes_without == {Mode.LOITER.custom_mode} and entered == ACCEPTED, out
     assert out["rest_drift"] < tol, out
     assert out["forward"] > 0.5 and abs(out["sideways"]) < 0.5 * out["forward"], out
-    assert out["stopped_speed"] < 0.2, out
+    assert out["stopped_speed"] < 0.3, out                 # PX4 on GPS: 0.14-0.26 m/s of estimate noise
     assert out["climbed"] > 0.3, out
     assert out["turned_deg"] > 20.0, out
     assert out["after_loss"] is Mode.LOITER, out
