@@ -87,6 +87,7 @@ def assert_down(fleet, count: int) -> None:
         assert d.get("armed") is False and d.get("landed") == ON_GROUND and d.get("alt", 9.0) < 0.1, got
 
 
+@pytest.mark.slow     # 15 s: make test-slow (suite time on this 2-core machine)
 @pytest.mark.timeout(120)
 def test_land_after_the_ground_station_was_killed_mid_mission(fleet_factory, tmp_path):
     """The must-hold one: mlcs fly SIGKILLed in the mission phase, then mlcs land brings all three down."""
@@ -164,6 +165,7 @@ def test_disarm_on_the_ground_kill_only_with_yes(fleet_factory):
     assert_down(fleet, 2)
 
 
+@pytest.mark.slow     # 13 s: make test-slow (suite time on this 2-core machine)
 @pytest.mark.timeout(90)
 def test_a_vehicle_that_never_answers_fails_alone(fleet_factory):
     fleet = fleet_factory(2, speed_factor=SPEED)

@@ -271,6 +271,7 @@ def test_vehicle_killed_mid_flight_others_land(fleet3, tmp_path):
         assert states[sysid]["armed"] is False and states[sysid]["alt"] < 0.1, states
 
 
+@pytest.mark.slow     # 18 s: make test-slow (suite time on this 2-core machine)
 @pytest.mark.timeout(180)
 def test_operator_takes_a_vehicle_out_of_offboard(fleet3, tmp_path):
     """Someone switches vehicle 3 to Hold from a GCS mid-mission: the ground station notices,
@@ -320,6 +321,7 @@ def test_ground_station_killed_vehicles_hold(fleet3, tmp_path):
             proc.kill()
 
 
+@pytest.mark.slow     # 18 s: make test-slow (suite time on this 2-core machine)
 @pytest.mark.timeout(180)
 def test_sigterm_lands_everyone_and_says_so(fleet3, tmp_path):
     proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.PIPE,
@@ -335,6 +337,7 @@ def test_sigterm_lands_everyone_and_says_so(fleet3, tmp_path):
     assert all(not s["armed"] for s in gcs_states(fleet3).values())
 
 
+@pytest.mark.slow     # 12 s: make test-slow (suite time on this 2-core machine)
 @pytest.mark.timeout(120)
 def test_vehicle_that_never_becomes_healthy_aborts_before_arming(fleet3, tmp_path):
     """GPS failure injected (PX4's MAV_CMD_INJECT_FAILURE) on vehicle 2: pre-arm checks fail."""

@@ -84,6 +84,7 @@ def test_a_2s_outage_lands_everyone_and_the_lost_vehicle_once_it_is_back(relayed
     assert len(states) == 3 and all(not s["armed"] and s["alt"] < 0.1 for s in states.values()), states
 
 
+@pytest.mark.slow     # 30 s, and its resumed y_F peaked at 73 mm under load on a slower machine: make test-slow
 @pytest.mark.timeout(180)
 def test_with_wait_a_2s_outage_holds_everyone_then_the_mission_resumes_and_completes(relayed, tmp_path):
     r, stopped_at = _fly_with_outage(relayed, tmp_path, 2.0 / SPEED, "--on-link-loss", "wait:10")
