@@ -34,6 +34,9 @@ from sitl_fleet import MavClient, die_with_tests
 from zenoh_helpers import ROOT
 
 SPEED = 5.0
+# The end-to-end flight also carries a monitor, a viewer and two Foxglove clients: at x5 a slower
+# 2-core machine starved a vehicle's link until the ground station declared it lost; x3 does not.
+E2E_SPEED = 3.0
 
 
 def free_tcp_port() -> int:
@@ -44,21 +47,31 @@ def free_tcp_port() -> int:
 
 def fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str, urls: list[str] | None = None) -> list[str]:
     urls = urls or [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(3)]
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(SPEED),
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(fleet.speed_factor),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}"]
     for u in urls:
         cmd += ["--vehicle", u]
     return cmd + list(extra)
 
 
+def _fleet3(fleet_factory, speed: float):
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=speed, extra=["--zenoh", f"tcp/127.0.0.1:{port}"])
+    fleet.zenoh_port = port
+    return fleet
+
+
 @pytest.fixture
 def fleet3(fleet_factory):
     """Three vehicles publishing their truth to the router `mlcs fly` will open (until it does,
     their publishers retry)."""
-    port = free_tcp_port()
-    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}"])
-    fleet.zenoh_port = port
-    return fleet
+    return _fleet3(fleet_factory, SPEED)
+
+
+@pytest.fixture
+def fleet3_e2e(fleet_factory):
+    """fleet3 at E2E_SPEED."""
+    return _fleet3(fleet_factory, E2E_SPEED)
 
 
 def run_folder(tmp_path: Path) -> Path:
@@ -85,19 +98,19 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
 
 
 @pytest.mark.timeout(240)
-def test_formation_flight_end_to_end(fleet3, tmp_path):
+def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     """A shortened circle-yaw: exit 0, errors within the paper's bounds measured on the SITL
     vehicles' ground truth (what the ground station saw reported beside), a separate zenoh
     subscriber process sees every vehicle's state and truth and the formation error."""
     monitor = subprocess.Popen(
-        [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3.zenoh_port}",
+        [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3_e2e.zenoh_port}",
          "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=_observer)
     keys: set[str] = set()
     reader = threading.Thread(target=_keys_of_json_lines, args=(monitor.stdout, keys), daemon=True)
     reader.start()                      # read as it comes: a full pipe would make the monitor drop lines
     view_port, live_port = free_tcp_port(), free_tcp_port()
     view = subprocess.Popen([sys.executable, "-m", "ground_station.view_cli", "--connect",
-                             f"tcp/127.0.0.1:{fleet3.zenoh_port}", "--foxglove", f"127.0.0.1:{view_port}",
+                             f"tcp/127.0.0.1:{fleet3_e2e.zenoh_port}", "--foxglove", f"127.0.0.1:{view_port}",
                              "--mission", "circle-yaw", "--duration", "150"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=_observer)
     viewer = Watcher(f"ws://127.0.0.1:{view_port}", ["/scene", "/tf", "/errors", "/log", "/location/*",
@@ -106,7 +119,7 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     viewer.start()
     live.start()
     try:
-        r = subprocess.run(fly_cmd(fleet3, tmp_path, "circle-yaw", "--duration", "40",
+        r = subprocess.run(fly_cmd(fleet3_e2e, tmp_path, "circle-yaw", "--duration", "40",
                                    "--foxglove", f"127.0.0.1:{live_port}"),
                            capture_output=True, text=True, timeout=200)
     finally:
@@ -148,7 +161,7 @@ def test_formation_flight_end_to_end(fleet3, tmp_path):
     _check_flight_mcap(folder, len(series.t))
     _check_live_view(viewer.stop(), "mlcs view", view.stderr.read())
     _check_live_view(live.stop(), "mlcs fly --foxglove")
-    states = gcs_states(fleet3)
+    states = gcs_states(fleet3_e2e)
     assert all(not s.get("armed", True) for s in states.values()), states
 
 
