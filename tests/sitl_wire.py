@@ -124,7 +124,9 @@ def force_bit_as_px4(c: StreamingClient, tol: float, hold_s: float = 1.0) -> Non
     assert c.wait_position(n, e, d, tol, SETTLE_WALL_S) is not None, "DroneKit's position-only mask not flown"
     c.stream = dict(n=n + 5.0, e=e, d=d, mask=FORCE_WITH_ACCELERATION)
     msgs = collect(c, {"LOCAL_POSITION_NED"}, hold_s)["LOCAL_POSITION_NED"]
-    assert msgs and max(math.dist((m.x, m.y, m.z), (n, e, d)) for m in msgs) < tol, "a force setpoint was flown"
+    # held where it was (PX4 SIH's GPS estimate wanders by decimetres: judged against the first sample)
+    assert msgs and max(math.dist((m.x, m.y, m.z), (msgs[0].x, msgs[0].y, msgs[0].z)) for m in msgs) < tol, \
+        "a force setpoint was flown"
     c.stream = dict(n=n, e=e, d=d, mask=DRONEKIT_POSITION)
 
 
