@@ -2,8 +2,8 @@
 
 One Mavsdk instance, three vehicle processes on free loopback ports: every vehicle connects,
 reports healthy and PX4, arms, takes off to MIS_TAKEOFF_ALT, enters offboard with a position
-setpoint and gets within 0.1 m, follows a velocity setpoint, loses its setpoint stream and
-holds, lands and disarms.
+setpoint and gets within 0.1 m, follows a velocity setpoint, flies MAVSDK's set_attitude and
+set_attitude_rate (attitude offboard), loses its setpoint stream and holds, lands and disarms.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
+from mavsdk.plugins.offboard import Attitude, AttitudeRate, PositionNedYaw, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
 SPEED = 2.0          # simulation runs 2x faster than the wall clock
@@ -100,6 +100,24 @@ async def fly_one(d: Drone, takeoff_alt: float) -> dict:
             and math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.05
     out["hovering"] = await until(hovering, 40.0)
 
+    # Attitude offboard as MAVSDK sends it (SET_ATTITUDE_TARGET): 5 deg nose down at the thrust
+    # that hovers, level, then 30 deg/s of yaw rate; then back to the hover setpoint.
+    hover_thrust = await d.param.get_param_float("MPC_THR_HOVER")
+    yaw0 = (await d.telemetry.attitude_euler()).yaw_deg
+    await d.offboard.set_attitude(Attitude(0.0, -5.0, yaw0, hover_thrust / math.cos(math.radians(5.0))))
+
+    async def pitched():
+        return abs((await d.telemetry.attitude_euler()).pitch_deg + 5.0) < 1.5
+    out["attitude_flown"] = await until(pitched, 10.0)
+    await d.offboard.set_attitude(Attitude(0.0, 0.0, yaw0, hover_thrust))
+    await asyncio.sleep(1.0 / SPEED)
+    await d.offboard.set_attitude_rate(AttitudeRate(0.0, 0.0, 30.0, hover_thrust))
+
+    async def turning():
+        return abs(math.degrees((await d.telemetry.attitude_angular_velocity_body()).yaw_rad_s) - 30.0) < 6.0
+    out["rate_flown"] = await until(turning, 10.0)
+    await d.offboard.set_position_ned(hover)
+    out["back"] = await until(hovering, 40.0)
     return out
 
 
@@ -146,6 +164,9 @@ async def _three_vehicles(fleet) -> None:
             assert r["reached"], f"vehicle {sysid} did not get within 0.1 m: {r['position_error']:.3f} m"
             assert r["velocity_followed"], f"vehicle {sysid} did not follow the velocity setpoint"
             assert r["hovering"], f"vehicle {sysid} did not settle on its hover setpoint"
+            assert r["attitude_flown"], f"vehicle {sysid} did not pitch to MAVSDK's set_attitude"
+            assert r["rate_flown"], f"vehicle {sysid} did not turn at MAVSDK's set_attitude_rate"
+            assert r["back"], f"vehicle {sysid} did not return to its hover setpoint after attitude offboard"
 
         # Setpoint stream lost: drop MAVSDK's links (its setpoint stream stops with them), let
         # COM_OF_LOSS_T pass, reconnect, and see every vehicle holding (COM_OBL_RC_ACT = 5).
