@@ -49,9 +49,13 @@ def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
         link.open(timeout=10.0)
         bridge.attach(link.sysid, link.add_listener, link.round_trip)
         time.sleep(seconds)
-        deadline = time.monotonic() + 5.0     # through 30 % loss the bridge may wait for a second heartbeat
-        while not (health := [h for h in seen.decoded("health") if isinstance(h, tm.Health)]) \
-                and time.monotonic() < deadline:
+        deadline = time.monotonic() + 5.0
+        # through 30 % loss the bridge may wait for a second heartbeat, and on a loaded machine the
+        # clock fit for another second of clean TIMESYNC answers: the newest Health once it has them
+        while time.monotonic() < deadline:
+            health = [h for h in seen.decoded("health") if isinstance(h, tm.Health)]
+            if health and health[-1].latency_ms is not None:
+                break
             time.sleep(0.1)
         assert health, "no Health published"
         return health[-1], bridge.link_loss(1)
