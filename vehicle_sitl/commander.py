@@ -262,10 +262,7 @@ class Commander:
             return "non-finite value"
         if any(p is not None for p in sp.position) and not self._inside_geofence(sp.position):
             return "outside geofence"
-        self._offboard_sp = sp
-        self._last_setpoint_at = self.now
-        if self.mode is Mode.OFFBOARD:
-            self.offboard_setpoints += 1
+        self._take_offboard(sp)
         return None
 
     def accept_attitude_setpoint(self, sp: AttitudeSetpoint) -> str | None:
@@ -276,11 +273,15 @@ class Commander:
         if not 0.0 <= sp.thrust <= 1.0:
             return "thrust out of range"
         self.vehicle.hover_thrust = self.params["MPC_THR_HOVER"]
+        self._take_offboard(sp)
+        return None
+
+    def _take_offboard(self, sp: Setpoint | AttitudeSetpoint) -> None:
+        """An accepted offboard setpoint: flown in OFFBOARD, and the stream's keep-alive."""
         self._offboard_sp = sp
         self._last_setpoint_at = self.now
         if self.mode is Mode.OFFBOARD:
             self.offboard_setpoints += 1
-        return None
 
     def manual_input(self, x: int, y: int, z: int, r: int) -> None:
         """MANUAL_CONTROL (QGroundControl's virtual joystick): POSCTL's sticks."""

@@ -145,18 +145,12 @@ class VehicleProcess:
             self.truth.offer(v.time, self.clock.epoch_deadline(v.time), v.state, v.wind_now)
         if self._steps % COMMANDER_EVERY == 0:
             commander.update()
+            self._mission_messages(v.time)
         if commander.changed:
             commander.changed = False
             hb = self.telemetry.heartbeat()
             for link, _ in self.links:
                 link.send(hb)
-        for msg in self.telemetry.mission_news():
-            for link, _ in self.links:
-                link.send(msg)
-        for msg in self.server.mission.due(v.time):          # a mission upload's lost request, again
-            for link, streams in self.links:
-                if streams is self.server.mission.route:
-                    link.send(msg)
         while commander.statustexts:
             msg = self.telemetry.statustext(*commander.statustexts.pop(0))
             for link, _ in self.links:
@@ -164,6 +158,17 @@ class VehicleProcess:
         for link, streams in self.links:
             for msg in streams.due(v.time):
                 link.send(msg)
+
+    def _mission_messages(self, now: float) -> None:
+        """At the commander rate, where the mission advances: its progress to every link, and a
+        mission upload's lost request again on the link of the transfer."""
+        for msg in self.telemetry.mission_news():
+            for link, _ in self.links:
+                link.send(msg)
+        for msg in self.server.mission.due(now):
+            for link, streams in self.links:
+                if streams is self.server.mission.route:
+                    link.send(msg)
 
     def _service(self, timeout: float) -> None:
         ready, _, _ = select.select([link for link, _ in self.links], [], [], max(0.0, timeout))
