@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                          "sitl-mocap (mlcs sitl --sensors mocap)")
     ap.add_argument("--compensation", default="none,adaptive")
     ap.add_argument("--speed-factor", type=float, default=1.0)
+    ap.add_argument("--keep", type=Path, help="keep each flight's run folders under this directory (default: discarded)")
     a = ap.parse_args(argv)
     px4_dir()                                            # refuse at once without a PX4 build
     jobs = [(m, v, c) for m in a.missions.split(",") for v in a.vehicles.split(",") for c in a.compensation.split(",")]
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for i, (mission, vehicles, comp) in enumerate(jobs):
-            runs = Path(tmp) / str(i)
+            runs = (a.keep or Path(tmp)) / f"{i}-{mission}-{vehicles}-{comp}"
             t0 = time.monotonic()
             if vehicles.startswith("px4"):
                 rep = fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps")

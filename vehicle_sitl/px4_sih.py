@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", default=None, help="zenoh router for --truth (default tcp/127.0.0.1:7447)")
     a = p.parse_args(argv)
     try:
-        params = dict(_name_value(t) for t in a.param)
+        params = dict(name_value(t) for t in a.param)
         fleet = Px4SihFleet(count=a.count, root=px4_dir(a.px4_dir), spacing_m=a.spacing, positions=a.positions,
                             speed_factor=a.speed_factor, params=params, truth=a.truth,
                             truth_endpoint=a.connect, navigation=a.navigation)
@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _name_value(text: str) -> tuple[str, str]:
+def name_value(text: str) -> tuple[str, str]:
     name, sep, value = text.partition("=")
     if not sep or not name.isidentifier() or not value:
         raise ValueError(f"--param {text!r}: expected NAME=VALUE")
