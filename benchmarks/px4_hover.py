@@ -26,8 +26,9 @@ from vehicle_sitl.px4_sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4
 SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured
 
 
-def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None) -> dict[str, np.ndarray]:
-    """One PX4 on `navigation` (with PX4 `params` at start): per NED axis, the std of the truth, of the estimate and of their
+def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None,
+          imu_noise_scale: float = 1.0) -> dict[str, np.ndarray]:
+    """One PX4 on `navigation` (with PX4 `params` at start, SIH's IMU noise × imu_noise_scale): per NED axis, the std of the truth, of the estimate and of their
     difference, and the difference's mean (m)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(tm.router_config(endpoint))
@@ -44,7 +45,7 @@ def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None) 
     sub = router.declare_subscriber(tm.SIM_TRUTH_ALL, on_truth)
     try:
         with Px4SihFleet(count=1, root=px4_dir(), truth=True, truth_endpoint=endpoint, navigation=navigation,
-                         params=params or {}) as fleet:
+                         params=params or {}, imu_noise_scale=imu_noise_scale) as fleet:
             link = VehicleLink(fleet.instances[0].vehicle_url)
             link.open(timeout=10.0)
             try:
@@ -76,16 +77,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--navigation", default=",".join(NAVIGATION_PARAMS))
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter at start (as mlcs px4-sih --param), repeatable")
+    ap.add_argument("--imu-noise-scales", default="1",
+                    help="a row per scale of SIH's IMU noise (1: upstream; others need the README's SIH noise patch)")
     a = ap.parse_args(argv)
     params = dict(name_value(t) for t in a.param)
     px4_dir()
     print(f"PX4 SIH holding 2 m up in AUTO.LOITER, {a.hold:g} s after {SETTLE_S:g} s to settle; cm, N / E / D")
-    print("| navigation | position wander (truth std) | estimate std | estimate − truth std | estimate − truth mean |")
-    print("|---|---|---|---|---|", flush=True)
+    print("| navigation | SIH IMU noise | position wander (truth std) | estimate std | estimate − truth std | estimate − truth mean |")
+    print("|---|---|---|---|---|---|", flush=True)
     for nav in a.navigation.split(","):
-        r = hover(nav, a.hold, params)
-        cells = [" / ".join(f"{100 * v:.1f}" for v in r[k]) for k in ("truth_std", "est_std", "err_std", "err_mean")]
-        print(f"| {nav} | {' | '.join(cells)} |", flush=True)
+        for scale in (float(x) for x in a.imu_noise_scales.split(",")):
+            r = hover(nav, a.hold, params, scale)
+            cells = [" / ".join(f"{100 * v:.1f}" for v in r[k]) for k in ("truth_std", "est_std", "err_std", "err_mean")]
+            print(f"| {nav} | x{scale:g} | {' | '.join(cells)} |", flush=True)
     return 0
 
 

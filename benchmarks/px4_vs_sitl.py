@@ -6,7 +6,9 @@ PX4 navigates on SIH's GPS (PX4's default EKF2 set-up) or on motion capture made
 Both fleets start from the same homes (the positioning triangle, which that mission only translates) at the same speed
 factor, and `mlcs fly` runs unchanged against each. Errors are on ground truth (SIH's
 HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth) and, beside them, on
-what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal estimate). Needs PX4_DIR.
+what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal estimate). With
+`--imu-noise-scales 1,0.25` each PX4 row is flown again with SIH's IMU noise scaled (a build with
+the README's SIH noise patch): how much of PX4 SIH's error is its simulated IMU. Needs PX4_DIR.
 
     PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_vs_sitl [--missions ...]
 """
@@ -33,13 +35,14 @@ LABELS = {"px4": "PX4 SIH, GPS", "px4-mocap": "PX4 SIH, mocap", "sitl": "mlcs si
 VARS = ("x_F", "y_F", "z_F", "psi_F", "p_F", "q_F")
 
 
-def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: str = "gps") -> dict:
+def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: str = "gps",
+            imu_noise_scale: float = 1.0) -> dict:
     """One flight of `mlcs fly` against three fresh PX4 SIH instances navigating on `navigation`
-    (px4_sih.NAVIGATION_PARAMS); the report.json dict."""
+    (px4_sih.NAVIGATION_PARAMS), SIH's IMU noise scaled by `imu_noise_scale`; the report.json dict."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     runs.mkdir(parents=True, exist_ok=True)
     with Px4SihFleet(count=3, root=px4_dir(), positions=HOMES, speed_factor=k, truth=True,
-                     truth_endpoint=endpoint, navigation=navigation) as fleet:
+                     truth_endpoint=endpoint, navigation=navigation, imu_noise_scale=imu_noise_scale) as fleet:
         cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
                *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
                "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
@@ -74,28 +77,37 @@ def main(argv: list[str] | None = None) -> int:
                          "sitl-mocap (mlcs sitl --sensors mocap)")
     ap.add_argument("--compensation", default="none,adaptive")
     ap.add_argument("--speed-factor", type=float, default=1.0)
+    ap.add_argument("--sitl-speed-factor", type=float, default=None,
+                    help="mlcs sitl's speed factor (default: --speed-factor; its figures are in simulation time)")
+    ap.add_argument("--imu-noise-scales", default="1",
+                    help="PX4 rows for each of these scales of SIH's IMU noise (1: upstream SIH; others need "
+                         "the README's SIH noise patch)")
     ap.add_argument("--keep", type=Path, help="keep each flight's run folders under this directory (default: discarded)")
     a = ap.parse_args(argv)
     px4_dir()                                            # refuse at once without a PX4 build
-    jobs = [(m, v, c) for m in a.missions.split(",") for v in a.vehicles.split(",") for c in a.compensation.split(",")]
-    print(f"{len(jobs)} flights at x{a.speed_factor:g}, one at a time: peak errors after T0, mm (ψ_F in degrees); "
+    scales = [float(x) for x in a.imu_noise_scales.split(",")]
+    jobs = [(m, v, c, n) for m in a.missions.split(",") for v in a.vehicles.split(",")
+            for n in (scales if v.startswith("px4") else [1.0]) for c in a.compensation.split(",")]
+    k_sitl = a.sitl_speed_factor or a.speed_factor
+    print(f"{len(jobs)} flights (PX4 at x{a.speed_factor:g}, mlcs sitl at x{k_sitl:g}), one at a time: peak errors after T0, mm (ψ_F in degrees); "
           "truth | what the ground station saw", flush=True)
     head = " | ".join(f"{v} truth | {v} seen" for v in VARS)
     print(f"| mission | vehicles | compensation | {head} | ended | wall s |")
     print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        for i, (mission, vehicles, comp) in enumerate(jobs):
-            runs = (a.keep or Path(tmp)) / f"{i}-{mission}-{vehicles}-{comp}"
+        for i, (mission, vehicles, comp, noise) in enumerate(jobs):
+            runs = (a.keep or Path(tmp)) / f"{i}-{mission}-{vehicles}-{comp}-imu{noise:g}"
             t0 = time.monotonic()
+            label = LABELS[vehicles] + (f", IMU noise x{noise:g}" if noise != 1.0 else "")
             if vehicles.startswith("px4"):
-                rep = fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps")
+                rep = fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps", noise)
             else:
                 sensors = ("--sensors", "mocap") if vehicles == "sitl-mocap" else ()
-                rep = fly(mission, a.speed_factor, None, runs, sitl_flags=("--positions", SITL_POSITIONS, *sensors),
+                rep = fly(mission, k_sitl, None, runs, sitl_flags=("--positions", SITL_POSITIONS, *sensors),
                           fly_flags=("--compensation", comp, "--no-mcap"), mission_s=MISSION_S[mission])
             truth = rep["errors"] if rep.get("errors_source") == "truth" else None
             cells = [c for pair in zip(_peaks(truth), _peaks(rep.get("errors_estimated"))) for c in pair]
-            print(f"| {mission} | {LABELS[vehicles]} | {comp} | {' | '.join(cells)} "
+            print(f"| {mission} | {label} | {comp} | {' | '.join(cells)} "
                   f"| {rep['ended'][:48]} | {time.monotonic() - t0:.0f} |", flush=True)
     return 0
 

@@ -67,6 +67,28 @@ def test_bad_counts_positions_and_taken_ports_are_refused_before_anything_starts
         assert fleet.instances == []
 
 
+def test_an_imu_noise_scale_is_refused_unless_the_build_can_apply_it(tmp_path):
+    binary = tmp_path / px4_sih.BINARY
+    binary.parent.mkdir(parents=True)
+    binary.write_bytes(b"\x7fELF upstream px4, no patch")
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(Px4SihError, match="--imu-noise-scale must be a positive number"):
+            Px4SihFleet(count=1, root=tmp_path, imu_noise_scale=bad).check()
+    with pytest.raises(Px4SihError, match=f"does not read {px4_sih.IMU_NOISE_ENV}"):
+        Px4SihFleet(count=1, root=tmp_path, imu_noise_scale=0.25).check()
+    _passes_unless_ports_are_taken(Px4SihFleet(count=1, root=tmp_path))      # upstream noise: any build
+    binary.write_bytes(b"\x7fELF ... getenv(" + px4_sih.IMU_NOISE_ENV.encode() + b") ...")
+    _passes_unless_ports_are_taken(Px4SihFleet(count=1, root=tmp_path, imu_noise_scale=0.25))
+
+
+def _passes_unless_ports_are_taken(fleet: Px4SihFleet) -> None:
+    """fleet.check() passes, but for a PX4 already running on this machine (its last check)."""
+    try:
+        fleet.check()
+    except Px4SihError as e:
+        assert "is in use: another PX4" in str(e), e
+
+
 def test_homes_are_float32_like_sihs_own_parameters():
     h = home_of(SITL_HOME, 3.0, 0.0)
     assert h == tuple(float(np.float32(v)) for v in ned_to_geodetic(0.0, 3.0, 0.0, *SITL_HOME))
@@ -239,3 +261,28 @@ def test_the_relays_clock_takes_the_least_delayed_system_time_and_never_goes_bac
     assert t1 == pytest.approx(10.4)
     c.heard(10_390, 100.2)                   # a later, more delayed SYSTEM_TIME changes nothing
     assert c.at(100.2) > t1 and c.at(100.2) - t1 < 1e-5   # never back, never a jump
+
+
+def _imu_noise_on_the_ground(scale: float) -> float:
+    """Std of PX4's HIGHRES_IMU z acceleration over 3 s, disarmed, one instance with SIH's IMU noise × scale."""
+    with Px4SihFleet(count=1, root=px4_dir(), imu_noise_scale=scale) as fleet:
+        c = MavClient(fleet.instances[0].api_port)
+        try:
+            acc, deadline = [], time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                m = c.wait("HIGHRES_IMU", timeout=0.5)
+                if m is not None:
+                    acc.append(m.zacc)
+        finally:
+            c.close()
+    assert len(acc) > 50, "PX4 streamed no HIGHRES_IMU on its API link"
+    return float(np.std(acc))
+
+
+@needs_px4
+@pytest.mark.px4
+def test_sihs_imu_noise_is_scaled_in_a_patched_build():
+    if not px4_sih.scales_imu_noise(px4_dir()):
+        pytest.skip("this PX4 build has no SIH noise patch (README: SIH's IMU noise)")
+    upstream, quiet = _imu_noise_on_the_ground(1.0), _imu_noise_on_the_ground(0.25)
+    assert 0.15 < quiet / upstream < 0.4, (upstream, quiet)

@@ -66,6 +66,11 @@ NAVIGATION_PARAMS = {
               "EKF2_BARO_CTRL": "0", "EKF2_RNG_CTRL": "0", "EKF2_EVP_NOISE": "0.005", "EKF2_EVV_NOISE": "0.02",
               "EKF2_EVA_NOISE": "0.01"},
 }
+# SIH adds white noise to its IMU (armed: accel 0.5/1.7/1.4 m/s², gyro 0.14/0.07/0.03 rad/s per
+# body axis, from a fixed-wing aerobatics study), enough to make PX4 wander 0.1 m while it holds a
+# point. Upstream SIH has no setting for it; a build carrying the README's diagnosis patch scales
+# it from this variable, so a run can show how much of a result is SIH's IMU (benchmarks.px4_hover).
+IMU_NOISE_ENV = "MLCS_SIH_IMU_NOISE_SCALE"
 START_TIMEOUT_S = 60.0
 PR_SET_PDEATHSIG = 1
 _LIBC = ctypes.CDLL(None, use_errno=True)
@@ -86,6 +91,14 @@ def px4_dir(explicit: str | os.PathLike | None = None) -> Path:
     if not (root / BINARY).is_file():
         raise Px4SihError(f"{root / BINARY} not found: build PX4 there with `make px4_sitl_default`")
     return root
+
+
+def scales_imu_noise(root: Path) -> bool:
+    """Whether the PX4 build under `root` reads IMU_NOISE_ENV (carries the SIH noise patch)."""
+    try:
+        return IMU_NOISE_ENV.encode() in (root / BINARY).read_bytes()
+    except OSError:
+        return False
 
 
 def _udp_port_taken(port: int) -> bool:
@@ -182,6 +195,7 @@ class Px4SihFleet:
     truth_endpoint: str | None = None       # zenoh router for mlcs/sim/<id>/truth; None: no truth
     truth: bool = False
     navigation: str = "gps"                 # NAVIGATION_PARAMS: SIH's GPS, or mocap from SIH's truth
+    imu_noise_scale: float = 1.0            # SIH's IMU noise × this (IMU_NOISE_ENV; needs the patched build)
     instances: list[Px4Instance] = field(default_factory=list)
     _base: Path | None = None
     _relay: SihRelay | None = None
@@ -196,6 +210,12 @@ class Px4SihFleet:
             raise Px4SihError(f"navigation must be one of {', '.join(NAVIGATION_PARAMS)}, not {self.navigation!r}")
         if not (self.speed_factor > 0 and math.isfinite(self.speed_factor)):
             raise Px4SihError("--speed-factor must be a positive number")
+        if not (self.imu_noise_scale > 0 and math.isfinite(self.imu_noise_scale)):
+            raise Px4SihError("--imu-noise-scale must be a positive number (at 0 PX4 takes its IMU, whose "
+                              "readings never change, for a stale sensor and will not arm)")
+        if self.imu_noise_scale != 1.0 and not scales_imu_noise(self.root):
+            raise Px4SihError(f"--imu-noise-scale needs a PX4 build with the SIH noise patch (the README's "
+                              f"'SIH's IMU noise'); {self.root / BINARY} does not read {IMU_NOISE_ENV}")
         for i in range(self.count):
             for base in LOCAL_PORT_BASES:
                 if _udp_port_taken(base + i):
@@ -230,6 +250,9 @@ class Px4SihFleet:
         env = {**os.environ, "PX4_SYS_AUTOSTART": AIRFRAME, "PX4_SIM_MODEL": "sihsim_quadx",
                "PX4_SIMULATOR": "sihsim", "PX4_HOME_LAT": repr(home[0]), "PX4_HOME_LON": repr(home[1]),
                "PX4_HOME_ALT": repr(home[2]), "PX4_SIM_SPEED_FACTOR": f"{self.speed_factor:g}"}
+        env.pop(IMU_NOISE_ENV, None)              # only what this fleet was asked for reaches SIH
+        if self.imu_noise_scale != 1.0:
+            env[IMU_NOISE_ENV] = repr(self.imu_noise_scale)
         params = {**DEFAULT_PARAMS, **NAVIGATION_PARAMS[self.navigation], **self.params}
         env.update({f"PX4_PARAM_{k}": str(v) for k, v in params.items()})
         log_path = workdir / "px4.log"
@@ -314,13 +337,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--navigation", choices=tuple(NAVIGATION_PARAMS), default="gps",
                    help="EKF2 on SIH's GPS (PX4's default), or on a motion-capture system made of SIH's truth "
                         "(1 mm noise, as mlcs sitl --sensors mocap)")
+    p.add_argument("--imu-noise-scale", type=float, default=1.0,
+                   help=f"SIH's IMU noise times this (default 1, upstream SIH); needs a build with the README's "
+                        f"SIH noise patch ({IMU_NOISE_ENV})")
     p.add_argument("--connect", default=None, help="zenoh router for --truth (default tcp/127.0.0.1:7447)")
     a = p.parse_args(argv)
     try:
         params = dict(name_value(t) for t in a.param)
         fleet = Px4SihFleet(count=a.count, root=px4_dir(a.px4_dir), spacing_m=a.spacing, positions=a.positions,
                             speed_factor=a.speed_factor, params=params, truth=a.truth,
-                            truth_endpoint=a.connect, navigation=a.navigation)
+                            truth_endpoint=a.connect, navigation=a.navigation, imu_noise_scale=a.imu_noise_scale)
         fleet.start()
     except (Px4SihError, ValueError) as e:
         print(f"mlcs px4-sih: {e}", file=sys.stderr)
