@@ -101,6 +101,16 @@ def ned_to_geodetic(north: float, east: float, down: float,
     return math.degrees(lat), math.degrees(lon), ref_alt_m - down
 
 
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles (rad) as the quaternion (w, x, y, z) MAVLink's ATTITUDE_QUATERNION and
+    SET_ATTITUDE_TARGET carry: one conversion for the vehicle's streams and the tests' clients."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
 # ----- fleet frame (appended with the zenoh bridge) -------------------------------------------
 def attitude_ned_to_enu(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
     """ZYX Euler angles of the body from NED/FRD (MAVLink ATTITUDE) to ENU/FLU (REP-103).

@@ -12,7 +12,7 @@ import re
 import struct
 import time
 
-from bridge.frames import ned_to_geodetic
+from bridge.frames import euler_to_quaternion, ned_to_geodetic
 from bridge.px4 import RESULT_UNSUPPORTED_MAV_FRAME, Mode
 from sitl_fleet import StreamingClient, mav
 
@@ -188,9 +188,7 @@ RATES_AND_THRUST = 0b10000000      # attitude ignored
 
 def attitude_q(roll: float, pitch: float, yaw: float) -> list[float]:
     """NED/FRD Euler angles (rad) as SET_ATTITUDE_TARGET's quaternion w, x, y, z."""
-    from scipy.spatial.transform import Rotation
-    x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
-    return [w, x, y, z]
+    return list(euler_to_quaternion(roll, pitch, yaw))
 
 
 def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5.0) -> dict:

@@ -10,8 +10,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from bridge.frames import (FleetFrame, attitude_enu_to_ned, attitude_ned_to_enu, axes_enu_to_ned, axes_ned_to_enu,
-                           body_rates_flu_to_frd, body_to_local_ned, enu_to_ned, ned_to_enu, ned_to_geodetic,
-                           yaw_enu_to_ned, yaw_ned_to_enu, yaw_rate_enu_to_ned, yaw_rate_ned_to_enu)
+                           body_rates_flu_to_frd, body_to_local_ned, enu_to_ned, euler_to_quaternion, ned_to_enu,
+                           ned_to_geodetic, yaw_enu_to_ned, yaw_ned_to_enu, yaw_rate_enu_to_ned, yaw_rate_ned_to_enu)
 
 HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home
 finite = st.floats(-1e3, 1e3, allow_nan=False)
@@ -35,6 +35,15 @@ def test_angles_round_trip(roll, pitch, yaw):
     assert _same_angle(yaw_ned_to_enu(yaw_enu_to_ned(yaw)), yaw)
     assert yaw_rate_ned_to_enu(yaw_rate_enu_to_ned(roll)) == roll
     assert body_rates_flu_to_frd(*body_rates_flu_to_frd(roll, pitch, yaw)) == (roll, pitch, yaw)
+
+
+@given(angle, st.floats(-1.5, 1.5), angle)
+def test_euler_to_quaternion_is_scipys_zyx_in_mavlinks_order(roll, pitch, yaw):
+    from scipy.spatial.transform import Rotation
+    x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+    q = euler_to_quaternion(roll, pitch, yaw)
+    sign = 1.0 if q[0] * w + q[1] * x + q[2] * y + q[3] * z >= 0 else -1.0     # q and -q are one rotation
+    assert q == pytest.approx([sign * w, sign * x, sign * y, sign * z], abs=1e-12)
 
 
 def test_headings_and_rates_have_px4_signs():

@@ -16,10 +16,9 @@ import math
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mav
-from scipy.spatial.transform import Rotation
 
-from bridge.frames import (attitude_enu_to_ned, axes_enu_to_ned, body_rates_flu_to_frd, enu_to_ned, yaw_enu_to_ned,
-                           yaw_rate_enu_to_ned)
+from bridge.frames import (attitude_enu_to_ned, axes_enu_to_ned, body_rates_flu_to_frd, enu_to_ned, euler_to_quaternion,
+                           yaw_enu_to_ned, yaw_rate_enu_to_ned)
 from bridge.px4 import PX4_CAPABILITIES, TYPE_MASK_ALL, Mode, TypeMask, px4_sw_version
 from .commander import Commander
 from .controller import VZ_LOOP_BANDWIDTH, Setpoint
@@ -147,8 +146,8 @@ class Telemetry:
 
     def attitude_quaternion(self) -> mav.MAVLink_attitude_quaternion_message:
         r, p, y, rr, pr, yr = self._attitude_ned()
-        qx, qy, qz, qw = Rotation.from_euler("ZYX", [y, p, r]).as_quat()
-        return mav.MAVLink_attitude_quaternion_message(self._boot_ms, qw, qx, qy, qz, rr, pr, yr, [0.0] * 4)
+        return mav.MAVLink_attitude_quaternion_message(self._boot_ms, *euler_to_quaternion(r, p, y), rr, pr, yr,
+                                                       [0.0] * 4)
 
     def local_position_ned(self) -> mav.MAVLink_local_position_ned_message:
         s = self.commander.vehicle.estimate
@@ -198,13 +197,13 @@ class Telemetry:
         s, pp = v.estimate, v.params
         u1, u2, u3, u4 = v.commands
         roll, pitch, yaw = attitude_enu_to_ned(u1 * pp.max_tilt, -u2 * pp.max_tilt, s.psi)
-        qx, qy, qz, qw = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()
+        q = euler_to_quaternion(roll, pitch, yaw)
         thrust = 0.0
         if v.armed and v.setpoint is not None:
             lift = G + VZ_LOOP_BANDWIDTH * (u3 * pp.max_vz - s.vz)
             thrust = self.commander.params["MPC_THR_HOVER"] * lift / (G * math.cos(s.phi) * math.cos(s.theta))
         yaw_rate_frd = u4 * pp.max_yaw_rate                    # the firmware's psi' is -Ud4 * max, FLU
-        return mav.MAVLink_attitude_target_message(self._boot_ms, 0, [qw, qx, qy, qz], 0.0, 0.0, yaw_rate_frd,
+        return mav.MAVLink_attitude_target_message(self._boot_ms, 0, list(q), 0.0, 0.0, yaw_rate_frd,
                                                    min(1.0, max(0.0, thrust)))
 
     def altitude(self) -> mav.MAVLink_altitude_message:
