@@ -25,12 +25,12 @@ import time
 from pathlib import Path
 
 from benchmarks.sitl_flight import ROOT, fly
+from ground_station.planner.mission import load_mission
 from sitl_fleet import free_tcp_port
 from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
 
 HOMES = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # the positioning triangle: it only translates
 SITL_POSITIONS = ";".join(f"{e:g},{n:g}" for e, n in HOMES)
-MISSION_S = {"positioning": 60.0, "line-pitch": 100.0, "circle-yaw": 200.0}
 LABELS = {"px4": "PX4 SIH, GPS", "px4-mocap": "PX4 SIH, mocap", "sitl": "mlcs sitl", "sitl-mocap": "mlcs sitl, mocap"}
 VARS = ("x_F", "y_F", "z_F", "psi_F", "p_F", "q_F")
 
@@ -50,7 +50,7 @@ def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: s
         with open(runs / "fly_cli.stderr", "w") as err:
             proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
             try:
-                proc.wait(timeout=(MISSION_S[mission] + 150.0) / k)
+                proc.wait(timeout=(load_mission(mission).duration_s + 150.0) / k)
             except subprocess.TimeoutExpired:
                 proc.send_signal(signal.SIGINT)          # fly_cli lands the fleet on SIGINT
                 proc.wait(timeout=60.0)
@@ -71,7 +71,8 @@ def _peaks(errors: dict | None) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_vs_sitl", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--missions", default="positioning,line-pitch,circle-yaw")
+    ap.add_argument("--missions", default="positioning,line-pitch,circle-yaw",
+                    help="shipped mission names or TOML files (e.g. a copy with other [gains]), comma-separated")
     ap.add_argument("--vehicles", default="px4,px4-mocap,sitl,sitl-mocap",
                     help="px4 (EKF2 on SIH's GPS), px4-mocap (on motion capture), sitl (ideal estimate), "
                          "sitl-mocap (mlcs sitl --sensors mocap)")
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for i, (mission, vehicles, comp, noise) in enumerate(jobs):
-            runs = (a.keep or Path(tmp)) / f"{i}-{mission}-{vehicles}-{comp}-imu{noise:g}"
+            runs = (a.keep or Path(tmp)) / f"{i}-{Path(mission).stem}-{vehicles}-{comp}-imu{noise:g}"
             t0 = time.monotonic()
             label = LABELS[vehicles] + (f", IMU noise x{noise:g}" if noise != 1.0 else "")
             if vehicles.startswith("px4"):
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 sensors = ("--sensors", "mocap") if vehicles == "sitl-mocap" else ()
                 rep = fly(mission, k_sitl, None, runs, sitl_flags=("--positions", SITL_POSITIONS, *sensors),
-                          fly_flags=("--compensation", comp, "--no-mcap"), mission_s=MISSION_S[mission])
+                          fly_flags=("--compensation", comp, "--no-mcap"), mission_s=load_mission(mission).duration_s)
             truth = rep["errors"] if rep.get("errors_source") == "truth" else None
             cells = [c for pair in zip(_peaks(truth), _peaks(rep.get("errors_estimated"))) for c in pair]
             print(f"| {mission} | {label} | {comp} | {' | '.join(cells)} "

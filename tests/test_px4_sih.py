@@ -127,6 +127,31 @@ def test_stop_ends_every_process_and_leaves_nothing_behind(tmp_path):
     fleet.stop()                                    # twice is harmless
 
 
+def _imu_noise_on_the_ground(scale: float) -> float:
+    """Std of PX4's HIGHRES_IMU z acceleration over 3 s, disarmed, one instance with SIH's IMU noise × scale."""
+    with Px4SihFleet(count=1, root=px4_dir(), imu_noise_scale=scale) as fleet:
+        c = MavClient(fleet.instances[0].api_port)
+        try:
+            acc, deadline = [], time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                m = c.wait("HIGHRES_IMU", timeout=0.5)
+                if m is not None:
+                    acc.append(m.zacc)
+        finally:
+            c.close()
+    assert len(acc) > 50, "PX4 streamed no HIGHRES_IMU on its API link"
+    return float(np.std(acc))
+
+
+@needs_px4
+@pytest.mark.px4
+def test_sihs_imu_noise_is_scaled_in_a_patched_build():
+    if not px4_sih.scales_imu_noise(px4_dir()):
+        pytest.skip("this PX4 build has no SIH noise patch (README: SIH's IMU noise)")
+    upstream, quiet = _imu_noise_on_the_ground(1.0), _imu_noise_on_the_ground(0.25)
+    assert 0.15 < quiet / upstream < 0.4, (upstream, quiet)
+
+
 # The tests below share one fleet (module scope): PX4's ports are fixed, so nothing else can
 # start a PX4 until it stops at the module's end; test_stop_... above runs before it.
 @pytest.fixture(scope="module")
@@ -262,27 +287,3 @@ def test_the_relays_clock_takes_the_least_delayed_system_time_and_never_goes_bac
     c.heard(10_390, 100.2)                   # a later, more delayed SYSTEM_TIME changes nothing
     assert c.at(100.2) > t1 and c.at(100.2) - t1 < 1e-5   # never back, never a jump
 
-
-def _imu_noise_on_the_ground(scale: float) -> float:
-    """Std of PX4's HIGHRES_IMU z acceleration over 3 s, disarmed, one instance with SIH's IMU noise × scale."""
-    with Px4SihFleet(count=1, root=px4_dir(), imu_noise_scale=scale) as fleet:
-        c = MavClient(fleet.instances[0].api_port)
-        try:
-            acc, deadline = [], time.monotonic() + 3.0
-            while time.monotonic() < deadline:
-                m = c.wait("HIGHRES_IMU", timeout=0.5)
-                if m is not None:
-                    acc.append(m.zacc)
-        finally:
-            c.close()
-    assert len(acc) > 50, "PX4 streamed no HIGHRES_IMU on its API link"
-    return float(np.std(acc))
-
-
-@needs_px4
-@pytest.mark.px4
-def test_sihs_imu_noise_is_scaled_in_a_patched_build():
-    if not px4_sih.scales_imu_noise(px4_dir()):
-        pytest.skip("this PX4 build has no SIH noise patch (README: SIH's IMU noise)")
-    upstream, quiet = _imu_noise_on_the_ground(1.0), _imu_noise_on_the_ground(0.25)
-    assert 0.15 < quiet / upstream < 0.4, (upstream, quiet)
