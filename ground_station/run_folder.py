@@ -23,8 +23,9 @@ from ground_station.run_log import write_json, write_timeseries
 
 
 def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, conditions: Mapping[str, Any],
-              extra: Mapping[str, Any] | None = None) -> dict[str, Path]:
-    """Write the run folder; returns {file name: path}."""
+              extra: Mapping[str, Any] | None = None, plots: bool = True) -> dict[str, Path]:
+    """Write the run folder; returns {file name: path}. plots=False leaves the figures out (they
+    cost seconds; `mlcs plot` draws them later from the time series)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     series = outcome.series
@@ -48,7 +49,7 @@ def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, cond
             **(extra or {}),
         })
     figures = write_figures(folder, series, mission.transient_s, report["paper"],
-                            title=f"{mission.name}: 3-D path") if len(series) else []
+                            title=f"{mission.name}: 3-D path") if len(series) and plots else []
     files.update({p.name: p for p in figures})
     files.update(write_report(folder, report, [p.name for p in figures], transient_note=transient_note(mission),
                               description=mission.description))

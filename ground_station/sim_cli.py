@@ -82,6 +82,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="fly only the first S seconds of the mission")
     p.add_argument("--no-land", action="store_true", help="stop after the mission (no return/landing)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--no-plots", action="store_true",
+                   help="write no figures (they cost seconds; `mlcs plot RUN` draws them later)")
     p.add_argument("--no-mcap", action="store_true",
                    help="do not record flight.mcap (it costs about a sixth of the simulation's speed)")
     return p
@@ -219,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     progress.done()
-    write_run(folder, mission, result.outcome, config.conditions())
+    write_run(folder, mission, result.outcome, config.conditions(), plots=not args.no_plots)
     if not args.quiet:
         _summary(folder, result, json.loads((folder / "report.json").read_text(encoding="utf-8")))
     return 0 if result.completed else 1

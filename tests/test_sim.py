@@ -334,15 +334,16 @@ def test_make_run_dir_points_latest_at_the_newest(tmp_path):
 
 @pytest.mark.sitl
 def test_mlcs_plot_redraws_a_run_folder(tmp_path):
-    """`mlcs plot` rebuilds deleted figures from the time series; a non-run folder is refused."""
+    """`mlcs sim --no-plots` writes no figures and `mlcs plot` draws them from the time series;
+    a non-run folder is refused."""
     import subprocess
     import sys
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "ground_station.sim_cli", "positioning", "--out", str(out),
-                        "--duration", "3", "--quiet"], capture_output=True, text=True, timeout=120)
+                        "--duration", "3", "--quiet", "--no-plots"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    for png in out.glob("*.png"):
-        png.unlink()
+    assert list(out.glob("*.png")) == [] and "![" not in (out / "report.md").read_text()
+    assert json.loads((out / "report.json").read_text())["performance"]["sim_s_per_wall_s"] > 1.0
     r = subprocess.run([sys.executable, "-m", "ground_station.plot_cli", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
