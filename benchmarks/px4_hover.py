@@ -28,8 +28,9 @@ SETTLE_S = 10.0     # wall s after the take-off command before the hold is measu
 
 def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None,
           imu_noise_scale: float = 1.0) -> dict[str, np.ndarray]:
-    """One PX4 on `navigation` (with PX4 `params` at start, SIH's IMU noise × imu_noise_scale): per NED axis, the std of the truth, of the estimate and of their
-    difference, and the difference's mean (m)."""
+    """One PX4 on `navigation`, with PX4 `params` at start and SIH's IMU noise × imu_noise_scale:
+    per NED axis, the std of the truth, of the estimate and of their difference, and the
+    difference's mean (m)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(tm.router_config(endpoint))
     truth: list[tuple[float, np.ndarray]] = []
@@ -83,12 +84,14 @@ def main(argv: list[str] | None = None) -> int:
     params = dict(name_value(t) for t in a.param)
     px4_dir()
     print(f"PX4 SIH holding 2 m up in AUTO.LOITER, {a.hold:g} s after {SETTLE_S:g} s to settle; cm, N / E / D")
-    print("| navigation | SIH IMU noise | position wander (truth std) | estimate std | estimate − truth std | estimate − truth mean |")
+    print("| navigation | SIH IMU noise | position wander (truth std) | estimate std | estimate − truth std "
+          "| estimate − truth mean |")
     print("|---|---|---|---|---|---|", flush=True)
     for nav in a.navigation.split(","):
         for scale in (float(x) for x in a.imu_noise_scales.split(",")):
             r = hover(nav, a.hold, params, scale)
-            cells = [" / ".join(f"{100 * v:.1f}" for v in r[k]) for k in ("truth_std", "est_std", "err_std", "err_mean")]
+            cells = [" / ".join(f"{100 * v:.1f}" for v in r[k])
+                     for k in ("truth_std", "est_std", "err_std", "err_mean")]
             print(f"| {nav} | x{scale:g} | {' | '.join(cells)} |", flush=True)
     return 0
 

@@ -83,15 +83,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--imu-noise-scales", default="1",
                     help="PX4 rows for each of these scales of SIH's IMU noise (1: upstream SIH; others need "
                          "the README's SIH noise patch)")
-    ap.add_argument("--keep", type=Path, help="keep each flight's run folders under this directory (default: discarded)")
+    ap.add_argument("--keep", type=Path,
+                    help="keep each flight's run folders under this directory (default: discarded)")
     a = ap.parse_args(argv)
     px4_dir()                                            # refuse at once without a PX4 build
     scales = [float(x) for x in a.imu_noise_scales.split(",")]
     jobs = [(m, v, c, n) for m in a.missions.split(",") for v in a.vehicles.split(",")
             for n in (scales if v.startswith("px4") else [1.0]) for c in a.compensation.split(",")]
     k_sitl = a.sitl_speed_factor or a.speed_factor
-    print(f"{len(jobs)} flights (PX4 at x{a.speed_factor:g}, mlcs sitl at x{k_sitl:g}), one at a time: peak errors after T0, mm (ψ_F in degrees); "
-          "truth | what the ground station saw", flush=True)
+    print(f"{len(jobs)} flights (PX4 at x{a.speed_factor:g}, mlcs sitl at x{k_sitl:g}), one at a time: "
+          "peak errors after T0, mm (ψ_F in degrees); truth | what the ground station saw", flush=True)
     head = " | ".join(f"{v} truth | {v} seen" for v in VARS)
     print(f"| mission | vehicles | compensation | {head} | ended | wall s |")
     print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)

@@ -286,4 +286,3 @@ def test_the_relays_clock_takes_the_least_delayed_system_time_and_never_goes_bac
     assert t1 == pytest.approx(10.4)
     c.heard(10_390, 100.2)                   # a later, more delayed SYSTEM_TIME changes nothing
     assert c.at(100.2) > t1 and c.at(100.2) - t1 < 1e-5   # never back, never a jump
-
