@@ -24,6 +24,12 @@ from ground_station.run_log import FormationSeries  # noqa: E402
 FIGURES = ("path3d.png", "position_errors.png", "angle_errors.png", "shape_errors.png")
 
 ROBOT_COLOURS = ("tab:red", "tab:green", "tab:blue")
+"""Robots 1–3, the paper's triangle; further robots take matplotlib's other tab colours."""
+
+
+def _colour(i: int) -> str:
+    others = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+    return ROBOT_COLOURS[i] if i < 3 else others[(i - 3) % len(others)]
 
 
 ESTIMATE_STYLE = {"color": "tab:orange", "linewidth": 0.5, "alpha": 0.9}
@@ -38,38 +44,45 @@ def _differs(a: np.ndarray, b: np.ndarray) -> bool:
     return not np.allclose(a, b, rtol=0.0, atol=SAME_ATOL, equal_nan=True)
 
 
+FURTHER_KEY = "s_F"
+"""shape_errors.png's extra row for N > 3: the largest |s̃_k| (m) of the robots past the third."""
+
+
 def _error_of(series: FormationSeries, key: str) -> np.ndarray:
+    if key == FURTHER_KEY:
+        return np.linalg.norm(series.q_tilde[:, 9:].reshape(len(series), -1, 3), axis=2).max(axis=1)
     return series.rot if key == "rot" else series.q_tilde[:, VARIABLES.index(key)]
 
 
 def plot_path3d(series: FormationSeries, path: str | Path, snapshots: int = 6,
                 title: str = "") -> Path:
-    """3-D paths of the three robots (solid) and their desired paths (dashed), with the desired
-    (black dashed) and actual (coloured) triangles at `snapshots` evenly spaced times."""
+    """3-D paths of the robots (solid) and their desired paths (dashed), with the desired (black
+    dashed) and actual (coloured) triangles of robots 1–3 at `snapshots` evenly spaced times."""
     fig = plt.figure(figsize=(7.5, 6.5))
     ax = fig.add_subplot(projection="3d")
-    xi = series.xi.reshape(-1, 3, 3)
-    xd = series.xi_d.reshape(-1, 3, 3)
-    seen = series.xi_meas.reshape(-1, 3, 3) \
+    robots = series.robots
+    xi = series.xi.reshape(-1, robots, 3)
+    xd = series.xi_d.reshape(-1, robots, 3)
+    seen = series.xi_meas.reshape(-1, robots, 3) \
         if series.xi_meas is not None and _differs(series.xi_meas, series.xi) else None
-    for i in range(3):
+    for i in range(robots):
         ax.plot(xd[:, i, 0], xd[:, i, 1], xd[:, i, 2], "--", color="0.6", linewidth=0.8)
-        ax.plot(xi[:, i, 0], xi[:, i, 1], xi[:, i, 2], color=ROBOT_COLOURS[i], linewidth=1.2,
+        ax.plot(xi[:, i, 0], xi[:, i, 1], xi[:, i, 2], color=_colour(i), linewidth=1.2,
                 label=f"robot {i + 1}" + (" (truth)" if seen is not None else ""))
         if seen is not None:
-            ax.plot(seen[:, i, 0], seen[:, i, 1], seen[:, i, 2], ":", color=ROBOT_COLOURS[i], linewidth=0.6)
+            ax.plot(seen[:, i, 0], seen[:, i, 1], seen[:, i, 2], ":", color=_colour(i), linewidth=0.6)
     if seen is not None:
         ax.plot([], [], ":", color="0.3", linewidth=0.6, label="estimated (ground station)")
     n = len(series)
     if n:
         for k in np.linspace(0, n - 1, max(2, snapshots)).round().astype(int):
-            tri_d = np.vstack((xd[k], xd[k][:1]))
+            tri_d = np.vstack((xd[k, :3], xd[k, :1]))
             ax.plot(tri_d[:, 0], tri_d[:, 1], tri_d[:, 2], "k--", linewidth=0.9)
-            if np.all(np.isfinite(xi[k])):
-                tri = np.vstack((xi[k], xi[k][:1]))
+            if np.all(np.isfinite(xi[k, :3])):
+                tri = np.vstack((xi[k, :3], xi[k, :1]))
                 ax.plot(tri[:, 0], tri[:, 1], tri[:, 2], color="tab:orange", linewidth=1.0)
-            for i in range(3):
-                ax.scatter(*xi[k, i], color=ROBOT_COLOURS[i], s=12)
+            for i in range(robots):
+                ax.scatter(*xi[k, i], color=_colour(i), s=12)
         pts = np.concatenate((xi.reshape(-1, 3), xd.reshape(-1, 3)))
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -119,7 +132,7 @@ def _plot_errors(series: FormationSeries, path: str | Path, keys: tuple[str, ...
             else:   # drawing it would flatten the error curve to a line
                 ax.text(0.99, 0.92, f"paper bound ±{peak * scale:g} {unit} (off scale)",
                         transform=ax.transAxes, ha="right", va="top", fontsize=8, color="tab:red")
-        ax.set_ylabel(f"{LABELS[key]} [{unit}]")
+        ax.set_ylabel(f"{LABELS.get(key, 'max |s̃_k|')} [{unit}]")
         ax.grid(True, alpha=0.3)
     np.atleast_1d(axes)[-1].set_xlabel("t [s]")
     np.atleast_1d(axes)[0].set_title(title)
@@ -145,9 +158,10 @@ def plot_angle_errors(series: FormationSeries, path: str | Path, transient_s: fl
 
 def plot_shape_errors(series: FormationSeries, path: str | Path, transient_s: float,
                       bounds: Mapping[str, Mapping[str, float]] | None = None) -> Path:
-    """p̃_F, q̃_F (mm) and β̃_F (deg) vs t."""
-    return _plot_errors(series, path, ("p_F", "q_F", "beta_F"), transient_s, bounds or {},
-                        "Formation shape errors")
+    """p̃_F, q̃_F (mm) and β̃_F (deg) vs t; for N > 3 also the largest error of a further robot's
+    place in the formation frame, max_k |s̃_k| (mm)."""
+    keys = ("p_F", "q_F", "beta_F") + ((FURTHER_KEY,) if series.robots > 3 else ())
+    return _plot_errors(series, path, keys, transient_s, bounds or {}, "Formation shape errors")
 
 
 def write_figures(folder: str | Path, series: FormationSeries, transient_s: float,

@@ -99,7 +99,7 @@ class Flight:
         self.mission = mission
         self.layer = layer
         self.config = config
-        self.recorder = FlightRecorder()
+        self.recorder = FlightRecorder(width=len(mission.variables))
         self._observers: list[FlightObserver] = [self.recorder, *observers]
         self.phase = "connect"
         self._dt = layer.dt

@@ -42,9 +42,7 @@ class FlightOutcome:
         return self.ended == "completed"
 
 
-_BLOCKS = ("q_d", "q", "xi_d", "xi", "q_meas", "xi_meas", "sp_vel", "sp_acc")   # 9 floats each, after t
-_ROW = 1 + 9 * len(_BLOCKS)
-_NO_VALUES = np.full(9, np.nan)
+_BLOCKS = ("q_d", "q", "xi_d", "xi", "q_meas", "xi_meas", "sp_vel", "sp_acc")   # 3N floats each, after t
 
 
 class FlightRecorder(FlightObserver):
@@ -54,7 +52,10 @@ class FlightRecorder(FlightObserver):
     into memory: a half-hour flight would otherwise grow the ground station by ~2 KB a tick
     (benchmarks/soak.py); it is read back once, by series()."""
 
-    def __init__(self) -> None:
+    def __init__(self, width: int = 9) -> None:
+        """`width`: 3N, the floats of each block (the formation's variables)."""
+        self._width = width
+        self._no_values = np.full(width, np.nan)
         self._file = tempfile.TemporaryFile(prefix="mlcs-series-")
         self._ticks = 0
         self._has_truth = False
@@ -83,20 +84,22 @@ class FlightRecorder(FlightObserver):
         cmd = tick.command
         if tick.truth is not None:
             self._has_truth = True
-            q = tick.q_true if tick.q_true is not None else _NO_VALUES
+            q = tick.q_true if tick.q_true is not None else self._no_values
             blocks = (tick.q_d, q, cmd.xi_d, tick.truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
         else:
-            blocks = (tick.q_d, tick.q, cmd.xi_d, tick.xi, _NO_VALUES, _NO_VALUES, cmd.xi_dot_r, cmd.xi_ddot_ff)
-        row = np.concatenate(([tick.t], *(np.asarray(b, dtype=float).reshape(9) for b in blocks)))
+            blocks = (tick.q_d, tick.q, cmd.xi_d, tick.xi, self._no_values, self._no_values, cmd.xi_dot_r,
+                      cmd.xi_ddot_ff)
+        row = np.concatenate(([tick.t], *(np.asarray(b, dtype=float).reshape(self._width) for b in blocks)))
         self._file.write(row.tobytes())
         self._ticks += 1
 
     def series(self) -> FormationSeries:
         self._file.flush()
         self._file.seek(0)
-        data = np.frombuffer(self._file.read(), dtype=float).reshape(self._ticks, _ROW)
+        w = self._width
+        data = np.frombuffer(self._file.read(), dtype=float).reshape(self._ticks, 1 + w * len(_BLOCKS))
         self._file.seek(0, 2)
-        cols = {name: data[:, 1 + 9 * k:10 + 9 * k].copy() for k, name in enumerate(_BLOCKS)}
+        cols = {name: data[:, 1 + w * k:1 + w * (k + 1)].copy() for k, name in enumerate(_BLOCKS)}
         if not self._has_truth:
             cols["q_meas"] = cols["xi_meas"] = None
         return FormationSeries(t=data[:, 0].copy(), **cols)
@@ -124,7 +127,7 @@ def with_truth(outcome: FlightOutcome, truth: np.ndarray | None, performance: di
     outcome = dataclasses.replace(outcome, performance={**outcome.performance, **performance})
     if truth is None or series.q_meas is not None or not len(series) or not np.isfinite(truth).any():
         return outcome
-    xi = np.asarray(truth, dtype=float).reshape(len(series), 9)
+    xi = np.asarray(truth, dtype=float).reshape(len(series), series.q_d.shape[1])
     q = np.full_like(xi, np.nan)
     for k in np.flatnonzero(np.isfinite(xi).all(axis=1)):
         try:

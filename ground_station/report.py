@@ -30,11 +30,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from ground_station.planner.mission import MIN_SAMPLES_AFTER_TRANSIENT, Mission
-from ground_station.planner.trajectory import VARIABLES
+from ground_station.planner.trajectory import VARIABLES, variables
 from ground_station.run_log import FormationSeries, write_json
 
 ERROR_KEYS: tuple[str, ...] = VARIABLES + ("rot",)
-"""Keys of report["errors"]: the nine formation variables and the rotation error angle."""
+"""Keys of report["errors"] for the paper's formation: the nine formation variables and the
+rotation error angle (a formation of N > 3 adds x4_F … zN_F before "rot")."""
 
 ANGLE_KEYS = frozenset({"phi_F", "theta_F", "psi_F", "beta_F", "rot"})
 """Error keys in radians (the others are metres)."""
@@ -73,11 +74,11 @@ def after_transient(series: FormationSeries, transient_s: float) -> np.ndarray:
 def error_metrics(series: FormationSeries, transient_s: float) -> dict[str, Any]:
     """{"errors": {key: {"rms", "peak"}}, "vehicles": {"1": {"position": {...}}, …}} after T0."""
     mask = after_transient(series, transient_s)
-    errors = {v: _stats(series.q_tilde[mask, k]) for k, v in enumerate(VARIABLES)}
+    errors = {v: _stats(series.q_tilde[mask, k]) for k, v in enumerate(variables(series.robots))}
     errors["rot"] = _stats(series.rot[mask])
-    d = (series.xi - series.xi_d)[mask].reshape(-1, 3, 3)
+    d = (series.xi - series.xi_d)[mask].reshape(-1, series.robots, 3)
     dist = np.linalg.norm(d, axis=2)
-    vehicles = {str(i + 1): {"position": _stats(dist[:, i])} for i in range(3)}
+    vehicles = {str(i + 1): {"position": _stats(dist[:, i])} for i in range(series.robots)}
     return {"errors": errors, "vehicles": vehicles}
 
 
@@ -196,11 +197,12 @@ def _source_note(report: Mapping[str, Any]) -> list[str]:
 
 def _error_table(errors: Mapping[str, Any], paper: Mapping[str, Any], passed: Mapping[str, bool]) -> list[str]:
     lines = ["| variable | RMS | peak | paper bound (peak) | within bound |", "|---|---|---|---|---|"]
-    for key in ERROR_KEYS:
+    for key in [*VARIABLES, *(k for k in errors if k not in ERROR_KEYS), "rot"]:
         e = errors.get(key, {})
         bound = paper.get(key, {}).get("peak")
         ok = passed.get(f"{key}.peak")
-        lines.append(f"| {LABELS[key]} ({key}) | {format_error(key, e.get('rms'))} | {format_error(key, e.get('peak'))} | "
+        lines.append(f"| {LABELS.get(key, key)} ({key}) | {format_error(key, e.get('rms'))} | "
+                     f"{format_error(key, e.get('peak'))} | "
                      f"{format_error(key, bound) if bound is not None else ''} | "
                      f"{'' if ok is None else ('yes' if ok else '**no**')} |")
     return lines

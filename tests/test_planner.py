@@ -11,7 +11,9 @@ import pytest
 from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission, shipped_missions
 from ground_station.planner.trajectory import VARIABLES
 
-SHIPPED = ["breathing-triangle", "circle-yaw", "figure-eight", "line-pitch", "positioning"]
+SHIPPED = ["breathing-triangle", "circle-yaw", "figure-eight", "grid-9", "hexagon", "line-pitch", "positioning",
+           "tetrahedron"]
+VEHICLES = {"grid-9": 9, "hexagon": 6, "tetrahedron": 4}
 IX = {v: i for i, v in enumerate(VARIABLES)}
 
 # A valid mission that exercises every kind of term; the bad-file tests each break one thing.
@@ -79,7 +81,8 @@ def test_shipped_missions_all_load():
         m = load_mission(name)
         assert m.name == name
         assert m.duration_s > m.transient_s >= 0
-        assert m.gains.k1.shape == m.gains.k2.shape == (9,)
+        assert m.vehicles == VEHICLES.get(name, 3)
+        assert m.gains.k1.shape == m.gains.k2.shape == (3 * m.vehicles,)
         assert m.control_rate_hz == m.setpoint_rate_hz == 50.0
 
 

@@ -1,4 +1,4 @@
-"""Vectorised kinematics over many formations at once (N × 9 arrays), for whole-mission work.
+"""Vectorised kinematics over many formations at once (T × 3N arrays), for whole-mission work.
 
 The desired part of the formation layer depends on the mission alone: ξ_d(t) = ik(q_d(t)) and the
 acceleration feed-forward ξ̈_ff(t) = d²/dt² ik(q_d(t)). Evaluating them for every control tick of a
@@ -7,7 +7,8 @@ controller._jinv_rate) costs ~200 µs a tick. The functions here are the same fo
 kinematics.inverse / jacobian_inverse / rotation_matrix / rotation_error and
 controller.control's feed-forward; tests check them against those, sample by sample.
 
-Shapes: Q (N, 9) formations [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F]; ξ (N, 9) [x1 y1 z1 … z3]. ENU, m, rad.
+Shapes: Q (T, 3N) formations [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F x4_F … zN_F]; ξ (T, 3N)
+[x1 y1 z1 … zN] (N ≥ 3 robots, kinematics' module doc). ENU, m, rad. (Below, N counts rows.)
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ def _as_rows(x: ArrayLike, name: str) -> FloatArray:
     arr = np.asarray(x, dtype=float)
     if arr.ndim == 1:
         arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != 9:
-        raise ValueError(f"{name} must have shape (N, 9), got {np.shape(x)}")
+    if arr.ndim != 2 or arr.shape[1] < 9 or arr.shape[1] % 3:
+        raise ValueError(f"{name} must have shape (T, 3N) with N >= 3 robots, got {np.shape(x)}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains non-finite values")
     return arr
@@ -117,33 +118,47 @@ def _body_offsets(shape: FloatArray) -> tuple[FloatArray, FloatArray]:
     return b, db
 
 
+def _further_robots(qv: FloatArray) -> FloatArray:
+    """s_k of the robots past the third, (N, robots − 3, 3)."""
+    return qv[:, 9:].reshape(len(qv), -1, 3)
+
+
 def inverse_many(q: ArrayLike) -> FloatArray:
-    """ξ = ik(q) (paper eq. 4) for each row of q (N, 9) → (N, 9)."""
+    """ξ = ik(q) (paper eq. 4; ξ_k = c + R·s_k past the third robot) for each row of q (N, 3M) → (N, 3M)."""
     qv = _as_rows(q, "q")
     _check_shapes(qv)
     b, _ = _body_offsets(qv[:, 6:9])
     rot = rotations(qv[:, 3:6])
     pts = qv[:, None, 0:3] + np.einsum("nij,nkj->nki", rot, b)
-    return pts.reshape(len(qv), 9)
+    triangle = pts.reshape(len(qv), 9)
+    if qv.shape[1] == 9:
+        return triangle
+    further = qv[:, None, 0:3] + np.einsum("nij,nkj->nki", rot, _further_robots(qv))
+    return np.concatenate((triangle, further.reshape(len(qv), -1)), axis=1)
 
 
 def jacobian_inverse_many(q: ArrayLike) -> FloatArray:
-    """J⁻¹(q) = ∂ξ/∂q for each row of q (N, 9) → (N, 9, 9)."""
+    """J⁻¹(q) = ∂ξ/∂q for each row of q (N, 3M) → (N, 3M, 3M)."""
     qv = _as_rows(q, "q")
     _check_shapes(qv)
-    n = len(qv)
+    n, size = qv.shape
+    robots = size // 3
     rot = rotations(qv[:, 3:6])
     d_rot = _rotation_partials(qv[:, 3:6])          # (N, 3 angles, 3, 3)
     b, db = _body_offsets(qv[:, 6:9])                 # (N, 3, 3), (N, 3 params, 3 robots, 3)
-    jac = np.zeros((n, 3, 3, 9))                      # (N, robot, xyz, q)
+    jac = np.zeros((n, robots, 3, size))              # (N, robot, xyz, q)
     jac[:, :, :, 0:3] = np.eye(3)
-    jac[:, :, :, 3:6] = np.einsum("nkij,nrj->nrik", d_rot, b)
-    jac[:, :, :, 6:9] = np.einsum("nij,nkrj->nrik", rot, db)
-    return jac.reshape(n, 9, 9)
+    jac[:, :3, :, 3:6] = np.einsum("nkij,nrj->nrik", d_rot, b)
+    jac[:, :3, :, 6:9] = np.einsum("nij,nkrj->nrik", rot, db)
+    if robots > 3:
+        jac[:, 3:, :, 3:6] = np.einsum("nkij,nrj->nrik", d_rot, _further_robots(qv))
+        for r in range(3, robots):
+            jac[:, r, :, 3 * r:3 * r + 3] = rot
+    return jac.reshape(n, size, size)
 
 
 def feedforward_many(q_d: ArrayLike, qd_dot: ArrayLike, qd_ddot: ArrayLike) -> FloatArray:
-    """ξ̈_ff = J⁻¹(q_d)·q̈_d + (dJ⁻¹(q_d)/dt)·q̇_d for each row (N, 9) → (N, 9).
+    """ξ̈_ff = J⁻¹(q_d)·q̈_d + (dJ⁻¹(q_d)/dt)·q̇_d for each row (N, 3M) → (N, 3M).
 
     Same formula and central-difference step as controller.control (error ~1e-10 m/s²)."""
     qd = _as_rows(q_d, "q_d")
@@ -166,7 +181,7 @@ def feedforward_many(q_d: ArrayLike, qd_dot: ArrayLike, qd_ddot: ArrayLike) -> F
 
 
 def errors_many(q_d: ArrayLike, q: ArrayLike) -> FloatArray:
-    """q̃ = q_d − q per row with φ, θ, ψ wrapped to (−π, π] (kinematics.error) → (N, 9)."""
+    """q̃ = q_d − q per row with φ, θ, ψ wrapped to (−π, π] (kinematics.error) → (N, 3M)."""
     e = np.asarray(q_d, dtype=float) - np.asarray(q, dtype=float)
     e = np.array(e, ndmin=2)
     e[:, 3:6] = wrap_angle(e[:, 3:6])

@@ -1,8 +1,15 @@
-"""Forward and inverse kinematics of the three-robot triangular formation (paper section IV-A).
+"""Forward and inverse kinematics of the triangular formation (paper section IV-A), for N ≥ 3 robots.
 
-q  = [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F]   (centroid, ZYX Euler angles, shape S_F)
-ξ  = [x1 y1 z1 x2 y2 z2 x3 y3 z3]             (robot positions)
+q  = [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F  x4_F y4_F z4_F … xN_F yN_F zN_F]   (3N variables)
+ξ  = [x1 y1 z1 x2 y2 z2 x3 y3 z3  x4 y4 z4 … xN yN zN]                        (robot positions)
 World frame ENU, metres, radians.
+
+Robots 1–3 are the paper's triangle: they alone define the formation's pose (centroid, ZYX angles)
+and their shape (p_F, q_F, β_F). Every further robot k is placed by its position s_k = [xk_F yk_F
+zk_F] in the triangle's frame: ξ_k = c + R·s_k, so s_k = Rᵀ(ξ_k − c) exactly, and J⁻¹ = ∂ξ/∂q is
+block lower-triangular with the paper's 9×9 block and a rotation R per further robot on its
+diagonal: full rank wherever the paper's is (docs/design.md §5.8). With N = 3 every function here
+computes exactly what the paper's three-robot kinematics did.
 
 The inverse map (eq. 4) is the paper's. The forward map is NOT the paper's eq. (2), which is only
 right when two of the three angles are zero (docs/design.md §5): it rebuilds the formation rotation from
@@ -63,14 +70,35 @@ def _as_vector(x: ArrayLike, n: int, name: str) -> FloatArray:
     return arr
 
 
+def robot_count(x: ArrayLike) -> int:
+    """N of a formation vector q or ξ of shape (3N,), N ≥ 3; ValueError for any other shape."""
+    shape = np.shape(x)
+    if len(shape) != 1 or shape[0] < 9 or shape[0] % 3:
+        raise ValueError(f"a formation vector must have shape (3N,) with N >= 3 robots, got {shape}")
+    return shape[0] // 3
+
+
+def _as_formation(x: ArrayLike, name: str) -> FloatArray:
+    """Validated finite float copy of a q or ξ of shape (3N,), N ≥ 3."""
+    try:
+        arr = np.array(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array of shape (3N,): {exc}") from exc
+    try:
+        n = robot_count(arr)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    return _as_vector(arr, 3 * n, name)
+
+
 def _near_angles(near: ArrayLike | None) -> FloatArray | None:
-    """Angles [φ θ ψ] of a `near` argument given as a full q (9,) or as the angles alone (3,)."""
+    """Angles [φ θ ψ] of a `near` argument given as a full q (3N,) or as the angles alone (3,)."""
     if near is None:
         return None
     arr = np.asarray(near, dtype=float)
-    if arr.shape == (9,):
+    if arr.ndim == 1 and arr.shape[0] >= 9 and arr.shape[0] % 3 == 0:
         arr = arr[3:6]
-    return _as_vector(arr, 3, "near (a q of shape (9,) or angles of shape (3,))")
+    return _as_vector(arr, 3, "near (a q of shape (3N,) or angles of shape (3,))")
 
 
 def _check_shape(p: float, q: float, beta: float) -> None:
@@ -113,7 +141,7 @@ def _rotation(phi: float, theta: float, psi: float) -> FloatArray:
 def rotation_matrix(angles: ArrayLike) -> FloatArray:
     """R = Rz(ψ)·Ry(θ)·Rx(φ) for angles [φ θ ψ] or a full q (the paper's 𝓡 under eq. 4)."""
     a = np.asarray(angles, dtype=float)
-    if a.shape == (9,):
+    if a.ndim == 1 and a.shape[0] >= 9 and a.shape[0] % 3 == 0:
         a = a[3:6]
     a = _as_vector(a, 3, "angles")
     return _rotation(*a)
@@ -186,30 +214,42 @@ def _body_offsets(p: float, q: float, beta: float) -> tuple[FloatArray, FloatArr
 
 
 def inverse(q: ArrayLike) -> FloatArray:
-    """ξ = ik(q), paper eq. (4): ξ_i = [x_F y_F z_F] + R(φ,θ,ψ)·b_i(p,q,β)."""
-    qv = _as_vector(q, 9, "q")
+    """ξ = ik(q), paper eq. (4): ξ_i = [x_F y_F z_F] + R(φ,θ,ψ)·b_i(p,q,β) for robots 1–3, and
+    ξ_k = [x_F y_F z_F] + R·s_k for each further robot k."""
+    qv = _as_formation(q, "q")
     _check_shape(*qv[6:9])
     b, _ = _body_offsets(*qv[6:9])
-    return (qv[0:3] + b @ _rotation(*qv[3:6]).T).reshape(9)
+    rot = _rotation(*qv[3:6])
+    triangle = (qv[0:3] + b @ rot.T).reshape(9)
+    if len(qv) == 9:
+        return triangle
+    return np.concatenate((triangle, (qv[0:3] + qv[9:].reshape(-1, 3) @ rot.T).reshape(-1)))
 
 
 def jacobian_inverse(q: ArrayLike) -> FloatArray:
-    """J⁻¹(q) = ∂ξ/∂q (9×9), analytic; smooth everywhere, including gimbal lock.
+    """J⁻¹(q) = ∂ξ/∂q (3N×3N), analytic; smooth everywhere, including gimbal lock.
 
-    Columns: ∂/∂centroid = I; ∂/∂angle = (∂R/∂angle)·b_i; ∂/∂shape = R·∂b_i/∂shape."""
-    qv = _as_vector(q, 9, "q")
+    Columns: ∂/∂centroid = I; ∂/∂angle = (∂R/∂angle)·b_i (robots 1–3) or (∂R/∂angle)·s_k;
+    ∂/∂shape = R·∂b_i/∂shape; ∂ξ_k/∂s_k = R."""
+    qv = _as_formation(q, "q")
     _check_shape(*qv[6:9])
     rx, ry, rz, drx, dry, drz = _axes(*qv[3:6])
     rot = rz @ ry @ rx
     d_rot = (rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx)  # ∂R/∂φ, ∂R/∂θ, ∂R/∂ψ
     b, db = _body_offsets(*qv[6:9])
-    jac = np.zeros((9, 9))
+    n = len(qv)
+    jac = np.zeros((n, n))
     for i in range(3):
         rows = slice(3 * i, 3 * i + 3)
         jac[rows, 0:3] = np.eye(3)
         for k in range(3):
             jac[rows, 3 + k] = d_rot[k] @ b[i]
             jac[rows, 6 + k] = rot @ db[k, i]
+    for r in range(9, n, 3):
+        jac[r:r + 3, 0:3] = np.eye(3)
+        for k in range(3):
+            jac[r:r + 3, 3 + k] = d_rot[k] @ qv[r:r + 3]
+        jac[r:r + 3, r:r + 3] = rot
     return jac
 
 
@@ -272,11 +312,12 @@ def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
     rebuilt from the triangle: x toward robot 1 from the centroid, z along (ξ2−ξ1)×(ξ3−ξ1)
     (robot 2 on body +y, robot 3 on −y, as in eq. 4), y = z × x. `near` (a q, or its 3 angles)
     picks the Euler branch and unwraps the angles to within π of it — pass the desired q_d.
-    β uses atan2(|u×v|, u·v), equal to eq. (3)'s arccos but accurate near 0 and π.
+    β uses atan2(|u×v|, u·v), equal to eq. (3)'s arccos but accurate near 0 and π. Robots past
+    the third get s_k = Rᵀ(ξ_k − centroid), R the triangle's rotation.
     """
-    xv = _as_vector(xi, 9, "xi")
+    xv = _as_formation(xi, "xi")
     near_a = _near_angles(near)
-    pts = xv.reshape(3, 3)
+    pts = xv[:9].reshape(3, 3)
 
     dists = {(i, j): float(np.linalg.norm(pts[i] - pts[j])) for i, j in ((0, 1), (0, 2), (1, 2))}
     scale = max(dists.values())
@@ -305,11 +346,14 @@ def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
     p_f = dists[(0, 1)]
     q_f = dists[(0, 2)]
     beta = math.atan2(n_norm, float(np.dot(u, v)))
-    return np.concatenate((centroid, angles, [p_f, q_f, beta]))
+    triangle = np.concatenate((centroid, angles, [p_f, q_f, beta]))
+    if len(xv) == 9:
+        return triangle
+    return np.concatenate((triangle, ((xv[9:].reshape(-1, 3) - centroid) @ rot).reshape(-1)))
 
 
 def jacobian(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
-    """J(ξ) = ∂q/∂ξ (9×9), the inverse of J⁻¹(fk(ξ)); raises ValueError at gimbal lock.
+    """J(ξ) = ∂q/∂ξ (3N×3N), the inverse of J⁻¹(fk(ξ)); raises ValueError at gimbal lock.
 
     `near` selects the Euler branch as in forward() (the θ column changes sign between branches)."""
     qv = forward(xi, near=near)
@@ -327,7 +371,8 @@ def jacobian(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
 
 def error(q_d: ArrayLike, q: ArrayLike) -> FloatArray:
     """q̃ = q_d − q (eq. 5's formation error) with φ, θ, ψ wrapped to (−π, π]; β is not wrapped."""
-    e = _as_vector(q_d, 9, "q_d") - _as_vector(q, 9, "q")
+    qd = _as_formation(q_d, "q_d")
+    e = qd - _as_vector(q, len(qd), "q")
     idx = list(ANGLE_INDICES)
     e[idx] = wrap_angle(e[idx])
     return e

@@ -26,12 +26,15 @@ import numpy as np
 from bridge.px4 import OFFBOARD_MIN_RATE_HZ
 from ground_station.environment import CHECK_STEP_S, AirspaceError, SeparationError, check_commanded
 from ground_station.formation.controller import Gains
+from ground_station.planner.shape import frame_error, shape_functions
 from ground_station.planner.trajectory import (
+    MAX_ROBOTS,
     SHAPE_VARIABLES,
     VARIABLES,
     FormationTrajectory,
     Sinusoid,
     TimeFunction,
+    variables,
 )
 
 
@@ -129,6 +132,16 @@ class Mission:
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M
     on_link_loss: LinkLossPolicy = LinkLossPolicy()
 
+    @property
+    def vehicles(self) -> int:
+        """How many vehicles fly the formation (the mission file's `vehicles`, default 3)."""
+        return self.formation.robots
+
+    @property
+    def variables(self) -> tuple[str, ...]:
+        """Names of q_d's 3N components (planner.trajectory.variables)."""
+        return self.formation.variables
+
     def shortened(self, duration_s: float) -> "Mission":
         """The first `duration_s` of the mission, with T0 at most MAX_TRANSIENT_FRACTION of it
         (so a short test flight is still judged after its start transient, on enough samples)."""
@@ -138,12 +151,12 @@ class Mission:
         return dataclasses.replace(self, duration_s=d, transient_s=min(self.transient_s, MAX_TRANSIENT_FRACTION * d))
 
     def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, q̇_d, q̈_d), each (9,), at mission time t seconds (see `desired_many`)."""
+        """(q_d, q̇_d, q̈_d), each (3N,), at mission time t seconds (see `desired_many`)."""
         q, dq, ddq = self.desired_many(np.array([t], dtype=float))
         return q[0], dq[0], ddq[0]
 
     def desired_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(q_d, q̇_d, q̈_d), each (N, 9), at times ts (N,) seconds.
+        """(q_d, q̇_d, q̈_d), each (T, 3N), at times ts (T,) seconds.
 
         Outside [0, duration_s] the pose is held at the nearest end with zero rates, so a late or
         early tick never commands a shape the load-time checks did not see.
@@ -200,6 +213,7 @@ _TOP_KEYS = {
     "name", "description", "duration_s", "takeoff_altitude_m", "assembly_s", "transient_s",
     "min_separation_m", "control_rate_hz", "setpoint_rate_hz", "gains", "landing",
     "paper_peak_error_m", "origin", "formation", "min_altitude_m", "max_distance_m", "on_link_loss",
+    "vehicles", "shape",
 }
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
@@ -293,20 +307,20 @@ class _Parser:
             raise self.fail("setpoint_rate_hz", f"must be > {OFFBOARD_MIN_RATE_HZ} Hz "
                             f"(PX4 leaves offboard below it), got {rates['setpoint_rate_hz']}")
         min_sep = self.positive(doc["min_separation_m"], "min_separation_m")
-        formation = self.formation(doc["formation"])
+        formation = self.formation(doc["formation"], self.vehicle_count(doc.get("vehicles", 3)), doc.get("shape"))
         mission = Mission(
             name=self.string(doc.get("name", default_name), "name"),
             description=self.string(doc.get("description", ""), "description"),
             source=self.source,
             duration_s=duration,
             formation=formation,
-            gains=self.gains(doc["gains"]),
+            gains=self.gains(doc["gains"], formation.variables),
             takeoff_altitude_m=self.positive(doc["takeoff_altitude_m"], "takeoff_altitude_m"),
             assembly_s=assembly,
             landing=self.landing(doc["landing"]),
             min_separation_m=min_sep,
             transient_s=transient,
-            paper_peak_error_m=self.bounds(doc.get("paper_peak_error_m", {})),
+            paper_peak_error_m=self.bounds(doc.get("paper_peak_error_m", {}), formation.variables),
             origin=self.origin(doc["origin"]) if "origin" in doc else None,
             min_altitude_m=self.positive(doc.get("min_altitude_m", DEFAULT_MIN_ALTITUDE_M), "min_altitude_m"),
             max_distance_m=self.positive(doc.get("max_distance_m", DEFAULT_MAX_DISTANCE_M), "max_distance_m"),
@@ -333,19 +347,27 @@ class _Parser:
                             f"{MIN_SAMPLES_AFTER_TRANSIENT} are needed (lengthen duration_s)")
         return t0
 
-    def gains(self, value: Any) -> Gains:
+    def gains(self, value: Any, names: tuple[str, ...]) -> Gains:
         g = self.table(value, "gains", {"k1", "k2"}, {"k1", "k2"})
-        return Gains(k1=self.gain_vector(g["k1"], "gains.k1"),
-                     k2=self.gain_vector(g["k2"], "gains.k2"))
+        return Gains(k1=self.gain_vector(g["k1"], "gains.k1", names),
+                     k2=self.gain_vector(g["k2"], "gains.k2", names))
 
-    def gain_vector(self, value: Any, path: str) -> np.ndarray:
+    def gain_vector(self, value: Any, path: str, names: tuple[str, ...]) -> np.ndarray:
+        """A scalar, or a table naming the paper's nine variables; a further robot's coordinates
+        take p_F's gain unless the table names them too."""
         if isinstance(value, dict):
-            t = self.table(value, path, set(VARIABLES), set(VARIABLES))
-            k = np.array([self.positive(t[v], _join(path, v)) for v in VARIABLES])
+            t = self.table(value, path, set(names), set(VARIABLES))
+            k = np.array([self.positive(t.get(v, t["p_F"]), _join(path, v if v in t else "p_F")) for v in names])
         else:
-            k = np.full(len(VARIABLES), self.positive(value, path))
+            k = np.full(len(names), self.positive(value, path))
         k.flags.writeable = False
         return k
+
+    def vehicle_count(self, value: Any) -> int:
+        if type(value) is not int or not 3 <= value <= MAX_ROBOTS:
+            raise self.fail("vehicles", f"expected an integer from 3 to {MAX_ROBOTS} (the formation's "
+                                        f"vehicles), got {value!r}")
+        return value
 
     def landing(self, value: Any) -> Landing:
         t = self.table(value, "landing", {"descend_speed_m_s"}, {"descend_speed_m_s"})
@@ -358,8 +380,8 @@ class _Parser:
         except ValueError as e:
             raise self.fail("on_link_loss", str(e)) from None
 
-    def bounds(self, value: Any) -> dict[str, float]:
-        t = self.table(value, "paper_peak_error_m", set(VARIABLES))
+    def bounds(self, value: Any, names: tuple[str, ...]) -> dict[str, float]:
+        t = self.table(value, "paper_peak_error_m", set(names))
         return {v: self.positive(x, _join("paper_peak_error_m", v)) for v, x in t.items()}
 
     def origin(self, value: Any) -> Origin:
@@ -373,9 +395,40 @@ class _Parser:
             raise self.fail("origin.lon_deg", f"must be in [-180, 180], got {lon}")
         return Origin(lat, lon, self.number(t["alt_m"], "origin.alt_m"))
 
-    def formation(self, value: Any) -> FormationTrajectory:
-        t = self.table(value, "formation", set(VARIABLES), set(SHAPE_VARIABLES))
-        return FormationTrajectory({v: self.time_function(t[v], f"formation.{v}") for v in t})
+    def formation(self, value: Any, robots: int, shape: Any) -> FormationTrajectory:
+        """The pose's time functions from [formation]; the shape's from [formation] as well, or
+        from [shape] (vertices and a scale, planner.shape), never from both."""
+        names = variables(robots)
+        if shape is None:
+            t = self.table(value, "formation", set(names), set(SHAPE_VARIABLES))
+            return FormationTrajectory({v: self.time_function(t[v], f"formation.{v}") for v in t}, robots)
+        pose = VARIABLES[:6]
+        t = self.table(value, "formation", set(names))
+        for v in t:
+            if v not in pose:
+                raise self.fail(f"formation.{v}", "the shape is given by [shape]; give it in one place only")
+        functions = {v: self.time_function(t[v], f"formation.{v}") for v in t}
+        functions.update(self.vertex_shape(shape, robots))
+        return FormationTrajectory(functions, robots)
+
+    def vertex_shape(self, value: Any, robots: int) -> dict[str, TimeFunction]:
+        t = self.table(value, "shape", {"vertices", "scale"}, {"vertices"})
+        rows = t["vertices"]
+        if not isinstance(rows, list) or len(rows) != robots:
+            raise self.fail("shape.vertices", f"expected an array of {robots} [x, y, z] points (one per "
+                                              f"vehicle), got {_type_name(rows)}"
+                            + (f" of {len(rows)}" if isinstance(rows, list) else ""))
+        pts = []
+        for i, row in enumerate(rows):
+            if not isinstance(row, list) or len(row) != 3:
+                raise self.fail(f"shape.vertices[{i}]", f"expected [x, y, z] in metres, got {row!r}")
+            pts.append([self.number(x, f"shape.vertices[{i}]", expr=True) for x in row])
+        vertices = np.array(pts)
+        why = frame_error(vertices)
+        if why is not None:
+            raise self.fail("shape.vertices", why)
+        scale = self.time_function(t.get("scale", {"offset": 1.0}), "shape.scale")
+        return shape_functions(vertices, scale)
 
     def time_function(self, value: Any, path: str) -> TimeFunction:
         t = self.table(value, path, {"offset", "rate", "sin"})
