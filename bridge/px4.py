@@ -20,8 +20,14 @@ SITL_HOME = (47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (lat deg, lon deg, alt m AMSL): our SITL vehicles' too, and where the
 in-process simulator's fleet frame is put on a map."""
 
-SITL_API_URLS = [f"udpin://0.0.0.0:{14540 + i}" for i in range(3)]
-"""Where PX4 SITL instances 0..2 send their API link: the ground station's default vehicles."""
+def sitl_api_urls(count: int = 3) -> list[str]:
+    """Where PX4 SITL instances 0..count−1 send their API link (14540 + instance): the ground
+    station's default vehicles for a formation of `count`."""
+    return [f"udpin://0.0.0.0:{14540 + i}" for i in range(count)]
+
+
+SITL_API_URLS = sitl_api_urls(3)
+"""The paper's three: PX4 SITL instances 0..2."""
 
 RESULT_UNSUPPORTED_MAV_FRAME = 9
 """MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME (newer MAVLink than pymavlink's dialect): PX4's answer

@@ -25,9 +25,9 @@ from bridge.systems_heard import SystemsHeard
 from bridge.link_errors import LinkError, VehicleAddress
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_url import parse_url
-from bridge.px4 import Mode
+from bridge.px4 import SITL_API_URLS, Mode
 from bridge import signing_key
-from ground_station.fly_cli import DEFAULT_VEHICLES, EXIT_FAILED, EXIT_USAGE
+from ground_station.fly_cli import EXIT_FAILED, EXIT_USAGE
 
 OPEN_TIMEOUT_S = 5.0    # wall s for a vehicle's first heartbeat (PX4 sends one a second)
 
@@ -192,7 +192,7 @@ def main(name: str, argv: list[str] | None = None) -> int:
     cmd = FLEET_COMMANDS[name]
     a = _parser(cmd).parse_args(argv)
     prog = f"mlcs {cmd.name}"
-    urls = a.vehicles or DEFAULT_VEHICLES
+    urls = a.vehicles or SITL_API_URLS
     if cmd.name == "kill" and not a.yes:
         print(f"{prog}: refused, nothing sent: a force-disarm stops the motors at once and vehicles in the "
               "air fall; add --yes if that is what you want (mlcs land brings them down)", file=sys.stderr)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ground_station.assignment import AssignedFleet, assign
 from ground_station.compensation import AdaptiveCompensation, lead
 from ground_station.environment import (
     SEPARATION_CONFIDENCE,
@@ -40,35 +41,19 @@ from ground_station.environment import (
 from ground_station.fleet import Fleet, FleetError, Target
 from ground_station.formation.controller import FormationCommand
 from ground_station.formation.layer import FormationLayer
+from ground_station.loss_recovery import SETTLE_S, Abort, LossRecovery, VehicleLost
 from ground_station.mission_meter import MissionMeter
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
-from ground_station.planner.assembly import (Leg, MergeLeg, active_leg, default_clearance, plan_assembly,
-                                             plan_reassembly, plan_return)
+from ground_station.planner.assembly import Leg, MergeLeg, active_leg, default_clearance, plan_assembly, plan_return
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome, FlightRecorder
 
 TAKEOFF_TIMEOUT_S = 40.0     # vehicle time to reach the take-off altitude
 LAND_TIMEOUT_S = 60.0        # vehicle time to land and disarm
-SETTLE_S = 1.0               # hold after take-off, after assembly and before landing
 SAFE_HOLD_S = 2.0            # safe state: vehicle time holding before landing
 SAFE_POLL_S = 0.1            # safe state: vehicle time between checks that all have landed
 LINK_RETURN_WAIT_S = 20.0    # safe state: vehicle time a lost vehicle is waited for, to land it too
-RETURN_CONFIRM_S = 0.5       # on_link_loss = wait: vehicle time a returned link must stay up before re-assembly
-REASSEMBLY_MIN_S = 8.0       # the shortest re-assembly leg (s)
-REASSEMBLY_SPEED_M_S = 0.3   # its peak speed relative to the moving formation (m/s)
 COMPENSATIONS = ("none", "adaptive")
-
-
-class Abort(Exception):
-    """Ends the flight early; the message is the reason the run folder and the CLI show."""
-
-
-class VehicleLost(Abort):
-    """An Abort because vehicles stopped being heard; the mission's on_link_loss may ride it out."""
-
-    def __init__(self, message: str, sysids: list[int]) -> None:
-        super().__init__(message)
-        self.sysids = sysids
 
 
 @dataclass(frozen=True)
@@ -89,13 +74,13 @@ class FlightConfig:
             raise ValueError(f"compensation must be one of {', '.join(COMPENSATIONS)}, got {self.compensation!r}")
 
 
-class Flight:
+class Flight(LossRecovery):
     """Runs one formation flight on a fleet; `request_stop()` (e.g. from a signal handler)
     aborts it safely at the next tick."""
 
     def __init__(self, fleet: Fleet, mission: Mission, layer: FormationLayer,
                  config: FlightConfig = FlightConfig(), observers: Sequence[FlightObserver] = ()) -> None:
-        self.fleet = fleet
+        self.fleet = AssignedFleet(fleet)          # in formation order once assigned (_assign)
         self.mission = mission
         self.layer = layer
         self.config = config
@@ -149,7 +134,7 @@ class Flight:
         return self.recorder.outcome(
             ended, landed, self.fleet.now(), lost=self._lost, pads=self._pads.tolist(),
             mission_start_s=self._mission_start, requested_duration_s=self.layer.duration_s,
-            performance=self._performance)
+            performance=self._performance, assignment={str(k + 1): s for k, s in enumerate(self.fleet.sysids)})
 
     def _preflight(self) -> None:
         self._enter("connect")
@@ -161,6 +146,7 @@ class Flight:
         self._enter("health")
         self._fleet(self.fleet.wait_healthy)
         self._check_uncertainty_margin()
+        self._assign()
         self._enter("arm")
         self._headings = self.fleet.headings()
         self._fleet(self.fleet.arm)
@@ -168,6 +154,16 @@ class Flight:
         self._fleet(lambda: self.fleet.take_off(self.mission.takeoff_altitude_m))
         self._k_takeoff = self._wait_ticks(self.fleet.taken_off, TAKEOFF_TIMEOUT_S,
                                            "every vehicle at the take-off altitude")
+
+    def _assign(self) -> None:
+        """Before arming: robot k gets the vehicle that makes the least squared horizontal travel
+        from where the vehicles stand to ξ_d(0) (assignment.assign); from here on the fleet is in
+        formation order."""
+        order = assign(self.fleet.observe()[:, :2], self.layer.xi_d[0].reshape(-1, 3)[:, :2])
+        ids = self.fleet.sysids
+        self.fleet.assign(order)
+        self._event("assigned", "robots flown by vehicles: "
+                    + ", ".join(f"{k + 1} <- {ids[i]}" for k, i in enumerate(order)))
 
     def _check_uncertainty_margin(self) -> None:
         """Refuse to take off when the vehicles do not know where they are well enough for this
@@ -235,70 +231,6 @@ class Flight:
             self._performance["compensation"] = adaptive.state()
         return k0 + n
 
-    def _ride_out(self, gone: list[int], k0: int) -> int:
-        """on_link_loss = "wait:S": the lost vehicles hold on their own failsafe and the others are
-        told to hold; once every lost link is back (heard for RETURN_CONFIRM_S, within S s of the
-        loss) the formation re-assembles on ξ_d of the tick it resumes at, so the mission keeps
-        its clock (q_d(now)). Returns that tick (k0 + n: the mission's time ran out meanwhile)."""
-        policy = self.mission.on_link_loss
-        names = ", ".join(map(str, gone))
-        for s in (s for s in gone if self.fleet.why_lost(s).startswith("restarted")):
-            raise Abort(f"vehicle {s} restarted during the mission: it cannot rejoin ({self.fleet.why_lost(s)})")
-        self._offboard = False
-        self._enter("hold")
-        self._event("holding", f"vehicle {names} lost: holding every vehicle up to {policy.wait_s:g} s "
-                    f"for its link (on_link_loss = {policy})")
-        refused = self.fleet.hold(self.fleet.sysids)
-        if refused:
-            raise Abort(f"hold while waiting for vehicle {names}: vehicle {refused[0][0]}: {refused[0][1]}")
-        t_lost = max(d["t_s"] for d in self._lost if d["sysid"] in gone)
-        k = self._tick_of(self.fleet.now())
-        heard_since: float | None = None
-        while heard_since is None or k * self._dt - heard_since < RETURN_CONFIRM_S:
-            k = self._tick(k)
-            back = not set(gone) & set(self.fleet.lost())
-            heard_since = (heard_since if heard_since is not None else k * self._dt) if back else None
-            if k * self._dt - t_lost > policy.wait_s:
-                raise Abort(f"vehicle {names} not heard again within {policy.wait_s:g} s (on_link_loss = {policy})")
-            k += 1
-        if self.fleet.landed(gone):
-            raise Abort(f"vehicle {names} heard again but landed and disarmed: the mission cannot resume")
-        self._missing -= set(gone)
-        t = self.fleet.now()
-        for d in self._lost:
-            if d["sysid"] in gone and "restored_t_s" not in d:
-                d["restored_t_s"] = round(t, 3)
-        self._event("link_restored", f"vehicle {names} heard again after {t - t_lost:.1f} s: "
-                    "re-assembling on q_d(now)", gone[0])
-        k_resume = self._reassemble(k0)
-        for d in self._lost:
-            if d["sysid"] in gone and "resumed_mission_time_s" not in d:
-                d["resumed_mission_time_s"] = round((k_resume - k0) * self._dt, 3)
-        return k_resume
-
-    def _reassemble(self, k0: int) -> int:
-        """Offboard again from where everyone holds, hold SETTLE_S, then merge onto the moving ξ_d
-        (planner.assembly.MergeLeg, checked at every tick); returns the mission tick it ends at
-        (k0 + n if the mission's time is up: return from here)."""
-        hover = self.fleet.hold_positions()
-        self._enter("reassemble")
-        self._fleet(lambda: self.fleet.start_offboard(self._targets_of(
-            [(tuple(p), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)) for p in hover.tolist()])))
-        self._offboard = True
-        k = self._tick_of(self.fleet.now())
-        try:
-            legs = plan_reassembly(hover, k * self._dt, lambda t: self.layer.desired_motion(round(t / self._dt) - k0),
-                                   self._clearance, self._dt, SETTLE_S, REASSEMBLY_MIN_S, REASSEMBLY_SPEED_M_S)
-        except SeparationError as e:
-            raise Abort(f"no collision-free re-assembly from where the vehicles held: {e}") from None
-        k_resume = self._tick_of(legs[-1].t1)
-        if k_resume - k0 >= self.layer.n_ticks:
-            self._event("mission_time_up", "the mission's time ran out while waiting: returning from here")
-            return k0 + self.layer.n_ticks
-        self._follow(legs, k, k_resume)
-        self._enter("mission")
-        return k_resume
-
     def _return_and_land(self, k: int) -> None:
         self._reach(k)
         self._enter("return")
@@ -355,7 +287,8 @@ class Flight:
                 err = SeparationError(pair, d, self.mission.min_separation_m,
                                       t - self._mission_start if mission else t)
                 within = f" with a {SEPARATION_CONFIDENCE:g}σ margin of {margin:.3f} m" if margin else ""
-                message = (f"separation: {err}{within} "
+                ids = self.fleet.sysids
+                message = (f"separation: {err}{within} (vehicles {ids[pair[0] - 1]} and {ids[pair[1] - 1]}) "
                            f"[{'mission time' if mission else f'flight time ({self.phase})'}]")
                 self._event("separation", message)
                 raise Abort(message)

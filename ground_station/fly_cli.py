@@ -20,7 +20,8 @@ from pathlib import Path
 
 from bridge import signing_key, telemetry
 from bridge.mavlink_url import parse_url
-from bridge.px4 import SITL_API_URLS
+from bridge.px4 import sitl_api_urls
+from ground_station.assignment import AssignedFleet
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.flight import Flight, FlightConfig
 from ground_station.formation.layer import FormationLayer
@@ -35,7 +36,6 @@ from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
 from ground_station.foxglove_view import add_foxglove_argument, parse_address
 
-DEFAULT_VEHICLES = SITL_API_URLS
 EXIT_USAGE, EXIT_FAILED = 2, 1
 
 
@@ -43,9 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("mission", help="shipped mission name (e.g. circle-yaw) or path to a TOML file")
     p.add_argument("--vehicle", action="append", dest="vehicles", metavar="URL",
                    help="MAVLink URL of a vehicle (udpin://, udpout://, tcp://, serial://); "
-                        "give three, or fewer that carry three between them (URL#sysid=N picks one of "
-                        "several on a link; a URL without it stands for every system heard on it); "
-                        "default the PX4-SITL API ports 14540-14542")
+                        "give one per vehicle of the mission (3 for the paper's), or fewer that carry "
+                        "them all between them (URL#sysid=N picks one of several on a link; a URL without "
+                        "it stands for every system heard on it); default the PX4-SITL API ports "
+                        "14540, 14541, … (14540-14542 for three)")
     p.add_argument("--speed-factor", type=float, default=1.0,
                    help="the vehicles' simulation speed factor (must match mlcs sitl's)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go")
@@ -126,7 +127,7 @@ def _open_session(a: argparse.Namespace):
     return telemetry.open_session("router", a.zenoh_config, a.listen)
 
 
-def _judged_on_truth(outcome, fleet: MavlinkFleet, layer: FormationLayer):
+def _judged_on_truth(outcome, fleet: AssignedFleet, layer: FormationLayer):
     """The outcome with the SITL vehicles' ground truth, now that all of it is in (unchanged
     without). Truth only judges the flight: failing to look it up must not cost the run folder."""
     if outcome.mission_start_s is None:
@@ -150,28 +151,32 @@ def _recording(a: argparse.Namespace, run_dir: Path, mission, started: float, li
     return recording
 
 
+def _usage(message: str) -> int:
+    print(f"mlcs fly: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mlcs fly", description=__doc__)
     add_arguments(p)
     a = p.parse_args(argv)
-    urls = a.vehicles or DEFAULT_VEHICLES
     try:
-        if len(urls) > 3:
-            raise ValueError(f"the formation needs exactly 3 vehicles, got {len(urls)} URLs")
-        for url in urls:
+        for url in a.vehicles or ():
             parse_url(url)
         if not a.speed_factor > 0:
             raise ValueError("--speed-factor must be > 0")
         key = signing_key.from_arguments(a)
         live = None if a.foxglove is None else parse_address(a.foxglove)
     except ValueError as e:
-        print(f"mlcs fly: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return _usage(str(e))
     try:
         mission = _mission(a)
     except (MissionError, ValueError) as e:
         print(f"mlcs fly: mission refused before anything was armed: {e}", file=sys.stderr)
         return EXIT_USAGE
+    urls = a.vehicles or sitl_api_urls(mission.vehicles)
+    if len(urls) > mission.vehicles:
+        return _usage(f"{mission.name} flies {mission.vehicles} vehicles, got {len(urls)} URLs")
 
     run_dir = make_run_dir(a.runs, mission.name)
     status = _StatusLine(mission.duration_s)
@@ -199,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                                           recording.record_sample(key, payload, encoding, fleet.now()))
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
-                         origin=mission.origin, tap=tap, audit=mission, force=a.force)
+                         origin=mission.origin, tap=tap, audit=mission, force=a.force, count=mission.vehicles)
     publisher = FlightPublisher(session, tap)
     observers = [publisher, status, _PhaseFile(run_dir)] + ([recording] if recording is not None else [])
     flight = Flight(fleet, mission, layer, FlightConfig(compensation=a.compensation), observers=observers)
@@ -208,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         flight.request_stop(f"interrupted by {signal.Signals(signum).name}")
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        outcome = _judged_on_truth(flight.run(), fleet, layer)
+        outcome = _judged_on_truth(flight.run(), flight.fleet, layer)
         write_run(run_dir, mission, outcome,
                   {"source": "mlcs fly", "speed_factor": a.speed_factor, "predict": not a.no_predict,
                    "compensation": a.compensation, "on_link_loss": str(mission.on_link_loss),

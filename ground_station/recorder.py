@@ -36,6 +36,7 @@ class FlightOutcome:
     duration_s: float = 0.0
     requested_duration_s: float = 0.0
     performance: dict = field(default_factory=dict)
+    assignment: dict = field(default_factory=dict)    # robot number -> the sysid that flew it
 
     @property
     def completed(self) -> bool:

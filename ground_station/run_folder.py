@@ -44,6 +44,7 @@ def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, cond
             "on_link_loss": str(mission.on_link_loss),
             "vehicles_lost": outcome.lost,
             "pads": outcome.pads,
+            "assignment": outcome.assignment,
             "mission_start_s": outcome.mission_start_s,
             "performance": outcome.performance,
             **(extra or {}),

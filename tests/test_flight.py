@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ground_station.assignment import AssignedFleet
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import load_mission
 from ground_station.sim import SimConfig, SimFleet, build_simulation, run_simulation
@@ -97,7 +98,7 @@ def test_a_late_tick_flies_the_tick_of_now_without_replaying_the_missed_ones():
     config = SimConfig(duration_s=30.0)
     flight, fleet = build_simulation(load_mission("circle-yaw"), config)
     stalling = _StallingFleet(fleet.pads, config, 1.0 / flight.layer.dt, 0.5)
-    flight.fleet = stalling
+    flight.fleet = AssignedFleet(stalling)
     out = run_simulation(flight, stalling, config).outcome
     assert out.ended == "completed"
     gaps = np.diff(out.series.t) / flight.layer.dt

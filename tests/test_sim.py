@@ -152,7 +152,9 @@ def test_a_measured_separation_violation_ends_the_run():
     """Pads 0.3 m apart: the first airborne tick aborts, and the safe state lands everyone."""
     m = load_mission("positioning")
     r = simulate(m, SimConfig(pads=((0.0, 0.0), (0.3, 0.0), (0.0, 2.0)), land=False))
-    assert r.ended.startswith("separation: robots 1 and 2 are 0.300 m apart")
+    assert r.outcome.assignment == {"1": 2, "2": 3, "3": 1}                # vehicle 1 is nearest robot 3's vertex
+    assert r.ended.startswith("separation: robots 1 and 3 are 0.300 m apart"), r.ended
+    assert "(vehicles 2 and 1)" in r.ended
     assert r.ended.endswith("[flight time (takeoff)]")
     assert [e["kind"] for e in r.events if e["kind"] == "separation"] == ["separation"]
     assert [p["name"] for p in r.outcome.phases][-2:] == ["takeoff", "safe-state"]
