@@ -23,11 +23,12 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from bridge.command_protocol import CommandProtocol, command_params
 from bridge.inbox import Inbox, Listener, Predicate
-from bridge.link_errors import VehicleAddress, command_name
+from bridge.link_errors import CommandError, LinkError, VehicleAddress, command_name
 from bridge.link_stats import LinkStats
 from bridge.mavlink2 import MAVLinkMessage, mavlink
 from bridge.mavlink_connection import MavlinkConnection
@@ -403,3 +404,22 @@ def is_autopilot_heartbeat(m: MAVLinkMessage) -> bool:
             and m.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
                                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_CAMERA))
 
+
+def in_parallel(links: Sequence[VehicleLink], command: Callable[[VehicleLink], object],
+                 what: str) -> dict[int, Exception]:
+    """Run command(link) for every link at once; the failures by index (bounded: every command
+    gives up after its re-sends)."""
+    errors: dict[int, Exception] = {}
+
+    def one(k: int, link: VehicleLink) -> None:
+        try:
+            command(link)
+        except (CommandError, LinkError) as e:
+            errors[k] = e
+    threads = [threading.Thread(target=one, args=(k, lk), name=f"{what} {lk.name}", daemon=True)
+               for k, lk in enumerate(links)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return errors

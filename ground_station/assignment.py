@@ -48,13 +48,16 @@ class AssignedFleet:
     def __init__(self, fleet: Fleet) -> None:
         self.inner = fleet
         self._order: list[int] | None = None
+        self._since: list[tuple[float, list[int]]] = []     # (flight time, order) of each assignment
 
     def assign(self, order: Sequence[int]) -> None:
-        """Fly robot k with the fleet's vehicle order[k] from now on (a permutation)."""
+        """Fly robot k with the fleet's vehicle order[k] from now on (a permutation); a loss may
+        re-assign mid-flight (planner.reshape)."""
         if sorted(order) != list(range(len(self.inner.sysids))):
             raise ValueError(f"an assignment must be a permutation of the {len(self.inner.sysids)} vehicles, "
                              f"got {list(order)}")
         self._order = list(order)
+        self._since.append((self.inner.now(), list(order)))
 
     @property
     def order(self) -> list[int]:
@@ -104,7 +107,14 @@ class AssignedFleet:
     def truth_at(self, flight_times: np.ndarray) -> tuple[np.ndarray | None, dict[str, object]]:
         """A MAVLink fleet's truth after the flight (MavlinkFleet.truth_at), robots in order."""
         pos, figures = self.inner.truth_at(flight_times)  # type: ignore[attr-defined]
-        return (pos if pos is None or self._order is None else pos[:, self._order]), figures
+        if pos is None or not self._since:
+            return pos, figures
+        t = np.asarray(flight_times, dtype=float).reshape(-1)
+        out = pos.copy()
+        for t_from, order in self._since:            # each assignment from the time it was made
+            rows = t >= t_from
+            out[rows] = pos[rows][:, order]
+        return out, figures
 
     def __getattr__(self, name: str):
         """Everything else (connect, arm, now, lost, land, …) is the fleet's own: sysid-keyed or

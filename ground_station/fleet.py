@@ -119,6 +119,10 @@ class Fleet(Protocol):
     def out_of_offboard(self) -> list[tuple[int, str]]:
         """(sysid, mode label) of vehicles not flying the flight's setpoints."""
 
+    def retire(self, sysids: Sequence[int]) -> None:
+        """These (lost) vehicles are out of the flight: never sent setpoints or put in offboard
+        again, so the others fly on without them (mission on_loss); landing still tries them."""
+
     # ----- ending --------------------------------------------------------------------------------------
     def hold(self, sysids: Sequence[int]) -> list[tuple[int, str]]:
         """Hold position where they are (PX4: AUTO.LOITER), those of them the fleet can still

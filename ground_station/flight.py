@@ -46,6 +46,7 @@ from ground_station.mission_meter import MissionMeter
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
 from ground_station.planner.assembly import Leg, MergeLeg, active_leg, default_clearance, plan_assembly, plan_return
 from ground_station.planner.mission import Mission
+from ground_station.planner.reshape import Transfer
 from ground_station.recorder import FlightOutcome, FlightRecorder
 
 TAKEOFF_TIMEOUT_S = 40.0     # vehicle time to reach the take-off altitude
@@ -100,7 +101,13 @@ class Flight(LossRecovery):
         self._missing: set[int] = set()         # vehicles lost and not heard again since
         self._obs_tick: int | None = None       # the tick of the last observation (one per tick)
         self._xi = np.zeros((0, 3))
+        self._dropped: dict[int, np.ndarray] = {}   # slot nobody flies -> where its lost vehicle was seen
+        self._reshapes: list[dict] = []              # report.json's reshapes
+        self._transfers: list[Transfer] = []         # spares on their way into a lost vehicle's slot
+        self._pending: list[Transfer] = []           # ... and those yet to begin
+        self._j = 0                                  # the mission tick being flown
         self._mission_start: float | None = None
+        self._first_assignment: dict[str, int] = {}
         self._closest_commanded = math.inf          # the mission's closest commanded approach (m)
         self._performance: dict[str, object] = {}
 
@@ -127,14 +134,14 @@ class Flight(LossRecovery):
             ended = str(e)
             self._event("abort", f"aborting: {ended}; bringing every vehicle to a safe state")
             self._safe_state()
-        landed = not self._missing and self.fleet.landed(self.fleet.sysids)
+        landed = (not self._missing and self.fleet.landed(self.fleet.sysids)) or self._landed_without_the_dropped()
         if ended == "completed" and self.config.land and not landed:
             ended = "mission flown but not every vehicle landed and disarmed"
         self._performance.update(self.fleet.performance())
         return self.recorder.outcome(
             ended, landed, self.fleet.now(), lost=self._lost, pads=self._pads.tolist(),
             mission_start_s=self._mission_start, requested_duration_s=self.layer.duration_s,
-            performance=self._performance, assignment={str(k + 1): s for k, s in enumerate(self.fleet.sysids)})
+            performance=self._performance, assignment=self._first_assignment, reshapes=self._reshapes)
 
     def _preflight(self) -> None:
         self._enter("connect")
@@ -162,6 +169,7 @@ class Flight(LossRecovery):
         order = assign(self.fleet.observe()[:, :2], self.layer.xi_d[0].reshape(-1, 3)[:, :2])
         ids = self.fleet.sysids
         self.fleet.assign(order)
+        self._first_assignment = {str(k + 1): s for k, s in enumerate(self.fleet.sysids)}
         self._event("assigned", "robots flown by vehicles: "
                     + ", ".join(f"{k + 1} <- {ids[i]}" for k, i in enumerate(order)))
 
@@ -206,17 +214,21 @@ class Flight(LossRecovery):
             try:
                 j = self._tick(k0 + j, last=k0 + n - 1) - k0
             except VehicleLost as e:
-                if self.mission.on_link_loss.action != "wait":
+                if self.mission.on_link_loss.action == "wait":
+                    j = self._ride_out(e.sysids, k0) - k0
+                elif self.mission.on_loss != "land":
+                    self._fly_on_without(e.sysids, j)
+                    adaptive = None        # what it learned per vehicle belongs to the old assignment
+                else:
                     raise
-                j = self._ride_out(e.sysids, k0) - k0
                 continue
             w0 = time.perf_counter()
-            xi = self._xi.reshape(-1)
+            xi = self._layer_positions(j)
             try:
                 q, cmd = layer.step(j, xi)
             except ValueError as e:
                 raise Abort(f"measured formation unusable at t = {layer.ts[j]:.2f} s: {e}") from None
-            targets = self._mission_targets(cmd)
+            targets = self._hold_dropped(self._mission_targets(cmd))
             if adaptive is not None:
                 adaptive.update(cmd.xi_d.reshape(-1, 3), cmd.xi_dot_r.reshape(-1, 3), cmd.xi_ddot_ff.reshape(-1, 3),
                                 self._xi, self.fleet.velocities())
@@ -237,7 +249,7 @@ class Flight(LossRecovery):
         k = self._tick(k)
         try:
             legs = plan_return(self._xi, self._pads, self.mission.takeoff_altitude_m, k * self._dt,
-                               self._clearance)
+                               self._clearance, fixed=self._dropped)
         except SeparationError as e:
             raise Abort(f"no safe way back above the take-off points: {e}") from None
         self._follow(legs, k, math.ceil((legs[-1].t1 + SETTLE_S) / self._dt - 1e-9))
@@ -340,9 +352,14 @@ class Flight(LossRecovery):
             o.on_setpoints(t, self.fleet.sysids, targets)
 
     def _notify_mission_tick(self, j: int, q: np.ndarray, xi: np.ndarray, cmd: FormationCommand) -> None:
-        tick = MissionTick.judged(self.layer, j, q, xi, cmd, self.fleet.truth())
+        truth, virtual = self.fleet.truth(), self._virtual()
+        if truth is not None and virtual:                  # judged as the layer measured: a virtual slot on ξ_d
+            truth = truth.copy()
+            truth[virtual] = self.layer.xi_d[j].reshape(-1, 3)[virtual]
+        tick = MissionTick.judged(self.layer, j, q, xi, cmd, truth)
+        recorded = tick.without(virtual) if virtual else tick
         for o in self._observers:
-            o.on_mission_tick(tick)
+            o.on_mission_tick(recorded if o is self.recorder else tick)
 
     # ----- faults ---------------------------------------------------------------------------------
     def _check(self) -> None:

@@ -13,7 +13,6 @@ local NED frame in bridge.frames only. Simulated vehicles also publish their gro
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -23,7 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge import telemetry as tm
 from bridge.frames import FleetFrame, yaw_enu_to_ned
-from bridge.link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, VehicleLink
+from bridge.link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, VehicleLink, in_parallel
 from bridge.link_errors import CommandError, LinkError
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.offboard import NedSetpoint
@@ -97,6 +96,7 @@ class MavlinkFleet:
         self._velocities = np.zeros((0, 3))
         self._altitude = 0.0
         self._gone: set[int] = set()            # every vehicle lost() has reported
+        self._retired: set[int] = set()         # out of the flight (retire): no setpoints, no offboard
 
     @property
     def sysids(self) -> list[int]:
@@ -261,7 +261,7 @@ class MavlinkFleet:
         """Stream the first setpoints, keep them alive, switch every vehicle to OFFBOARD."""
         t_end = time.monotonic() + STREAM_BEFORE_OFFBOARD_S / self.speed_factor
         while True:
-            gone = self.lost()
+            gone = [s for s in self.lost() if s not in self._retired]
             if gone:
                 raise FleetError(f"vehicle {', '.join(map(str, gone))} lost")
             self.send(first)
@@ -274,20 +274,31 @@ class MavlinkFleet:
         # the retried command. Then it covers a stalled tick; a control loop hung for longer than
         # KEEPALIVE_STALE_S of vehicle time stops it, so the vehicles' own offboard-loss failsafe
         # takes over.
-        for link in self.links:
+        for link in self._flying:
             link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor, max_stale_s=None)
-        self._all(VehicleLink.start_offboard, "entering offboard")
-        self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self.links), OFFBOARD_CONFIRM_WALL_S,
+        self._all(VehicleLink.start_offboard, "entering offboard", self._flying)
+        self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self._flying), OFFBOARD_CONFIRM_WALL_S,
                         "every vehicle to report OFFBOARD")
-        for link in self.links:
+        for link in self._flying:
             link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor,
                                 max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
 
-    def _all(self, command: Callable[[VehicleLink], object], what: str) -> None:
+    @property
+    def _flying(self) -> list[VehicleLink]:
+        return [lk for lk in self.links if lk.sysid not in self._retired]
+
+    def retire(self, sysids: Sequence[int]) -> None:
+        self._retired.update(sysids)
+        for lk in self.links:
+            if lk.sysid in self._retired:
+                lk.stop_streaming()
+
+    def _all(self, command: Callable[[VehicleLink], object], what: str,
+             links: Sequence[VehicleLink] | None = None) -> None:
         """The command to every vehicle at once (over a lossy link each may need several re-sends:
         one after the other, the first armed could auto-disarm before the last was), then the
         first refusal, in formation order."""
-        errors = _in_parallel(self.links, command, what)
+        errors = in_parallel(self.links if links is None else links, command, what)
         if errors:
             raise FleetError(f"{what}: {errors[min(errors)]}") from None
 
@@ -367,7 +378,7 @@ class MavlinkFleet:
         view = self.truth_view
         if view is None or not self._t0 or not any(view.samples(s) for s in self.sysids):
             return None, {}
-        ref = self.sysids[0]        # the mission's reference vehicle: losing one ends the mission
+        ref = self._ref() or self.sysids[0]     # a vehicle heard throughout, if one
         t = np.asarray(flight_times, dtype=float).reshape(-1)
         pos, times = view.positions(t + self._t0[ref], ref)
         drift = np.abs(times - (t[:, None] + np.array([self._t0[s] for s in self.sysids])))
@@ -386,6 +397,8 @@ class MavlinkFleet:
 
     def send(self, targets: Sequence[Target]) -> None:
         for link, tg in zip(self.links, targets):
+            if link.sysid in self._retired:
+                continue
             offset = self.bridge.origin_offset(link.sysid)
             try:
                 sp = NedSetpoint(position=FleetFrame.to_vehicle_ned(tg.position, offset),
@@ -420,7 +433,7 @@ class MavlinkFleet:
         return self.truth_view.conditions() if self.truth_view is not None else {}
 
     def out_of_offboard(self) -> list[tuple[int, str]]:
-        return [(lk.sysid, lk.mode.label if lk.mode else "unknown mode") for lk in self.links
+        return [(lk.sysid, lk.mode.label if lk.mode else "unknown mode") for lk in self._flying
                 if lk.mode is not Mode.OFFBOARD]
 
     # ----- ending -------------------------------------------------------------------------------
@@ -432,7 +445,7 @@ class MavlinkFleet:
     def _each_armed(self, sysids: Sequence[int], command: Callable[[VehicleLink], object]) -> list[tuple[int, str]]:
         """In parallel: a vehicle that died a moment ago must not hold up the others' landing."""
         links = [lk for lk in self._reachable(sysids) if lk.armed]
-        errors = _in_parallel(links, command, "command")
+        errors = in_parallel(links, command, "command")
         return [(links[k].sysid, str(e)) for k, e in sorted(errors.items())]
 
     def hold(self, sysids: Sequence[int]) -> list[tuple[int, str]]:
@@ -475,23 +488,3 @@ class MavlinkFleet:
             self.truth_view.close()
         if self.bridge is not None:
             self.bridge.close()
-
-
-def _in_parallel(links: Sequence[VehicleLink], command: Callable[[VehicleLink], object],
-                 what: str) -> dict[int, Exception]:
-    """Run command(link) for every link at once; the failures by index (bounded: every command
-    gives up after its re-sends)."""
-    errors: dict[int, Exception] = {}
-
-    def one(k: int, link: VehicleLink) -> None:
-        try:
-            command(link)
-        except (CommandError, LinkError) as e:
-            errors[k] = e
-    threads = [threading.Thread(target=one, args=(k, lk), name=f"{what} {lk.name}", daemon=True)
-               for k, lk in enumerate(links)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return errors

@@ -7,6 +7,7 @@ observers, so none of them is written into the sequence itself.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -68,6 +69,26 @@ class MissionTick:
                     q_true = None      # the measured formation drives the flight; truth is only kept
         return cls(t=float(layer.ts[j]), j=j, q_d=layer.q_d[j], q=q, xi=xi, command=command,
                    truth=truth, q_true=q_true)
+
+
+    def without(self, slots: Sequence[int]) -> "MissionTick":
+        """This tick with robots `slots` (0-based) nobody flies any more marked NaN: their
+        positions, setpoints and place in the formation (docs/design.md §10, on_loss)."""
+        rows = np.zeros(len(self.xi), dtype=bool)
+        for k in slots:
+            rows[3 * k:3 * k + 3] = True
+        cols = rows.copy()
+        cols[:9] = False                                   # robots 1-3 are never dropped
+
+        def nan(a: np.ndarray | None, mask: np.ndarray) -> np.ndarray | None:
+            return None if a is None else np.where(mask, np.nan, a)
+
+        c = self.command
+        command = dataclasses.replace(c, xi_d=nan(c.xi_d, rows), xi_dot_r=nan(c.xi_dot_r, rows),
+                                      xi_ddot_ff=nan(c.xi_ddot_ff, rows), q_dot_r=nan(c.q_dot_r, cols),
+                                      q_tilde=nan(c.q_tilde, cols))
+        return dataclasses.replace(self, q_d=nan(self.q_d, cols), q=nan(self.q, cols), xi=nan(self.xi, rows),
+                                   command=command, truth=nan(self.truth, rows), q_true=nan(self.q_true, cols))
 
 
 class FlightObserver:

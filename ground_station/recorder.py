@@ -37,6 +37,7 @@ class FlightOutcome:
     requested_duration_s: float = 0.0
     performance: dict = field(default_factory=dict)
     assignment: dict = field(default_factory=dict)    # robot number -> the sysid that flew it
+    reshapes: list[dict] = field(default_factory=list)  # on_loss: each time the formation went on without vehicles
 
     @property
     def completed(self) -> bool:
@@ -128,13 +129,16 @@ def with_truth(outcome: FlightOutcome, truth: np.ndarray | None, performance: di
     outcome = dataclasses.replace(outcome, performance={**outcome.performance, **performance})
     if truth is None or series.q_meas is not None or not len(series) or not np.isfinite(truth).any():
         return outcome
-    xi = np.asarray(truth, dtype=float).reshape(len(series), series.q_d.shape[1])
+    dropped = ~np.isfinite(series.xi_d)             # robots nobody flew at that tick (on_loss)
+    xi = np.where(dropped, np.nan, np.asarray(truth, dtype=float).reshape(len(series), series.q_d.shape[1]))
     q = np.full_like(xi, np.nan)
-    for k in np.flatnonzero(np.isfinite(xi).all(axis=1)):
+    for k in np.flatnonzero((np.isfinite(xi) | dropped).all(axis=1)):
+        j = int(round(series.t[k] / layer.dt))
         try:
-            q[k] = layer.formation(int(round(series.t[k] / layer.dt)), xi[k])
+            q[k] = layer.formation(j, np.where(dropped[k], layer.xi_d[j], xi[k]))
         except ValueError:
             pass                          # a degenerate triangle: that tick has no true formation
+    q[dropped] = np.nan                   # past robot 3 a robot's columns in q are its own
     judged = FormationSeries(t=series.t, q_d=series.q_d, q=q, xi_d=series.xi_d, xi=xi, q_meas=series.q,
                              xi_meas=series.xi, sp_vel=series.sp_vel, sp_acc=series.sp_acc)
     return dataclasses.replace(outcome, series=judged)

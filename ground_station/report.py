@@ -94,7 +94,9 @@ def invalid_samples(series: FormationSeries, transient_s: float) -> int:
     """Samples after T0 whose formation error or positions are not finite (a failed fk, a tick
     without truth): counted in the report, never silently left out of it."""
     mask = after_transient(series, transient_s)
-    ok = np.all(np.isfinite(series.q_tilde[mask]), axis=1) & np.all(np.isfinite(series.xi[mask]), axis=1)
+    flown = np.isfinite(series.xi_d[mask])                  # a robot nobody flies (on_loss) has no ξ_d
+    ok = (np.all(np.isfinite(series.q_tilde[mask]) | ~flown, axis=1)
+          & np.all(np.isfinite(series.xi[mask]) | ~flown, axis=1))
     return int((~ok).sum())
 
 
@@ -102,7 +104,8 @@ def truth_samples(series: FormationSeries, transient_s: float) -> int:
     """Samples after T0 with the true positions of every vehicle (0 without truth)."""
     if series.xi_meas is None:
         return 0
-    return int(np.all(np.isfinite(series.xi[after_transient(series, transient_s)]), axis=1).sum())
+    mask = after_transient(series, transient_s)
+    return int(np.all(np.isfinite(series.xi[mask]) | ~np.isfinite(series.xi_d[mask]), axis=1).sum())
 
 
 def paper_bounds(peak_errors: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:

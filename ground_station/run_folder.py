@@ -45,6 +45,8 @@ def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, cond
             "vehicles_lost": outcome.lost,
             "pads": outcome.pads,
             "assignment": outcome.assignment,
+            "on_loss": mission.on_loss,
+            "reshapes": outcome.reshapes,
             "mission_start_s": outcome.mission_start_s,
             "performance": outcome.performance,
             **(extra or {}),

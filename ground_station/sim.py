@@ -223,6 +223,7 @@ class SimFleet:
         self._losses.update({int(s): (float(t), float(t) + float(d)) for s, t, d in config.link_outages})
         self._lost: set[int] = set()         # not heard now
         self._sent = {s: 0 for s in self.sysids}
+        self._retired: set[int] = set()      # out of the flight (on_loss): never in offboard again
 
     @property
     def pads(self) -> np.ndarray:
@@ -328,9 +329,12 @@ class SimFleet:
 
     def start_offboard(self, first: Sequence[Target]) -> None:
         for i in range(len(self.vehicles)):
-            if self.sysids[i] not in self._lost:
+            if self.sysids[i] not in self._lost and self.sysids[i] not in self._retired:
                 self._mode[i] = "offboard"
         self.send(first)
+
+    def retire(self, sysids: Sequence[int]) -> None:
+        self._retired.update(sysids)
 
     # ----- control ---------------------------------------------------------------------------------
     def observe(self) -> np.ndarray:

@@ -4,8 +4,11 @@ judged on the SITL vehicles' ground truth, every vehicle landed and disarmed."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -15,6 +18,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from ground_station.formation.batch import inverse_many
 from ground_station.planner.mission import load_mission
+from ground_station.run_log import read_timeseries
 from sitl_fleet import MavClient
 from test_fly import free_tcp_port, run_folder
 from zenoh_helpers import ROOT
@@ -111,3 +115,87 @@ def test_hexagon_and_grid_fly_over_mavlink_within_10_mm(fleet_factory, tmp_path,
     fleet = _fleet(fleet_factory, count, 1.0)
     r = _fly(fleet, tmp_path, name, "--duration", "60", timeout=500)
     assert_within_goal(check_flight(r, fleet, tmp_path, name), name)
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return sorted(int(p) for p in out.split())
+
+
+def _fly_and_kill(fleet, tmp_path: Path, mission: Path, robot: int, after_s: float
+                  ) -> tuple[subprocess.CompletedProcess, int]:
+    """`mlcs fly MISSION`, and SIGKILL the process of the vehicle flying `robot` `after_s` into
+    the mission (the assignment, on the status lines before arming, says which); returns its
+    sysid too."""
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", str(mission), "--speed-factor", str(fleet.speed_factor),
+           "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", "--no-mcap",
+           "--duration", "60"]
+    for i in range(fleet.count):
+        cmd += ["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not any("[mission] phase mission" in ln for ln in lines):
+            time.sleep(0.1)
+        assigned = next(ln for ln in lines if "robots flown by vehicles:" in ln)
+        pairs = dict(p.split(" <- ") for p in assigned.split("vehicles: ", 1)[1].strip().split(", "))
+        sysid = int(pairs[str(robot)])
+        time.sleep(after_s / fleet.speed_factor)
+        os.kill(_children(fleet.proc.pid)[sysid - 1], signal.SIGKILL)     # instance sysid - 1
+        out = proc.stdout.read()
+        proc.wait(timeout=400)
+        reader.join(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, "".join(lines)), sysid
+
+
+def _check_flown_on(r, fleet, tmp_path: Path, lost: int, flown: int) -> dict:
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    report = json.loads((run_folder(tmp_path) / "report.json").read_text())
+    assert report["ended"] == "completed" and report["landed"] and report["errors_source"] == "truth"
+    assert [d["sysid"] for d in report["vehicles_lost"]] == [lost]
+    (reshape,) = report["reshapes"]
+    assert reshape["lost"] == [lost]
+    series = read_timeseries(run_folder(tmp_path))
+    end = series.t > series.t[-1] - 5.0
+    assert sum(np.isfinite(series.xi_d[end, 3 * k]).all() for k in range(series.robots)) == flown
+    states = armed_states(fleet)
+    assert lost not in states and len(states) == fleet.count - 1 and not any(states.values()), states
+    for v, e in report["errors"].items():
+        if v not in ANGLES and v != "rot":
+            assert e["peak"] < GOAL_M, (v, e)
+    return report
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_hexagon_flies_on_with_five_when_a_vehicle_is_killed(fleet_factory, tmp_path):
+    """on_loss = "reshape": the vehicle flying robot 2 (a corner of the paper's triangle)
+    SIGKILLed mid-mission; the other five fly on and land, judged on truth."""
+    fleet = _fleet(fleet_factory, 6, 1.0)
+    text = (ROOT / "ground_station" / "missions" / "hexagon.toml").read_text()
+    (tmp_path / "hexagon.toml").write_text(text.replace("vehicles = 6\n", 'vehicles = 6\non_loss = "reshape"\n'))
+    r, lost = _fly_and_kill(fleet, tmp_path, tmp_path / "hexagon.toml", 2, 12.0)
+    report = _check_flown_on(r, fleet, tmp_path, lost, 5)
+    assert report["reshapes"][0]["robots_left"] == [2]
+    assert report["reshapes"][0]["spares"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_spare_takes_a_killed_vehicles_vertex(fleet_factory, tmp_path):
+    """hexagon-spare (7 vehicles): the vehicle flying robot 3 SIGKILLed mid-mission, the spare
+    (robot 7's vehicle) takes its vertex. (Robot 3: a corner whose neighbours' paths keep clear of
+    where it was lost; robots 1, 4 and 6 of the turning hexagon sweep through theirs, which the
+    flight refuses: tests/test_reshape.py.)"""
+    fleet = _fleet(fleet_factory, 7, 1.0)
+    r, lost = _fly_and_kill(fleet, tmp_path, ROOT / "ground_station" / "missions" / "hexagon-spare.toml", 3, 12.0)
+    report = _check_flown_on(r, fleet, tmp_path, lost, 6)
+    (spare,) = report["reshapes"][0]["spares"]
+    assert spare["robot"] == 3 and spare["vehicle"] == report["assignment"]["7"]
+    assert spare["until_mission_time_s"] < 60.0

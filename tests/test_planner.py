@@ -11,9 +11,9 @@ import pytest
 from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mission, shipped_missions
 from ground_station.planner.trajectory import VARIABLES
 
-SHIPPED = ["breathing-triangle", "circle-yaw", "figure-eight", "grid-9", "hexagon", "line-pitch", "positioning",
-           "tetrahedron"]
-VEHICLES = {"grid-9": 9, "hexagon": 6, "tetrahedron": 4}
+SHIPPED = ["breathing-triangle", "circle-yaw", "figure-eight", "grid-9", "hexagon", "hexagon-spare", "line-pitch",
+           "positioning", "tetrahedron"]
+VEHICLES = {"grid-9": 9, "hexagon": 6, "hexagon-spare": 7, "tetrahedron": 4}
 IX = {v: i for i, v in enumerate(VARIABLES)}
 
 # A valid mission that exercises every kind of term; the bad-file tests each break one thing.

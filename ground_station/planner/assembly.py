@@ -27,7 +27,7 @@ World ENU, metres, seconds. Vehicles numbered from 1 in messages.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -182,13 +182,16 @@ def active_leg(legs: list[Leg] | list[Leg | MergeLeg], t: float) -> Leg | MergeL
 
 
 def plan_transfer(start: np.ndarray, end: np.ndarray, t0: float, duration: float,
-                  clearance: float, name: str = "assemble") -> list[Leg]:
+                  clearance: float, name: str = "assemble", fixed: Collection[int] = ()) -> list[Leg]:
     """Legs taking all vehicles from `start` to `end` (n, 3) in `duration` s, every pair at least
     never closer than min(clearance, their distance at the start, at the end) (leg_violation).
     The layered fallback needs `start` `clearance` apart horizontally (pads); it raises
-    SeparationError otherwise."""
+    SeparationError otherwise. Rows in `fixed` stand still at their start throughout (a lost
+    vehicle where it was last seen): an obstacle the others keep the clearance from."""
     start = np.asarray(start, dtype=float).reshape(-1, 3)
-    end = np.asarray(end, dtype=float).reshape(-1, 3)
+    end = np.asarray(end, dtype=float).reshape(-1, 3).copy()
+    still = sorted(fixed)
+    end[still] = start[still]
     direct = Leg(name, t0, t0 + duration, start, end)
     if leg_violation(direct, clearance) is None:
         return [direct]
@@ -199,6 +202,7 @@ def plan_transfer(start: np.ndarray, end: np.ndarray, t0: float, duration: float
     layer_z[order] = top + clearance * np.arange(len(end))
     up = np.column_stack((start[:, :2], layer_z))
     across = np.column_stack((end[:, :2], layer_z))
+    up[still] = across[still] = start[still]
     t1, t2 = t0 + 0.3 * duration, t0 + 0.7 * duration
     legs = [Leg(f"{name}:layer", t0, t1, start, up), Leg(f"{name}:across", t1, t2, up, across),
             Leg(f"{name}:settle", t2, t0 + duration, across, end)]
@@ -261,13 +265,16 @@ def plan_assembly(hover: np.ndarray, xi0: np.ndarray, t0: float, assembly_s: flo
 
 
 def plan_return(xi_end: np.ndarray, pads: np.ndarray, altitude: float, t0: float, clearance: float,
-                return_speed: float = 1.0) -> list[Leg]:
+                return_speed: float = 1.0, fixed: Mapping[int, np.ndarray] | None = None) -> list[Leg]:
     """From the formation's last positions back above the pads at `altitude`: the assembly plan
-    reversed, so equally safe."""
-    xi_end = np.asarray(xi_end, dtype=float).reshape(-1, 3)
+    reversed, so equally safe. `fixed` rows (a lost vehicle's last position) stand still."""
+    xi_end = np.asarray(xi_end, dtype=float).reshape(-1, 3).copy()
     hover = np.column_stack((pads, np.full(len(pads), altitude)))
-    dur = leg_duration(xi_end, hover, 3.0, return_speed)
-    forward = plan_transfer(hover, xi_end, 0.0, dur, clearance, name="return")
+    for k, p in (fixed or {}).items():
+        xi_end[k] = hover[k] = p
+    moving = [k for k in range(len(hover)) if k not in (fixed or {})]
+    dur = leg_duration(xi_end[moving], hover[moving], 3.0, return_speed)
+    forward = plan_transfer(hover, xi_end, 0.0, dur, clearance, name="return", fixed=tuple(fixed or ()))
     return [Leg(leg.name, t0 + dur - leg.t1, t0 + dur - leg.t0, leg.end, leg.start)
             for leg in reversed(forward)]
 

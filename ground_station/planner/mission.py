@@ -26,6 +26,7 @@ import numpy as np
 from bridge.px4 import OFFBOARD_MIN_RATE_HZ
 from ground_station.environment import CHECK_STEP_S, AirspaceError, SeparationError, check_commanded
 from ground_station.formation.controller import Gains
+from ground_station.planner.loss_policy import LOSS_POLICIES, LinkLossPolicy
 from ground_station.planner.shape import frame_error, shape_functions
 from ground_station.planner.trajectory import (
     MAX_ROBOTS,
@@ -68,38 +69,6 @@ class Landing:
     descend_speed_m_s: float
 
 
-MAX_LINK_LOSS_WAIT_S = 120.0
-"""The longest `on_link_loss = "wait:S"` a mission may ask for: everyone hovers meanwhile."""
-
-
-@dataclass(frozen=True)
-class LinkLossPolicy:
-    """What the flight does when a vehicle's link is lost in the mission phase: "land" (everyone,
-    the lost vehicle too once heard again) or "wait" (hold everyone up to wait_s of vehicle time;
-    when the link returns, re-assemble on q_d(now) and resume). docs/design.md §10."""
-
-    action: str = "land"
-    wait_s: float = 0.0
-
-    def __str__(self) -> str:
-        return "land" if self.action == "land" else f"wait:{self.wait_s:g}"
-
-    @classmethod
-    def parse(cls, text: str) -> "LinkLossPolicy":
-        """"land" or "wait:S" (0 < S <= MAX_LINK_LOSS_WAIT_S); ValueError saying what is allowed."""
-        if text == "land":
-            return cls()
-        head, _, tail = text.partition(":")
-        try:
-            wait_s = float(tail) if head == "wait" else math.nan
-        except ValueError:
-            wait_s = math.nan
-        if not 0.0 < wait_s <= MAX_LINK_LOSS_WAIT_S:
-            raise ValueError(f'expected "land" or "wait:S" with 0 < S <= {MAX_LINK_LOSS_WAIT_S:g} seconds, '
-                             f"got {text!r}")
-        return cls("wait", wait_s)
-
-
 @dataclass(frozen=True)
 class Origin:
     """Geodetic position of the ENU origin, for real flights (WGS-84, degrees and metres AMSL)."""
@@ -131,6 +100,8 @@ class Mission:
     min_altitude_m: float = DEFAULT_MIN_ALTITUDE_M
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M
     on_link_loss: LinkLossPolicy = LinkLossPolicy()
+    on_loss: str = "land"
+    spares: int = 0
 
     @property
     def vehicles(self) -> int:
@@ -213,7 +184,7 @@ _TOP_KEYS = {
     "name", "description", "duration_s", "takeoff_altitude_m", "assembly_s", "transient_s",
     "min_separation_m", "control_rate_hz", "setpoint_rate_hz", "gains", "landing",
     "paper_peak_error_m", "origin", "formation", "min_altitude_m", "max_distance_m", "on_link_loss",
-    "vehicles", "shape",
+    "vehicles", "shape", "on_loss", "spares",
 }
 
 _BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
@@ -325,8 +296,11 @@ class _Parser:
             min_altitude_m=self.positive(doc.get("min_altitude_m", DEFAULT_MIN_ALTITUDE_M), "min_altitude_m"),
             max_distance_m=self.positive(doc.get("max_distance_m", DEFAULT_MAX_DISTANCE_M), "max_distance_m"),
             on_link_loss=self.link_loss_policy(doc.get("on_link_loss", "land")),
+            on_loss=self.string(doc.get("on_loss", "land"), "on_loss"),
+            spares=doc.get("spares", 0),
             **rates,
         )
+        self.check_loss_policy(mission)
         if mission.takeoff_altitude_m < mission.min_altitude_m:
             raise self.fail("takeoff_altitude_m", f"{mission.takeoff_altitude_m:g} m is below "
                             f"min_altitude_m = {mission.min_altitude_m:g} m")
@@ -379,6 +353,25 @@ class _Parser:
             return LinkLossPolicy.parse(text)
         except ValueError as e:
             raise self.fail("on_link_loss", str(e)) from None
+
+    def check_loss_policy(self, m: Mission) -> None:
+        """on_loss and spares fit the formation: spares are its last vehicles, the paper's
+        triangle always flown; a formation of three cannot lose a vertex; one policy per loss."""
+        if type(m.spares) is not int or not 0 <= m.spares <= m.vehicles - 3:
+            raise self.fail("spares", f"expected an integer from 0 to vehicles - 3 = {m.vehicles - 3} "
+                                      f"(the last vehicles fly as spares), got {m.spares!r}")
+        if m.on_loss not in LOSS_POLICIES:
+            raise self.fail("on_loss", f"expected one of {', '.join(LOSS_POLICIES)}, got {m.on_loss!r}")
+        need = {"reshape": (m.vehicles - m.spares >= 4, "a formation of at least 4 vehicles (it flies on "
+                            "with one fewer; the paper's triangle cannot lose a vertex)"),
+                "spare": (m.spares >= 1, "spares >= 1 (a vehicle flying as a spare)")}
+        ok, what = need.get(m.on_loss, (True, ""))
+        if not ok:
+            raise self.fail("on_loss", f"{m.on_loss!r} needs {what}; with {m.vehicles} vehicles and "
+                                       f"{m.spares} spares only \"land\" applies")
+        if m.on_loss != "land" and m.on_link_loss.action != "land":
+            raise self.fail("on_loss", f"on_loss = {m.on_loss!r} and on_link_loss = \"{m.on_link_loss}\" "
+                                       "both say what a lost vehicle means: give one of them")
 
     def bounds(self, value: Any, names: tuple[str, ...]) -> dict[str, float]:
         t = self.table(value, "paper_peak_error_m", set(names))

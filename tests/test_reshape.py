@@ -1,0 +1,121 @@
+"""Flying on after a vehicle is lost: on_loss = "reshape" | "spare" (planner.reshape), in the simulator."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ground_station.planner.mission import MissionError, load_mission
+from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_spare
+from ground_station.formation.layer import FormationLayer
+from ground_station.report import build_report, error_metrics
+from ground_station.sim import SimConfig, simulate
+
+MISSIONS = Path(__file__).resolve().parents[1] / "ground_station" / "missions"
+LOSS_AT_S = 60.0          # flight time: mission time 32.5 s (take-off, 20 s assembly and settling first)
+GOAL_M = 0.010
+
+
+def _flown_after(series, t: float) -> list[int]:
+    """Robots (1-based) with a desired position at every tick after mission time t."""
+    after = series.t > t
+    return [k + 1 for k in range(series.robots) if np.isfinite(series.xi_d[after, 3 * k]).all()]
+
+
+def _assert_within_goal(mission, series) -> None:
+    errors = error_metrics(series, mission.transient_s)["errors"]
+    for v in mission.variables:
+        limit = GOAL_M if v not in ("phi_F", "theta_F", "psi_F", "beta_F") else GOAL_M / 1.875
+        assert errors[v]["peak"] < limit, (v, errors[v])
+
+
+@pytest.mark.parametrize("lost", [2, 5])
+def test_reshape_flies_on_with_five_and_lands_them(lost):
+    """A triangle vehicle (2) or a further one (5) lost mid-mission: the other five fly on at once,
+    nobody moves out of turn, every vehicle still heard lands and disarms."""
+    m = dataclasses.replace(load_mission("hexagon"), on_loss="reshape")
+    r = simulate(m, SimConfig(duration_s=80.0, link_losses=((lost, LOSS_AT_S),)))
+    out = r.outcome
+    assert r.ended == "completed" and out.landed, r.ended
+    assert [p["name"] for p in out.phases][-4:] == ["mission", "return", "land", "landed"]
+    (reshape,) = out.reshapes
+    assert reshape["lost"] == [lost] and reshape["robots_left"] == [lost] and reshape["spares"] == []
+    t_loss = reshape["mission_time_s"]
+    assert _flown_after(r.series, t_loss) == [k for k in range(1, 7) if k != lost]
+    assert any(e["kind"] == "reshape" and "flying on with 5" in e["message"] for e in r.events)
+    _assert_within_goal(m, r.series)
+    report = build_report(m.name, r.series, m.transient_s)
+    assert report["invalid_samples"] == 0 and report["ok"]               # a dropped robot is not a bad sample
+    assert [d["sysid"] for d in out.lost] == [lost]
+
+
+def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
+    m = load_mission("hexagon-spare")
+    assert m.vehicles == 7 and m.spares == 1 and m.on_loss == "spare"
+    r = simulate(m, SimConfig(duration_s=90.0, link_losses=((2, LOSS_AT_S),)))
+    out = r.outcome
+    assert r.ended == "completed" and out.landed, r.ended
+    (reshape,) = out.reshapes
+    (spare,) = reshape["spares"]
+    assert spare["robot"] == 2 and spare["vehicle"] == 7
+    assert reshape["mission_time_s"] < spare["from_mission_time_s"] < spare["until_mission_time_s"] < 90.0
+    assert _flown_after(r.series, spare["until_mission_time_s"]) == [1, 2, 3, 4, 5, 6]   # whole again
+    during = (r.series.t > reshape["mission_time_s"]) & (r.series.t < spare["until_mission_time_s"])
+    assert not np.isfinite(r.series.xi_d[during, 3:6]).any()                          # robot 2 not judged meanwhile
+    assert any(e["kind"] == "spare_in_place" and e["sysid"] == 7 for e in r.events)
+    _assert_within_goal(m, r.series)
+
+
+def test_a_path_through_the_lost_vehicle_is_refused_and_everyone_lands(tmp_path):
+    """A hexagon turning on the spot sweeps its corners through the lost vehicle's last position."""
+    text = (MISSIONS / "hexagon.toml").read_text()
+    for a, b in (('rate = "0.02*pi"', 'rate = "0.05"'), ('amplitude = 4.0', 'amplitude = 0.0'),
+                 ("vehicles = 6\n", 'vehicles = 6\non_loss = "reshape"\n')):
+        assert a in text
+        text = text.replace(a, b)
+    (tmp_path / "turning.toml").write_text(text)
+    m = load_mission(tmp_path / "turning.toml")
+    r = simulate(m, SimConfig(duration_s=80.0, link_losses=((4, LOSS_AT_S),)))
+    assert r.ended.startswith("cannot fly on without the lost vehicle: robot "), r.ended
+    assert "where a lost vehicle was last seen" in r.ended and r.outcome.landed
+
+
+def test_a_transfer_waits_for_the_lost_vertex_to_clear_and_never_starts_on_a_hover():
+    m = load_mission("hexagon-spare")
+    layer = FormationLayer(m)
+    j = 1600                                             # mission time 32 s
+    held = layer.xi_d[j, 3:6].copy()                     # robot 2's vehicle lost on its vertex
+    flown = set(range(7)) - {1}
+    tr = plan_transfer_of_spare(layer.xi_d, layer.dt, j, 6, 1, flown, [held], 1.0)
+    assert tr is not None and tr.j0 > j
+    assert np.linalg.norm(layer.xi_d[tr.j1, 3:6] - held) >= 1.0    # the vertex has moved off the lost vehicle
+    assert np.linalg.norm(layer.xi_d[j + 50, 3:6] - held) < 1.0     # and had not a second after the loss
+    hover = np.repeat(layer.xi_d[j:j + 1], 3000, axis=0)   # a formation that never moves on
+    assert plan_transfer_of_spare(hover, layer.dt, 0, 6, 1, flown, [held], 1.0) is None
+    assert keep_out_violation(hover, layer.ts[:3000], 0, flown, [held], 0.5) is None
+    assert "robot 2" in keep_out_violation(hover, layer.ts[:3000], 0, {1}, [held], 0.5)
+
+
+@pytest.mark.parametrize("edit, field, reason", [
+    ("vehicles = 6\n", 'vehicles = 6\non_loss = "spare"\n', "spares >= 1"),
+    ("vehicles = 6\n", 'vehicles = 6\nspares = 3\non_loss = "reshape"\n', "at least 4 vehicles"),
+    ("vehicles = 6\n", "vehicles = 6\nspares = 4\n", "from 0 to vehicles - 3 = 3"),
+    ("vehicles = 6\n", 'vehicles = 6\non_loss = "hover"\n', "land, reshape, spare"),
+    ("vehicles = 6\n", 'vehicles = 6\non_loss = "reshape"\non_link_loss = "wait:5"\n', "give one of them"),
+])
+def test_loss_policies_that_do_not_fit_the_formation_are_refused(tmp_path, edit, field, reason):
+    (tmp_path / "m.toml").write_text((MISSIONS / "hexagon.toml").read_text().replace(edit, field, 1))
+    with pytest.raises(MissionError) as e:
+        load_mission(tmp_path / "m.toml")
+    assert reason in str(e.value), str(e.value)
+
+
+def test_three_vehicles_only_land(tmp_path):
+    text = (MISSIONS / "circle-yaw.toml").read_text()
+    (tmp_path / "m.toml").write_text(text.replace("[gains]", 'on_loss = "reshape"\n\n[gains]', 1))
+    with pytest.raises(MissionError) as e:
+        load_mission(tmp_path / "m.toml")
+    assert "on_loss" in str(e.value) and 'only "land" applies' in str(e.value), str(e.value)
