@@ -22,16 +22,17 @@ OFFBOARD_RE = re.compile(r"vehicle (\d+): .*offboard \d+ setpoints in [\d.]+ s \
 
 
 def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: tuple[str, ...] = (),
-        fly_flags: tuple[str, ...] = (), truth: bool = True, mission_s: float = 200.0) -> dict:
-    """Fly `mission` at speed factor k; the report.json dict plus `_wall_s`, `_exit`, `_run_dir`,
-    `_sitl_rtf` (each vehicle's real-time factor), `_offboard_hz` (setpoints each vehicle received
-    a second of vehicle time in OFFBOARD) and `_last_line` (fly_cli's last output line)."""
+        fly_flags: tuple[str, ...] = (), truth: bool = True, mission_s: float = 200.0, count: int = 3) -> dict:
+    """Fly `mission` (of `count` vehicles) at speed factor k; the report.json dict plus `_wall_s`,
+    `_exit`, `_run_dir`, `_sitl_rtf` (each vehicle's real-time factor), `_offboard_hz` (setpoints
+    each vehicle received a second of vehicle time in OFFBOARD) and `_last_line` (fly_cli's last
+    output line)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     extra = [*sitl_flags, *(["--zenoh", endpoint] if truth else ["--no-truth"])]
-    fleet = Fleet(count=3, speed_factor=k, extra=extra).start()
+    fleet = Fleet(count=count, speed_factor=k, extra=extra).start()
     runs.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
-           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
+           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(count)), []),
            "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), *fly_flags]
     if duration is not None:
         cmd += ["--duration", f"{duration:g}"]

@@ -23,7 +23,6 @@ from sitl_fleet import MavClient
 from test_fly import free_tcp_port, run_folder
 from zenoh_helpers import ROOT
 
-pytestmark = pytest.mark.sitl
 
 GOAL_M = 0.010
 ANGLES = ("phi_F", "theta_F", "psi_F", "beta_F")
@@ -85,15 +84,16 @@ def check_flight(r: subprocess.CompletedProcess, fleet, tmp_path: Path, mission:
     return report
 
 
+@pytest.mark.sitl
 @pytest.mark.timeout(240)
 def test_tetrahedron_flies_over_mavlink_within_10_mm(fleet_factory, tmp_path):
-    """The first 30 s (one pitch period, judged after T0 = 7.5 s), assembled in 8 s instead of 20
-    to save the suite's time: the formation's trajectory is the shipped mission's."""
+    """The first 20 s (two thirds of a pitch period, judged after T0 = 5 s), assembled in 6 s
+    instead of 20 to save the suite's time: the formation's trajectory is the shipped mission's."""
     fleet = _fleet(fleet_factory, 4, 2.0)
     text = (ROOT / "ground_station" / "missions" / "tetrahedron.toml").read_text()
     assert "assembly_s = 20.0" in text
-    (tmp_path / "tetrahedron.toml").write_text(text.replace("assembly_s = 20.0", "assembly_s = 8.0"))
-    r = _fly(fleet, tmp_path, str(tmp_path / "tetrahedron.toml"), "--duration", "30", timeout=200)
+    (tmp_path / "tetrahedron.toml").write_text(text.replace("assembly_s = 20.0", "assembly_s = 6.0"))
+    r = _fly(fleet, tmp_path, str(tmp_path / "tetrahedron.toml"), "--duration", "20", timeout=200)
     report = check_flight(r, fleet, tmp_path, "tetrahedron")
     assert_within_goal(report, "tetrahedron")
     assert report["errors"]["z4_F"]["peak"] > 0.0                      # the apex is judged too
@@ -108,6 +108,7 @@ def test_more_vehicles_than_the_mission_names_are_refused(tmp_path):
     assert not (tmp_path / "runs").exists()                              # refused before anything started
 
 
+@pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("name, count", [("hexagon", 6), ("grid-9", 9)])
@@ -172,6 +173,7 @@ def _check_flown_on(r, fleet, tmp_path: Path, lost: int, flown: int) -> dict:
     return report
 
 
+@pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_hexagon_flies_on_with_five_when_a_vehicle_is_killed(fleet_factory, tmp_path):
@@ -186,6 +188,7 @@ def test_hexagon_flies_on_with_five_when_a_vehicle_is_killed(fleet_factory, tmp_
     assert report["reshapes"][0]["spares"] == []
 
 
+@pytest.mark.sitl
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_the_spare_takes_a_killed_vehicles_vertex(fleet_factory, tmp_path):

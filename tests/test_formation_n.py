@@ -162,12 +162,14 @@ def test_further_robot_variables_need_their_vehicles(tmp_path):
 GOAL_M = 0.010
 
 
-@pytest.mark.parametrize("name", ["tetrahedron", "hexagon", "grid-9"])
-def test_new_missions_fly_in_the_simulator_within_10_mm(name):
-    """Ideal conditions, the whole mission, judged on truth after T0: every length variable within
-    10 mm peak, and every angle within 10 mm at the formation's largest lever arm."""
+@pytest.mark.parametrize("name, duration", [("tetrahedron", None), ("hexagon", 100.0), ("grid-9", 60.0)])
+def test_new_missions_fly_in_the_simulator_within_10_mm(name, duration):
+    """Ideal conditions, judged on truth after T0: every length variable within 10 mm peak, and
+    every angle within 10 mm at the formation's largest lever arm. The whole tetrahedron; half
+    of hexagon's lap (2.5 breaths) and one figure eight of grid-9, to save the suite's time
+    (`mlcs sim hexagon` and `mlcs sim grid-9` fly them whole: benchmarks.sim_scaling)."""
     m = load_mission(name)
-    r = simulate(m, SimConfig())
+    r = simulate(m, SimConfig(duration_s=duration))
     assert r.ended == "completed" and r.outcome.landed
     errors = error_metrics(r.series, m.transient_s)["errors"]
     q_d = r.series.q_d

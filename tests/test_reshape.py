@@ -15,7 +15,7 @@ from ground_station.report import build_report, error_metrics
 from ground_station.sim import SimConfig, simulate
 
 MISSIONS = Path(__file__).resolve().parents[1] / "ground_station" / "missions"
-LOSS_AT_S = 60.0          # flight time: mission time 32.5 s (take-off, 20 s assembly and settling first)
+LOSS_AT_S = 45.0          # flight time: mission time 17.5 s (take-off, 20 s assembly and settling first)
 GOAL_M = 0.010
 
 
@@ -37,7 +37,7 @@ def test_reshape_flies_on_with_five_and_lands_them(lost):
     """A triangle vehicle (2) or a further one (5) lost mid-mission: the other five fly on at once,
     nobody moves out of turn, every vehicle still heard lands and disarms."""
     m = dataclasses.replace(load_mission("hexagon"), on_loss="reshape")
-    r = simulate(m, SimConfig(duration_s=80.0, link_losses=((lost, LOSS_AT_S),)))
+    r = simulate(m, SimConfig(duration_s=50.0, link_losses=((lost, LOSS_AT_S),)))
     out = r.outcome
     assert r.ended == "completed" and out.landed, r.ended
     assert [p["name"] for p in out.phases][-4:] == ["mission", "return", "land", "landed"]
@@ -55,13 +55,13 @@ def test_reshape_flies_on_with_five_and_lands_them(lost):
 def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
     m = load_mission("hexagon-spare")
     assert m.vehicles == 7 and m.spares == 1 and m.on_loss == "spare"
-    r = simulate(m, SimConfig(duration_s=90.0, link_losses=((2, LOSS_AT_S),)))
+    r = simulate(m, SimConfig(duration_s=55.0, link_losses=((2, LOSS_AT_S),)))
     out = r.outcome
     assert r.ended == "completed" and out.landed, r.ended
     (reshape,) = out.reshapes
     (spare,) = reshape["spares"]
     assert spare["robot"] == 2 and spare["vehicle"] == 7
-    assert reshape["mission_time_s"] < spare["from_mission_time_s"] < spare["until_mission_time_s"] < 90.0
+    assert reshape["mission_time_s"] < spare["from_mission_time_s"] < spare["until_mission_time_s"] < 55.0
     assert _flown_after(r.series, spare["until_mission_time_s"]) == [1, 2, 3, 4, 5, 6]   # whole again
     during = (r.series.t > reshape["mission_time_s"]) & (r.series.t < spare["until_mission_time_s"])
     assert not np.isfinite(r.series.xi_d[during, 3:6]).any()                          # robot 2 not judged meanwhile
@@ -78,7 +78,7 @@ def test_a_path_through_the_lost_vehicle_is_refused_and_everyone_lands(tmp_path)
         text = text.replace(a, b)
     (tmp_path / "turning.toml").write_text(text)
     m = load_mission(tmp_path / "turning.toml")
-    r = simulate(m, SimConfig(duration_s=80.0, link_losses=((4, LOSS_AT_S),)))
+    r = simulate(m, SimConfig(duration_s=50.0, link_losses=((4, LOSS_AT_S),)))
     assert r.ended.startswith("cannot fly on without the lost vehicle: robot "), r.ended
     assert "where a lost vehicle was last seen" in r.ended and r.outcome.landed
 

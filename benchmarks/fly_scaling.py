@@ -1,0 +1,61 @@
+"""What `mlcs fly` costs as the formation grows: 3, 6 and 9 SITL vehicles at x1, side by side.
+
+    .venv/bin/python -m benchmarks.fly_scaling [--counts 3,6,9] [--duration S] [--keep DIR]
+
+For each size it starts `mlcs sitl --count N` on free loopback ports and flies the shipped
+mission of that size (3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) with `mlcs fly` for
+`--duration` seconds of mission, the vehicles publishing their ground truth. From report.json:
+the lowest setpoint rate any vehicle got (vehicle-time Hz), the median and 99th-percentile
+state → setpoint latency (wall ms), the ground station's CPU (% of one core, whole flight) and
+per vehicle, and the largest peak formation error after T0 on truth (lengths, mm).
+Targets from the issue for 9 vehicles at x1: >= 48 Hz to every vehicle, <= 5 ms median latency,
+<= 3 % of a core per vehicle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+from pathlib import Path
+
+from benchmarks.sitl_flight import fly
+
+MISSIONS = {3: "circle-yaw", 4: "tetrahedron", 6: "hexagon", 9: "grid-9"}
+ANGLES = {"phi_F", "theta_F", "psi_F", "beta_F", "rot"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--counts", default="3,6,9", help="formation sizes (3, 4, 6 or 9), comma-separated")
+    p.add_argument("--duration", type=float, default=40.0, help="seconds of mission flown (default 40)")
+    p.add_argument("--keep", type=Path, default=None, help="keep the run folders here")
+    a = p.parse_args(argv)
+    rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
+    try:
+        for n in (int(c) for c in a.counts.split(",")):
+            rep = fly(MISSIONS[n], 1.0, a.duration, tmp / f"n{n}", count=n)
+            perf = rep.get("performance", {})
+            rates = perf.get("setpoint_rate_hz") or {}
+            cpu = perf.get("cpu_percent_of_one_core")
+            peak = max((v["peak"] for k, v in rep.get("errors", {}).items()
+                        if k not in ANGLES and v.get("peak") is not None), default=float("nan"))
+            rows.append((n, MISSIONS[n], rep.get("ended"), min(rates.values()) if rates else None,
+                         perf.get("latency_ms_median"), perf.get("latency_ms_p99"), cpu,
+                         None if cpu is None else cpu / n, 1000.0 * peak, rep.get("errors_source")))
+        if a.keep is not None:
+            shutil.copytree(tmp, a.keep, dirs_exist_ok=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print("| N | mission | ended | min setpoint rate (Hz) | latency median / p99 (ms) | CPU (% of a core) "
+          "| per vehicle | peak error (mm) | judged on |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for n, m, ended, rate, lat, p99, cpu, per, peak, src in rows:
+        print(f"| {n} | {m} | {ended} | {rate} | {lat} / {p99} | {cpu} | "
+              f"{'' if per is None else f'{per:.1f}'} | {peak:.1f} | {src} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
