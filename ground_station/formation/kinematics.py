@@ -124,6 +124,14 @@ def _axes(phi: float, theta: float, psi: float) -> tuple[FloatArray, ...]:
     return rx, ry, rz, drx, dry, drz
 
 
+def _cross(u: FloatArray, v: FloatArray) -> FloatArray:
+    """u × v of two 3-vectors: the same products and differences as np.cross (so the same bits),
+    without its axis handling, which cost a fifth of a formation tick."""
+    u0, u1, u2 = u.tolist()
+    v0, v1, v2 = v.tolist()
+    return np.array([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
+
+
 def _rotation(phi: float, theta: float, psi: float) -> FloatArray:
     """Rz(ψ)·Ry(θ)·Rx(φ) written out as under the paper's eq. (4) (unvalidated fast path)."""
     cf, sf = math.cos(phi), math.sin(phi)
@@ -326,7 +334,7 @@ def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
             raise ValueError(f"degenerate formation: robots {i + 1} and {j + 1} coincide (distance {d:.3g} m)")
     u = pts[1] - pts[0]
     v = pts[2] - pts[0]
-    normal = np.cross(u, v)
+    normal = _cross(u, v)
     n_norm = float(np.linalg.norm(normal))
     if n_norm <= DEGENERATE_TOLERANCE * scale * scale:
         raise ValueError(
@@ -339,7 +347,7 @@ def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
     ex = pts[0] - centroid
     ex = ex - np.dot(ex, ez) * ez
     ex = ex / np.linalg.norm(ex)
-    ey = np.cross(ez, ex)
+    ey = _cross(ez, ex)
     rot = np.column_stack((ex, ey, ez))
 
     angles = _euler_zyx(rot, near_a)
