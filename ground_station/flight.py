@@ -22,6 +22,7 @@ the fleet's business (PX4's AUTO modes, or the simulator's legs). docs/design.md
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -357,9 +358,11 @@ class Flight(LossRecovery):
             truth = truth.copy()
             truth[virtual] = self.layer.xi_d[j].reshape(-1, 3)[virtual]
         tick = MissionTick.judged(self.layer, j, q, xi, cmd, truth)
-        recorded = tick.without(virtual) if virtual else tick
+        # The run folder leaves a virtual slot out; live views show where the vehicles are seen.
+        recorded, live = (tick.without(virtual), dataclasses.replace(tick, xi=self._xi.reshape(-1).copy())) \
+            if virtual else (tick, tick)
         for o in self._observers:
-            o.on_mission_tick(recorded if o is self.recorder else tick)
+            o.on_mission_tick(recorded if o is self.recorder else live)
 
     # ----- faults ---------------------------------------------------------------------------------
     def _check(self) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ground_station.observer import FlightObserver
 from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_spare
 from ground_station.formation.layer import FormationLayer
@@ -37,7 +38,8 @@ def test_reshape_flies_on_with_five_and_lands_them(lost):
     """A triangle vehicle (2) or a further one (5) lost mid-mission: the other five fly on at once,
     nobody moves out of turn, every vehicle still heard lands and disarms."""
     m = dataclasses.replace(load_mission("hexagon"), on_loss="reshape")
-    r = simulate(m, SimConfig(duration_s=50.0, link_losses=((lost, LOSS_AT_S),)))
+    live = _LiveTicks()
+    r = simulate(m, SimConfig(duration_s=50.0, link_losses=((lost, LOSS_AT_S),)), observers=[live])
     out = r.outcome
     assert r.ended == "completed" and out.landed, r.ended
     assert [p["name"] for p in out.phases][-4:] == ["mission", "return", "land", "landed"]
@@ -50,6 +52,21 @@ def test_reshape_flies_on_with_five_and_lands_them(lost):
     report = build_report(m.name, r.series, m.transient_s)
     assert report["invalid_samples"] == 0 and report["ok"]               # a dropped robot is not a bad sample
     assert [d["sysid"] for d in out.lost] == [lost]
+    # live views see the lost vehicle where it was last seen, not on its vertex
+    k = lost - 1
+    after = [(xi[3 * k:3 * k + 3], xi_d[3 * k:3 * k + 3]) for t, xi, xi_d in live.ticks if t > t_loss + 1.0]
+    assert after and np.ptp([p for p, _ in after], axis=0).max() < 0.2             # holding where it was lost
+    assert max(float(np.linalg.norm(p - d)) for p, d in after) > 0.5                 # its vertex moved on
+
+
+class _LiveTicks(FlightObserver):
+    """What a live observer (zenoh, Foxglove) is given each mission tick: (t, ξ, ξ_d)."""
+
+    def __init__(self) -> None:
+        self.ticks: list[tuple[float, np.ndarray, np.ndarray]] = []
+
+    def on_mission_tick(self, tick) -> None:
+        self.ticks.append((tick.t, tick.xi.copy(), tick.command.xi_d.copy()))
 
 
 def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
