@@ -19,10 +19,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from benchmarks.sim_scaling import MISSIONS
 from benchmarks.sitl_flight import fly
-
-MISSIONS = {3: "circle-yaw", 4: "tetrahedron", 6: "hexagon", 9: "grid-9"}
-ANGLES = {"phi_F", "theta_F", "psi_F", "beta_F", "rot"}
+from ground_station.report import ANGLE_KEYS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
             rates = perf.get("setpoint_rate_hz") or {}
             cpu = perf.get("cpu_percent_of_one_core")
             peak = max((v["peak"] for k, v in rep.get("errors", {}).items()
-                        if k not in ANGLES and v.get("peak") is not None), default=float("nan"))
+                        if k not in ANGLE_KEYS and v.get("peak") is not None), default=float("nan"))
             rows.append((n, MISSIONS[n], rep.get("ended"), min(rates.values()) if rates else None,
                          perf.get("latency_ms_median"), perf.get("latency_ms_p99"), cpu,
                          None if cpu is None else cpu / n, 1000.0 * peak, rep.get("errors_source")))

@@ -20,7 +20,7 @@ from ground_station.formation.batch import inverse_many
 from ground_station.planner.mission import load_mission
 from ground_station.run_log import read_timeseries
 from sitl_fleet import MavClient
-from test_fly import free_tcp_port, run_folder
+from test_fly import _children, free_tcp_port, run_folder
 from zenoh_helpers import ROOT
 
 
@@ -37,11 +37,16 @@ def _fleet(fleet_factory, count: int, speed: float):
 
 def _fly(fleet, tmp_path: Path, mission: str, *extra: str, timeout: float) -> subprocess.CompletedProcess:
     """`mlcs fly` with its default vehicle URLs replaced by the fleet's ports, one per vehicle."""
+    return subprocess.run(_fly_cmd(fleet, tmp_path, mission, *extra), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str) -> list[str]:
     cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(fleet.speed_factor),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", "--no-mcap"]
     for i in range(fleet.count):
         cmd += ["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"]
-    return subprocess.run(cmd + list(extra), capture_output=True, text=True, timeout=timeout)
+    return cmd + list(extra)
 
 
 def armed_states(fleet, seconds: float = 1.5) -> dict[int, bool]:
@@ -118,21 +123,12 @@ def test_hexagon_and_grid_fly_over_mavlink_within_10_mm(fleet_factory, tmp_path,
     assert_within_goal(check_flight(r, fleet, tmp_path, name), name)
 
 
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
-    return sorted(int(p) for p in out.split())
-
-
 def _fly_and_kill(fleet, tmp_path: Path, mission: Path, robot: int, after_s: float
                   ) -> tuple[subprocess.CompletedProcess, int]:
     """`mlcs fly MISSION`, and SIGKILL the process of the vehicle flying `robot` `after_s` into
     the mission (the assignment, on the status lines before arming, says which); returns its
     sysid too."""
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", str(mission), "--speed-factor", str(fleet.speed_factor),
-           "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", "--no-mcap",
-           "--duration", "60"]
-    for i in range(fleet.count):
-        cmd += ["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"]
+    cmd = _fly_cmd(fleet, tmp_path, str(mission), "--duration", "60")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
