@@ -56,7 +56,8 @@ class AssignedFleet:
         if sorted(order) != list(range(len(self.inner.sysids))):
             raise ValueError(f"an assignment must be a permutation of the {len(self.inner.sysids)} vehicles, "
                              f"got {list(order)}")
-        self._order = list(order)
+        identity = list(order) == list(range(len(self.inner.sysids)))
+        self._order = None if identity else list(order)        # None: nothing to permute, every tick
         self._since.append((self.inner.now(), list(order)))
 
     @property

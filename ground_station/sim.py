@@ -247,6 +247,12 @@ class SimFleet:
     def _advance(self) -> None:
         """One control tick: the auto modes' setpoints at its time, then the physics steps."""
         self._auto(self.now())
+        if self._uplink.immediate and self._telemetry.line.immediate:
+            for v in self.vehicles:             # nothing passes between them inside a tick
+                v.advance(self._every)
+            self._step += self._every
+            self._tick += 1
+            return
         for _ in range(self._every):
             if not self._uplink.immediate:
                 for _, sent, (i, sp) in self._uplink.arrived(self._step):

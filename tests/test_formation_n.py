@@ -179,11 +179,3 @@ def test_new_missions_fly_in_the_simulator_within_10_mm(name, duration):
         bound = GOAL_M / arm if k in ANGLES or v == "beta_F" else GOAL_M
         assert errors[v]["peak"] < bound, (v, errors[v]["peak"], bound)
     assert set(error_metrics(r.series, m.transient_s)["vehicles"]) == {str(i) for i in range(1, m.vehicles + 1)}
-
-
-def test_the_cross_product_is_numpys_to_the_bit():
-    """kinematics._cross replaces np.cross in fk (a fifth of a tick): same products, same bits."""
-    rng = np.random.default_rng(7)
-    for _ in range(20000):
-        u, v = rng.normal(size=3) * 10.0 ** rng.uniform(-8, 3), rng.normal(size=3) * 10.0 ** rng.uniform(-3, 3)
-        assert np.array_equal(kin._cross(u, v), np.cross(u, v))

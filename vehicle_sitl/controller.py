@@ -14,7 +14,7 @@ controlled independently, as PX4's type_mask allows.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .model import G, ArDroneParams, State
 
@@ -77,14 +77,13 @@ class AxisGains:
     k2: float
     ki_pos: float = 0.0
     ki_vel: float = 0.0
+    k3: float = field(init=False)      # the damping term's level and slope, from k1 and k2:
+    k4: float = field(init=False)      # computed once, the controller reads them 60 times a second
 
-    @property
-    def k3(self) -> float:
-        return math.sqrt(4.0 * self.k1)
-
-    @property
-    def k4(self) -> float:
-        return math.sqrt(4.0 * self.k1 * self.k2) / self.k3
+    def __post_init__(self) -> None:
+        k3 = math.sqrt(4.0 * self.k1)
+        object.__setattr__(self, "k3", k3)
+        object.__setattr__(self, "k4", math.sqrt(4.0 * self.k1 * self.k2) / k3)
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,10 +16,10 @@ harsh gusts 156 → 80 mm on circle-yaw's x_F, see benchmarks/conditions.py).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .model import G, ArDroneParams, State
+from .model import ArDroneParams, State
+from .physics import observer_update
 
 LIMIT_M_S2 = 3.0       # a quadrotor tilted 15° makes 2.6 m/s²; more than this is a fault, not wind
 
@@ -32,21 +32,17 @@ class DisturbanceObserver:
     tau_s: float = 0.2
     value: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def __post_init__(self) -> None:
+        self._cf_m = (self.params.cf, self.params.m)
+
     def reset(self) -> None:
         self.value = (0.0, 0.0, 0.0)
+
+    def constants(self, dt: float) -> tuple[tuple[float, float], float, float]:
+        """(thrust constant and mass, filter gain, bound) the compiled update takes for steps of dt."""
+        return self._cf_m, dt / (self.tau_s + dt), LIMIT_M_S2
 
     def update(self, accel: tuple[float, float, float], s: State, dt: float) -> None:
         """One physics step: `accel` the measured (world, m/s²) acceleration, `s` the state with
         the attitude and rotor speeds behind it."""
-        p = self.params
-        thrust = p.cf * (s.w1 * s.w1 + s.w2 * s.w2 + s.w3 * s.w3 + s.w4 * s.w4) / p.m
-        sphi, cphi = math.sin(s.phi), math.cos(s.phi)
-        sth, cth = math.sin(s.theta), math.cos(s.theta)
-        spsi, cpsi = math.sin(s.psi), math.cos(s.psi)
-        bx = cpsi * sth * cphi + spsi * sphi
-        by = spsi * sth * cphi - cpsi * sphi
-        bz = cth * cphi
-        raw = (accel[0] - thrust * bx, accel[1] - thrust * by, accel[2] - thrust * bz + G)
-        k = dt / (self.tau_s + dt)
-        self.value = tuple(min(LIMIT_M_S2, max(-LIMIT_M_S2, d + k * (r - d)))  # type: ignore[assignment]
-                           for d, r in zip(self.value, raw))
+        self.value = observer_update(self.value, accel, s, *self.constants(dt))

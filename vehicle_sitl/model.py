@@ -6,7 +6,8 @@ M_r = W^T J W; we integrate the same Lagrangian dynamics in body rates (J w' = t
 eta' = W^-1 w), which is the identical system without inverting M_r.
 
 All functions are pure and scalar (math, not numpy): numpy's per-call cost (~140 us per RK4
-step, docs/design.md §6) would cap the simulation at a few times real time.
+step, docs/design.md §6) would cap the simulation at a few times real time. Their arithmetic is
+compiled in `physics` (numba); the functions here are its typed, documented entry points.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import NamedTuple, Sequence
 
+from . import physics
 from .turbulence import DrydenTurbulence
 
-G = 9.8  # m/s^2, as in the group's ArDrone code
+G = physics.G  # m/s^2, as in the group's ArDrone code
 
 
 @dataclass(frozen=True)
@@ -110,38 +112,17 @@ def hover_state(x: float = 0.0, y: float = 0.0, z: float = 0.0, psi: float = 0.0
     return State(x=x, y=y, z=z, psi=psi, w1=w0, w2=w0, w3=w0, w4=w0)
 
 
+def _floats(values: Sequence[float]) -> tuple[float, ...]:
+    """A plain float tuple: the one argument type the compiled kernels are built for."""
+    return tuple(float(v) for v in values)
+
+
 def derivative(s: Sequence[float], volts: Sequence[float], wind: Sequence[float],
                pp: ArDroneParams) -> list[float]:
-    """Time derivative of the 16-element state for fixed motor voltages and wind (ENU, m/s)."""
-    x, y, z, vx, vy, vz, phi, th, psi, p, q, r, w1, w2, w3, w4 = s
-    cf, arm, ct_cf, inv_m, drag, ixx, iyy, izz, izz_iyy, ixx_izz, iyy_ixx, a, b, c = pp.rates
-    f1, f2, f3, f4 = cf * w1 * w1, cf * w2 * w2, cf * w3 * w3, cf * w4 * w4
-    thrust = f1 + f2 + f3 + f4
-    # X configuration: motors 1,2 on +y, motors 2,3 on -x (signs of the firmware mixer M).
-    tau_x = arm * (f1 + f2 - f3 - f4)
-    tau_y = arm * (-f1 + f2 + f3 - f4)
-    tau_z = ct_cf * (f1 - f2 + f3 - f4)
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    sth, cth = math.sin(th), math.cos(th)
-    spsi, cpsi = math.sin(psi), math.cos(psi)
-    # body z axis in world: third column of Rz Ry Rx
-    bx = cpsi * sth * cphi + spsi * sphi
-    by = spsi * sth * cphi - cpsi * sphi
-    bz = cth * cphi
-    ax = (thrust * bx - drag * (vx - wind[0])) * inv_m
-    ay = (thrust * by - drag * (vy - wind[1])) * inv_m
-    az = (thrust * bz - drag * (vz - wind[2])) * inv_m - G
-    qs = q * sphi + r * cphi
-    dphi = p + qs * sth / cth
-    dth = q * cphi - r * sphi
-    dpsi = qs / cth
-    dp = (tau_x - izz_iyy * q * r) / ixx
-    dq = (tau_y - ixx_izz * p * r) / iyy
-    dr = (tau_z - iyy_ixx * p * q) / izz
-    v1, v2, v3, v4 = volts
-    return [vx, vy, vz, ax, ay, az, dphi, dth, dpsi, dp, dq, dr,
-            -a * w1 + b * v1 - c * w1 * w1, -a * w2 + b * v2 - c * w2 * w2,
-            -a * w3 + b * v3 - c * w3 * w3, -a * w4 + b * v4 - c * w4 * w4]
+    """Time derivative of the 16-element state for fixed motor voltages and wind (ENU, m/s):
+    paper eq. (1) in body rates, the X-configuration mixer's torques, the motors' first-order
+    electrical dynamics (physics.derivative has the formulas)."""
+    return list(physics.derivative(_floats(s), _floats(volts), _floats(wind), pp.rates))
 
 
 def rk4_step(s: Sequence[float], h: float, volts: Sequence[float], wind: Sequence[float],
@@ -151,13 +132,7 @@ def rk4_step(s: Sequence[float], h: float, volts: Sequence[float], wind: Sequenc
     The stiffest mode is the motor pole at -(Bm + Km Kb/R)/Jm ~ -33 1/s; RK4 is stable for
     |h lambda| < 2.78 (h < 84 ms) and its error at h = 5 ms is far below the sensor noise.
     """
-    k1 = derivative(s, volts, wind, pp)
-    h2 = 0.5 * h
-    k2 = derivative([a + h2 * b for a, b in zip(s, k1)], volts, wind, pp)
-    k3 = derivative([a + h2 * b for a, b in zip(s, k2)], volts, wind, pp)
-    k4 = derivative([a + h * b for a, b in zip(s, k3)], volts, wind, pp)
-    h6 = h / 6.0
-    return [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+    return list(physics.rk4_step(_floats(s), float(h), _floats(volts), _floats(wind), pp.rates))
 
 
 def ground_contact(s: Sequence[float]) -> tuple[list[float], bool]:
@@ -166,14 +141,8 @@ def ground_contact(s: Sequence[float]) -> tuple[list[float], bool]:
     A rigid, high-friction ground: once the vehicle touches it and is not climbing, it rests
     level and still. Applied between integration steps, not inside them.
     """
-    if s[2] > 0.0 or s[5] > 0.0:
-        return list(s), False
-    out = list(s)
-    out[2] = 0.0
-    out[3] = out[4] = out[5] = 0.0
-    out[6] = out[7] = 0.0
-    out[9] = out[10] = out[11] = 0.0
-    return out, True
+    out, on_ground = physics.ground_contact(_floats(s))
+    return list(out), on_ground
 
 
 @dataclass
@@ -187,41 +156,27 @@ class Firmware:
 
     params: ArDroneParams
     rate_hz: float = 200.0
-    _prev_err: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
-    _primed: bool = False
+    prev_err: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)   # the derivative's memory
+    primed: bool = False                                                  # prev_err holds a step's errors
+    constants: tuple[float, ...] = field(init=False)                      # what physics.firmware_voltages takes
+
+    def __post_init__(self) -> None:
+        pp = self.params
+        self.constants = (pp.max_tilt, pp.max_vz, pp.max_yaw_rate, pp.kp_att, pp.kd_att, pp.kp_z, pp.kd_z,
+                           pp.kp_yaw, pp.kd_yaw, pp.v0, pp.v_bat, 1.0 / self.rate_hz)
 
     def reset(self) -> None:
         """Forget the derivative memory (on arming, after a ground reset)."""
-        self._prev_err = [0.0, 0.0, 0.0, 0.0]
-        self._primed = False
+        self.prev_err = (0.0, 0.0, 0.0, 0.0)
+        self.primed = False
 
     def voltages(self, s: State | Sequence[float], ud: Sequence[float]) -> tuple[float, float, float, float]:
-        """Motor voltages for commands ud = (Ud1..Ud4), each clipped to [-1, 1]."""
-        pp = self.params
-        u1, u2, u3, u4 = ud
-        u1, u2, u3, u4 = (min(1.0, max(-1.0, u1)), min(1.0, max(-1.0, u2)),
-                          min(1.0, max(-1.0, u3)), min(1.0, max(-1.0, u4)))
-        phi, theta, vz, q, r = s[6], s[7], s[5], s[10], s[11]
-        dpsi = (q * math.sin(phi) + r * math.cos(phi)) / math.cos(theta)   # State.euler_rates' psi'
-        err = [u1 * pp.max_tilt - phi, -u2 * pp.max_tilt - theta,
-               u3 * pp.max_vz - vz, -u4 * pp.max_yaw_rate - dpsi]
-        if not self._primed:
-            self._prev_err = list(err)
-            self._primed = True
-        dt = 1.0 / self.rate_hz
-        e0 = self._prev_err
-        self._prev_err = err
-        c_phi = 0.15 * math.tanh(pp.kp_att * err[0] + pp.kd_att * ((err[0] - e0[0]) / dt))
-        c_th = 0.15 * math.tanh(pp.kp_att * err[1] + pp.kd_att * ((err[1] - e0[1]) / dt))
-        c_z = 0.4 * math.tanh(pp.kp_z * err[2] + pp.kd_z * ((err[2] - e0[2]) / dt))
-        c_psi = 0.3 * math.tanh(pp.kp_yaw * err[3] + pp.kd_yaw * ((err[3] - e0[3]) / dt))
-        v0, v_bat = pp.v0, pp.v_bat
-        span = v_bat - v0
-        # the mixer M, rows (1,-1,1,1), (1,1,1,-1), (-1,1,1,1), (-1,-1,1,-1)
-        return (min(v_bat, max(0.0, v0 + span * (c_phi - c_th + c_z + c_psi))),
-                min(v_bat, max(0.0, v0 + span * (c_phi + c_th + c_z - c_psi))),
-                min(v_bat, max(0.0, v0 + span * (-c_phi + c_th + c_z + c_psi))),
-                min(v_bat, max(0.0, v0 + span * (-c_phi - c_th + c_z - c_psi))))
+        """Motor voltages for commands ud = (Ud1..Ud4), each clipped to [-1, 1]: each loop's PD
+        output through tanh, then the mixer M (physics.firmware_voltages)."""
+        volts, self.prev_err = physics.firmware_voltages(tuple(s), tuple(ud), self.prev_err, self.primed,
+                                                         self.constants)
+        self.primed = True
+        return volts
 
 
 @dataclass
@@ -239,6 +194,11 @@ class Wind:
 
     def __post_init__(self) -> None:
         self._rng = random.Random(self.seed)
+
+    @property
+    def steady(self) -> bool:
+        """No gusts and no turbulence: every step returns the mean."""
+        return self.gust_sigma <= 0.0 and self.turbulence is None
 
     def step(self, dt: float) -> tuple[float, float, float]:
         """Advance the gust process by dt and return the wind velocity."""

@@ -17,13 +17,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from .controller import DEFAULT_GAINS, AttitudeSetpoint, Gains, Setpoint, attitude_control, control, integral_rates
 from .disturbance import DisturbanceObserver
 from .estimator import PositionEstimator
-from .model import ArDroneParams, Firmware, State, Wind, ground_contact, rk4_step
+from .model import ArDroneParams, Firmware, State, Wind
+from .physics import DISARMED, FLYING, IDLE, physics_step, run_steps
 from .sensors import PRESETS, SensorPreset, Sensors
 
 IDLE_FRACTION = 0.3  # armed on the ground, rotors spin at this fraction of the hover voltage
+_NO_OBSERVER = ((1.0, 1.0), 0.0, 0.0)   # run_steps' observer constants when there is none (unused)
 
 
 @dataclass(frozen=True)
@@ -57,7 +61,7 @@ class SimVehicle:
         self.rates = rates or Rates()
         self.gains = gains
         self.wind = wind or Wind()
-        self.state = state or State()
+        self.state = State._make(float(v) for v in (state or State()))   # floats: the kernels are typed on them
         self.time = 0.0
         self.armed = False
         self.setpoint: Setpoint | AttitudeSetpoint | None = None
@@ -69,12 +73,21 @@ class SimVehicle:
         self.on_ground = self.state.z <= 0.0
         self.wind_now: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._firmware = Firmware(self.params, rate_hz=self.rates.physics_hz)
+        self._rates = self.params.rates                 # what the compiled physics takes, computed once
+        self._dt, self._control_every = self.rates.physics_dt, self.rates.control_every
+        self._control_dt = self._control_every * self._dt
+        v = IDLE_FRACTION * self.params.v0
+        self._idle_volts = (v, v, v, v)
+        # a steady wind's steps, drawn once (Wind.step would return the mean every time)
+        self._steady_wind = self.wind.step(self._dt) if self.wind.steady else None
+        self._steady_winds = np.tile(self._steady_wind, (self._control_every, 1)) if self.wind.steady else None
         self._steps = 0
         self.sensors = sensors
         self._sensors: Sensors | None = None
         self._estimator: PositionEstimator | None = None
         self._estimate: State | None = None
         self.observer = DisturbanceObserver(self.params, gains.disturbance_tau_s) if gains.disturbance_tau_s > 0 else None
+        self._observer = self.observer.constants(self._dt) if self.observer is not None else None
         if not sensors.ideal:
             s, hz = self.state, self.rates.physics_hz
             self._sensors = Sensors(sensors, sensor_seed, hz, self.time)
@@ -126,46 +139,89 @@ class SimVehicle:
         if self.on_ground:
             return
         lim = self.gains.integral_limit
-        rates = integral_rates(self.estimate, self.setpoint, self.gains)
-        self.integral = tuple(min(lim, max(-lim, i + r * dt)) for i, r in zip(self.integral, rates))
+        (r0, r1, r2), (i0, i1, i2) = integral_rates(self.estimate, self.setpoint, self.gains), self.integral
+        self.integral = (min(lim, max(-lim, i0 + r0 * dt)), min(lim, max(-lim, i1 + r1 * dt)),
+                         min(lim, max(-lim, i2 + r2 * dt)))
+
+    def _command(self) -> None:
+        """The position (or attitude) controller's update, every control_every physics steps."""
+        dt = self._control_dt
+        if self.armed and isinstance(self.setpoint, AttitudeSetpoint):
+            self.commands = attitude_control(self.estimate, self.setpoint, self._tilt(dt),
+                                             self.hover_thrust, self.gains, self.params)
+        elif self.armed and self.setpoint is not None:
+            self.tilt_reference = None
+            self._integrate(dt)
+            added = self.integral
+            if self.observer is not None:      # ask for what the disturbance does not already give
+                (i0, i1, i2), (d0, d1, d2) = added, self.observer.value
+                added = (i0 - d0, i1 - d1, i2 - d2)
+            self.commands = control(self.estimate, self.setpoint, self.gains, self.params, added)
+        else:
+            self.commands = (0.0, 0.0, 0.0, 0.0)
 
     def step(self) -> None:
         """Advance by one physics step."""
-        dt = self.rates.physics_dt
-        if self._steps % self.rates.control_every == 0:
-            if self.armed and isinstance(self.setpoint, AttitudeSetpoint):
-                self.commands = attitude_control(self.estimate, self.setpoint, self._tilt(self.rates.control_every * dt),
-                                                 self.hover_thrust, self.gains, self.params)
-            elif self.armed and self.setpoint is not None:
-                self.tilt_reference = None
-                self._integrate(self.rates.control_every * dt)
-                added = self.integral
-                if self.observer is not None:      # ask for what the disturbance does not already give
-                    added = tuple(i - d for i, d in zip(added, self.observer.value))
-                self.commands = control(self.estimate, self.setpoint, self.gains, self.params, added)
+        self.advance(1)
+
+    def advance(self, steps: int) -> None:
+        """Advance by `steps` physics steps. Between two controller updates, with ideal sensors,
+        the steps run in one compiled call (physics.run_steps); through sensors and the
+        estimator they run one at a time, since those draw from Python's seeded generators."""
+        while steps > 0:
+            phase = self._steps % self._control_every
+            if phase == 0:
+                self._command()
+            run = min(steps, self._control_every - phase)
+            if self._estimator is None:
+                self._run(run)
             else:
-                self.commands = (0.0, 0.0, 0.0, 0.0)
+                for _ in range(run):
+                    self._sensed_step()
+            steps -= run
+
+    def _drive(self) -> int:
         if not self.armed:
-            self.volts = (0.0, 0.0, 0.0, 0.0)
-        elif self.setpoint is None:
-            v = IDLE_FRACTION * self.params.v0
-            self.volts = (v, v, v, v)
+            return DISARMED
+        return IDLE if self.setpoint is None else FLYING
+
+    def _run(self, steps: int) -> None:
+        dt, fw, obs = self._dt, self._firmware, self.observer
+        if self._steady_winds is not None:
+            winds, self.wind_now = self._steady_winds[:steps], self._steady_wind
         else:
+            drawn = [self.wind.step(dt) for _ in range(steps)]
+            winds, self.wind_now = np.array(drawn), drawn[-1]
+        if obs is None:
+            nxt, self.on_ground, self.volts, fw.prev_err, fw.primed, _ = run_steps(
+                tuple(self.state), winds, dt, self._rates, self._drive(), self.commands, fw.prev_err, fw.primed,
+                fw.constants, self._idle_volts, False, (0.0, 0.0, 0.0), *_NO_OBSERVER)
+        else:
+            nxt, self.on_ground, self.volts, fw.prev_err, fw.primed, obs.value = run_steps(
+                tuple(self.state), winds, dt, self._rates, self._drive(), self.commands, fw.prev_err, fw.primed,
+                fw.constants, self._idle_volts, True, obs.value, *self._observer)
+        self.state = State._make(nxt)
+        for _ in range(steps):
+            self.time += dt
+        self._steps += steps
+
+    def _sensed_step(self) -> None:
+        """One physics step through the sensors: the estimator sees it, and the observer gets the
+        accelerometer's (noisy) acceleration."""
+        dt, drive = self._dt, self._drive()
+        if drive == FLYING:
             self.volts = self._firmware.voltages(self.estimate, self.commands)
+        else:
+            self.volts = self._idle_volts if drive == IDLE else (0.0, 0.0, 0.0, 0.0)
         self.wind_now = self.wind.step(dt)
         before = self.state
-        nxt = rk4_step(before, dt, self.volts, self.wind_now, self.params)
-        nxt, self.on_ground = ground_contact(nxt)
-        self.state = State(*nxt)
+        nxt, self.on_ground = physics_step(before, dt, self.volts, self.wind_now, self._rates)
+        self.state = s = State._make(nxt)
         self.time += dt
         self._steps += 1
-        if self._estimator is None and self.observer is None:
-            return
-        s = self.state
-        accel = ((s.vx - before.vx) / dt, (s.vy - before.vy) / dt, (s.vz - before.vz) / dt)
-        if self._estimator is not None:
-            accel = self._sensors.accelerometer.measure(accel)
-            self._sense(accel)
+        accel = self._sensors.accelerometer.measure(((s.vx - before.vx) / dt, (s.vy - before.vy) / dt,
+                                                     (s.vz - before.vz) / dt))
+        self._sense(accel)
         if self.observer is not None:
             if self.on_ground or not self.armed:
                 self.observer.reset()

@@ -27,6 +27,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ground_station.formation import kernels
+
 FloatArray = NDArray[np.float64]
 
 ANGLE_INDICES: tuple[int, int, int] = (3, 4, 5)
@@ -36,13 +38,15 @@ LOCK_TOLERANCE = 1e-12
 """Rotation residual (Frobenius norm, ≈ rad) within which an Euler triple counts as exact.
 
 Near gimbal lock roll and yaw are separable only to ~1e-16/|cos θ|; a triple keeping φ = φ_near
-that reproduces the rotation within this tolerance is then preferred (see _euler_zyx)."""
+that reproduces the rotation within this tolerance is then preferred (see kernels.euler_zyx)."""
 
 JACOBIAN_LOCK_TOLERANCE = 1e-9
 """|cos θ_F| below which J(ξ) = ∂q/∂ξ is refused as singular."""
 
 DEGENERATE_TOLERANCE = 1e-9
 """Relative size (distance / largest side, area / largest side²) below which a triangle is degenerate."""
+
+_NO_NEAR = np.zeros(3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -108,28 +112,6 @@ def _check_shape(p: float, q: float, beta: float) -> None:
         raise ValueError(f"q_F = |R1R3| must be > 0, got {q}")
     if not 0.0 < beta < math.pi:
         raise ValueError(f"beta_F (angle R2-R1-R3) must be in (0, pi), got {beta}")
-
-
-def _axes(phi: float, theta: float, psi: float) -> tuple[FloatArray, ...]:
-    """Rx, Ry, Rz and their derivatives with respect to their own angle."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
-    ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
-    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
-    drx = np.array([[0.0, 0.0, 0.0], [0.0, -sf, -cf], [0.0, cf, -sf]])
-    dry = np.array([[-st, 0.0, ct], [0.0, 0.0, 0.0], [-ct, 0.0, -st]])
-    drz = np.array([[-sp, -cp, 0.0], [cp, -sp, 0.0], [0.0, 0.0, 0.0]])
-    return rx, ry, rz, drx, dry, drz
-
-
-def _cross(u: FloatArray, v: FloatArray) -> FloatArray:
-    """u × v of two 3-vectors: the same products and differences as np.cross (so the same bits),
-    without its axis handling, which cost a fifth of a formation tick."""
-    u0, u1, u2 = u.tolist()
-    v0, v1, v2 = v.tolist()
-    return np.array([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])
 
 
 def _rotation(phi: float, theta: float, psi: float) -> FloatArray:
@@ -241,76 +223,11 @@ def jacobian_inverse(q: ArrayLike) -> FloatArray:
     ∂/∂shape = R·∂b_i/∂shape; ∂ξ_k/∂s_k = R."""
     qv = _as_formation(q, "q")
     _check_shape(*qv[6:9])
-    rx, ry, rz, drx, dry, drz = _axes(*qv[3:6])
-    rot = rz @ ry @ rx
-    d_rot = (rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx)  # ∂R/∂φ, ∂R/∂θ, ∂R/∂ψ
-    b, db = _body_offsets(*qv[6:9])
-    n = len(qv)
-    jac = np.zeros((n, n))
-    for i in range(3):
-        rows = slice(3 * i, 3 * i + 3)
-        jac[rows, 0:3] = np.eye(3)
-        for k in range(3):
-            jac[rows, 3 + k] = d_rot[k] @ b[i]
-            jac[rows, 6 + k] = rot @ db[k, i]
-    for r in range(9, n, 3):
-        jac[r:r + 3, 0:3] = np.eye(3)
-        for k in range(3):
-            jac[r:r + 3, 3 + k] = d_rot[k] @ qv[r:r + 3]
-        jac[r:r + 3, r:r + 3] = rot
-    return jac
+    return kernels.jacobian_inverse(qv)
 
 
 # --------------------------------------------------------------------------------------------
 # forward kinematics (exact inverse of eq. 4; replaces eq. 2, keeps eq. 3's definitions)
-
-
-def _euler_zyx(rot: FloatArray, near: FloatArray | None) -> FloatArray:
-    """ZYX angles [φ θ ψ] with Rz(ψ)Ry(θ)Rx(φ) = rot, in the branch nearest `near`.
-
-    Two triples give the same rotation: (φ, θ, ψ) and (φ+π, π−θ, ψ+π). Near gimbal lock only ψ∓φ is
-    observable, so a third candidate keeps φ = φ_near and solves θ, ψ exactly (docs/design.md §5). Rule:
-    among the candidates that reproduce rot within LOCK_TOLERANCE (or the best one, if none does),
-    take the one nearest `near` (squared wrapped distance), each angle unwrapped to within π of
-    near's, so the output is continuous through θ = ±90°. At exact lock only the φ_near candidate
-    reproduces rot. Without `near`: principal branch, θ ∈ [−π/2, π/2], φ = 0 at gimbal lock.
-    """
-    cos_t = math.hypot(rot[0, 0], rot[1, 0])
-    theta0 = math.atan2(-rot[2, 0], cos_t)
-    phi0 = math.atan2(rot[2, 1], rot[2, 2])
-    psi0 = math.atan2(rot[1, 0], rot[0, 0])
-
-    def fixed_roll(phi: float) -> FloatArray:
-        # rot·Rx(φ)ᵀ = Rz(ψ)Ry(θ) = [[cψcθ, −sψ, cψsθ], [sψcθ, cψ, sψsθ], [−sθ, 0, cθ]]
-        c, s = math.cos(phi), math.sin(phi)
-        m = rot @ np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])  # rot·Rx(φ)ᵀ
-        theta = math.atan2(-m[2, 0], m[2, 2])
-        psi = math.atan2(-m[0, 1], m[1, 1])
-        return np.array([phi, theta, psi])
-
-    if near is None:
-        if cos_t < LOCK_TOLERANCE:
-            return wrap_angle(fixed_roll(0.0))
-        return np.array([phi0, theta0, psi0])
-
-    def residual(angles: FloatArray) -> float:
-        return float(np.linalg.norm(_rotation(*angles) - rot))
-
-    locked = fixed_roll(float(near[0]))
-    candidates = [
-        np.array([phi0, theta0, psi0]),
-        np.array([phi0 + math.pi, math.pi - theta0, psi0 + math.pi]),
-        locked,
-    ]
-    candidates = [near + wrap_angle(c - near) for c in candidates]
-    candidates[2][0] = near[0]
-    residuals = [residual(c) for c in candidates]
-    admissible = max(LOCK_TOLERANCE, min(residuals))
-    best = min(
-        (c for c, r in zip(candidates, residuals) if r <= admissible),
-        key=lambda a: float(np.sum((a - near) ** 2)),
-    )
-    return best
 
 
 def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
@@ -319,45 +236,22 @@ def forward(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:
     The paper's eq. (2) angles are wrong for combined rotations (docs/design.md §5); here the rotation is
     rebuilt from the triangle: x toward robot 1 from the centroid, z along (ξ2−ξ1)×(ξ3−ξ1)
     (robot 2 on body +y, robot 3 on −y, as in eq. 4), y = z × x. `near` (a q, or its 3 angles)
-    picks the Euler branch and unwraps the angles to within π of it — pass the desired q_d.
-    β uses atan2(|u×v|, u·v), equal to eq. (3)'s arccos but accurate near 0 and π. Robots past
-    the third get s_k = Rᵀ(ξ_k − centroid), R the triangle's rotation.
+    picks the Euler branch and unwraps the angles to within π of it — pass the desired q_d
+    (kernels.euler_zyx has the rule). β uses atan2(|u×v|, u·v), equal to eq. (3)'s arccos but
+    accurate near 0 and π. Robots past the third get s_k = Rᵀ(ξ_k − centroid), R the triangle's rotation.
     """
     xv = _as_formation(xi, "xi")
     near_a = _near_angles(near)
-    pts = xv[:9].reshape(3, 3)
-
-    dists = {(i, j): float(np.linalg.norm(pts[i] - pts[j])) for i, j in ((0, 1), (0, 2), (1, 2))}
-    scale = max(dists.values())
-    for (i, j), d in dists.items():
-        if d <= DEGENERATE_TOLERANCE * scale or scale == 0.0:
-            raise ValueError(f"degenerate formation: robots {i + 1} and {j + 1} coincide (distance {d:.3g} m)")
-    u = pts[1] - pts[0]
-    v = pts[2] - pts[0]
-    normal = _cross(u, v)
-    n_norm = float(np.linalg.norm(normal))
-    if n_norm <= DEGENERATE_TOLERANCE * scale * scale:
+    q, status, i, j, size = kernels.forward(xv, _NO_NEAR if near_a is None else near_a, near_a is not None,
+                                            DEGENERATE_TOLERANCE, LOCK_TOLERANCE)
+    if status == kernels.COINCIDE:
+        raise ValueError(f"degenerate formation: robots {i + 1} and {j + 1} coincide (distance {size:.3g} m)")
+    if status == kernels.COLLINEAR:
         raise ValueError(
-            f"degenerate formation: robots are collinear (triangle area {0.5 * n_norm:.3g} m²), "
+            f"degenerate formation: robots are collinear (triangle area {0.5 * size:.3g} m²), "
             "orientation undefined"
         )
-
-    centroid = pts.mean(axis=0)
-    ez = normal / n_norm
-    ex = pts[0] - centroid
-    ex = ex - np.dot(ex, ez) * ez
-    ex = ex / np.linalg.norm(ex)
-    ey = _cross(ez, ex)
-    rot = np.column_stack((ex, ey, ez))
-
-    angles = _euler_zyx(rot, near_a)
-    p_f = dists[(0, 1)]
-    q_f = dists[(0, 2)]
-    beta = math.atan2(n_norm, float(np.dot(u, v)))
-    triangle = np.concatenate((centroid, angles, [p_f, q_f, beta]))
-    if len(xv) == 9:
-        return triangle
-    return np.concatenate((triangle, ((xv[9:].reshape(-1, 3) - centroid) @ rot).reshape(-1)))
+    return q
 
 
 def jacobian(xi: ArrayLike, near: ArrayLike | None = None) -> FloatArray:

@@ -21,8 +21,9 @@ should.
 
 The only other difference from controller.control is that
 the parts that depend on the mission alone (q_d, q̇_d, q̈_d, ξ_d, ξ̈_ff) are evaluated for all ticks
-before flight in one vectorised pass, so a tick costs one fk, one J⁻¹ and a few small products
-(≈ 0.2 ms instead of ≈ 0.45 ms). Nothing here knows whether the robots are simulated.
+before flight in one vectorised pass, and the rest of a tick (fk, q̃, eq. 5, J⁻¹) is one
+compiled call (formation.kernels.layer_tick). Nothing here knows whether the robots
+are simulated.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ import numpy as np
 
 from ground_station.formation.batch import feedforward_many, inverse_many, jacobian_inverse_many
 from ground_station.formation.controller import FormationCommand, Gains, measure
-from ground_station.formation.kinematics import error, jacobian_inverse, rotation_error
+from ground_station.formation import kernels
+from ground_station.formation.kinematics import DEGENERATE_TOLERANCE, LOCK_TOLERANCE, jacobian_inverse
 
 
 class DesiredFormation(Protocol):
@@ -95,22 +97,25 @@ class FormationLayer:
         return self.xi_d[j_c].reshape(-1, 3), xi_dot.reshape(-1, 3), acc.reshape(-1, 3)
 
     def step(self, j: int, xi: np.ndarray) -> tuple[np.ndarray, FormationCommand]:
-        """(q, command) at tick j from measured positions ξ (9,); ValueError if ξ is degenerate."""
+        """(q, command) at tick j from measured positions ξ (3N,); ValueError if ξ is degenerate.
+
+        One compiled call (formation.kernels.layer_tick); when it finds ξ unusable,
+        kinematics.forward says why."""
         q_d = self.q_d[j]
-        q = measure(xi, q_d)
-        q_tilde = error(q_d, q)
-        feedback = self.k1 * np.tanh(self.k2 * q_tilde)
-        q_dot_r = self.qd_dot[j] + feedback
-        if self.xi_dot_d is None:
-            xi_dot_r = jacobian_inverse(q) @ q_dot_r
-        else:
-            xi_dot_r = self.xi_dot_d[j] + jacobian_inverse(q) @ feedback
+        xi = np.asarray(xi, dtype=float)
+        split = self.xi_dot_d is not None
+        ok, q, q_tilde, q_dot_r, xi_dot_r, lyapunov, rot = kernels.layer_tick(
+            xi, q_d, self.qd_dot[j], self.k1, self.k2, self.xi_dot_d[j] if split else self.xi_d[j], split,
+            DEGENERATE_TOLERANCE, LOCK_TOLERANCE) if xi.shape == q_d.shape else (False,) + (None,) * 6
+        if not ok:
+            measure(xi, q_d)                    # raises, naming what is wrong with ξ
+            raise ValueError(f"robot positions at tick {j} are not a formation")
         return q, FormationCommand(
             xi_d=self.xi_d[j],
             xi_dot_r=xi_dot_r,
             xi_ddot_ff=self.xi_ddot_ff[j],
             q_dot_r=q_dot_r,
             q_tilde=q_tilde,
-            lyapunov=0.5 * float(q_tilde @ q_tilde),
-            rot_error=rotation_error(q_d, q),
+            lyapunov=lyapunov,
+            rot_error=rot,
         )
