@@ -42,7 +42,9 @@ import zenoh
 
 # ----- schemas ----------------------------------------------------------------------------------
 Vec3 = tuple[float, float, float]
-Vec9 = Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
+MAX_FORMATION_ROBOTS = 32     # the planner's MAX_ROBOTS (a test checks they agree)
+FormationVector = Annotated[list[float], msgspec.Meta(min_length=9, max_length=3 * MAX_FORMATION_ROBOTS)]
+"""A formation's q or ξ: 3N values for N robots (N = 3: the paper's nine)."""
 MIME = "application/json"
 
 
@@ -126,26 +128,28 @@ class SetpointMsg(_Msg):
 
 class FormationState(_Msg):
     """Formation variables (mlcs/formation/state): q = [x y z phi theta psi p q beta] (paper
-    eqs. 2-4), desired q_d; robot positions xi = [xi1 xi2 xi3] (9 values), desired xi_d;
-    lyapunov: the control law's Lyapunov function value. t: mission time, s."""
+    eqs. 2-4) and, with N > 3 robots, each further robot's place in the formation frame
+    [xk yk zk] (3N values, docs/design.md §5.8), desired q_d; robot positions xi = [xi1 ... xiN]
+    (3N values), desired xi_d; lyapunov: the control law's Lyapunov function value. t: mission
+    time, s."""
 
     schema: ClassVar[str] = "mlcs.FormationState/1"
     t: float
-    q_d: Vec9
-    q: Vec9
-    xi_d: Vec9
-    xi: Vec9
+    q_d: FormationVector
+    q: FormationVector
+    xi_d: FormationVector
+    xi: FormationVector
     lyapunov: float
 
 
 class FormationError(_Msg):
-    """Formation errors (mlcs/formation/error): q_tilde = q_d - q (angles wrapped), rot: the
+    """Formation errors (mlcs/formation/error): q_tilde = q_d - q (3N values, angles wrapped), rot: the
     rotation error angle of R_d^T R, rad; per_vehicle: position error norm of each vehicle, m,
     in the order of `sysids` (when given) or the formation's robot order."""
 
     schema: ClassVar[str] = "mlcs.FormationError/1"
     t: float
-    q_tilde: Vec9
+    q_tilde: FormationVector
     rot: float
     per_vehicle: list[float]
     sysids: list[int] = []

@@ -54,6 +54,7 @@ class FleetView:
         self._alive: set[int] = set()
         self._ever_alive: set[int] = set()
         self._new = 0
+        self._awaited: int | None = None      # the vehicle whose next state wait_update is waiting for
         self._clock: dict[int, list] = {}    # sysid -> [offset, wall of offset, n over]
         self._delay: dict[int, float] = {}    # sysid -> one-way delay of the least-delayed states, vehicle s
         self._restarted: dict[int, str] = {}  # sysid -> what showed it rebooted (never flown again)
@@ -81,7 +82,8 @@ class FleetView:
                 return
             self._state[st.sysid] = Sample(st, self._arrival(st))
             self._new += 1
-            self._lock.notify_all()
+            if self._awaited is None or st.sysid == self._awaited:
+                self._lock.notify_all()          # nobody waits for the others' states: not woken for them
 
     def _arrival(self, st: telemetry.State) -> float:
         """When the state would have arrived with the least delay seen (wall, time.time()).
@@ -122,11 +124,15 @@ class FleetView:
             self._lock.notify_all()
 
     # ----- queries -------------------------------------------------------------------------
-    def wait_update(self, seen: int, timeout: float) -> int:
-        """Block until a state newer than counter `seen` arrives (or timeout); returns the counter."""
+    def wait_update(self, seen: int, timeout: float, sysid: int | None = None) -> int:
+        """Block until a state newer than counter `seen` arrives (or timeout); returns the counter.
+        With `sysid`, only that vehicle's next state (or a change of liveliness) wakes the
+        caller: with nine vehicles the others' 400 states a second would, for nothing."""
         with self._lock:
             if self._new == seen:
+                self._awaited = sysid
                 self._lock.wait(timeout)
+                self._awaited = None
             return self._new
 
     def has_state(self, sysid: int) -> bool:
@@ -188,10 +194,11 @@ class FleetView:
 
     def lost(self) -> list[int]:
         """Vehicles that went silent, whose liveliness token was deleted, or that rebooted."""
-        with self._lock:
+        now, k = time.time(), self.speed_factor
+        with self._lock:           # one look under the lock: the flight asks at every state it waits for
             gone = {i for i in self._ever_alive if i not in self._alive} | set(self._restarted)
-        return sorted(gone | {i for i in self.sysids
-                              if self.has_state(i) and self.age(i) * self.speed_factor > LOST_AFTER_S})
+            gone.update(i for i, s in self._state.items() if (now - s.state.received) * k > LOST_AFTER_S)
+        return sorted(gone)
 
     def close(self) -> None:
         for s in self._subs:

@@ -56,7 +56,10 @@ AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (re-sent 3 times inside)
 AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way one read fails 13 % of the time
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
-SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0}
+SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+                   mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
+                   mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, mav.MAVLINK_MSG_ID_ALTITUDE: 1.0,
+                   mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0}
 
 
 class MavlinkFleet:
@@ -87,6 +90,7 @@ class MavlinkFleet:
         self.force = force
         self.count = count
         self.links: list[VehicleLink] = []
+        self._sysids: list[int] = []            # the links' sysids (each known once its link is open)
         self.view: FleetView | None = None
         self.bridge: TelemetryBridge | None = None
         self.truth_view: TruthView | None = None
@@ -100,7 +104,9 @@ class MavlinkFleet:
 
     @property
     def sysids(self) -> list[int]:
-        return [lk.sysid for lk in self.links]
+        if len(self._sysids) != len(self.links):       # asked at every zenoh sample: kept, not rebuilt
+            self._sysids = [lk.sysid for lk in self.links]
+        return list(self._sysids)
 
     # ----- before take-off ----------------------------------------------------------------------
     def connect(self) -> list[tuple[int, str]]:
@@ -159,8 +165,9 @@ class MavlinkFleet:
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
             self.bridge.attach(link.sysid, link.add_listener, link.round_trip)
-            # The formation needs LOCAL_POSITION_NED and ATTITUDE at full rate, not the rest:
-            # slowing what we never use halves the parsing and logging load (as MAVSDK does).
+            # The formation needs LOCAL_POSITION_NED at full rate, not the rest: slowing what
+            # we never use (or only for a heading) cuts the parsing and logging load by two
+            # thirds (as MAVSDK asks for the rates it uses).
             for msg_id, hz in SLOW_STREAMS_HZ.items():
                 try:
                     link.set_message_interval(msg_id, hz)
@@ -336,7 +343,7 @@ class MavlinkFleet:
             remaining = wall_end - time.monotonic()
             if remaining <= 0 or self.lost():
                 return False
-            seen = self.view.wait_update(seen, min(remaining, (late - now) / self.speed_factor))
+            seen = self.view.wait_update(seen, min(remaining, (late - now) / self.speed_factor), ref)
 
     def wait(self, seconds: float) -> None:
         time.sleep(seconds / self.speed_factor)

@@ -53,6 +53,21 @@ def test_schema_round_trip_and_encodings():
     assert str(zenoh.Encoding.APPLICATION_JSON.with_schema("mlcs.State/1")) == tm.encoding_of(tm.State)
 
 
+@pytest.mark.parametrize("robots", [4, 9, 32])
+def test_formation_payloads_carry_n_robots(robots):
+    """A formation of N robots is 3N values in mlcs/formation/state and /error (a subscriber of a
+    grid-9 flight must decode them); more robots than the planner flies are refused."""
+    from ground_station.planner.trajectory import MAX_ROBOTS
+    assert tm.MAX_FORMATION_ROBOTS == MAX_ROBOTS
+    v = [float(i) for i in range(3 * robots)]
+    for obj in (tm.FormationState(t=1.0, q_d=v, q=v, xi_d=v, xi=v, lyapunov=0.0),
+                tm.FormationError(t=1.0, q_tilde=v, rot=0.0, per_vehicle=[0.0] * robots)):
+        assert tm.decode(*tm.encode(obj)) == obj
+    too_many = tm.encode(tm.FormationError(t=1.0, q_tilde=[0.0] * (3 * MAX_ROBOTS + 3), rot=0.0, per_vehicle=[]))
+    with pytest.raises(tm.SchemaError, match="FormationError"):
+        tm.decode(*too_many)
+
+
 def test_encode_accepts_numpy_values():
     import numpy as np
     sp = tm.SetpointMsg(sysid=1, t=np.float64(2.0), position=list(np.array([1.0, 2.0, 3.0])),

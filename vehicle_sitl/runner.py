@@ -170,8 +170,30 @@ class VehicleProcess:
                 if streams is self.server.mission.route:
                     link.send(msg)
 
+    def _catch_up(self) -> None:
+        """Every physics step whose time has come (at most MAX_CATCHUP_STEPS)."""
+        dt, clock = self.vehicle.rates.physics_dt, self.clock
+        n = 0
+        while n < MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time + dt) >= 0.0:
+            self._step()
+            n += 1
+
+    def _next_wake(self) -> float:
+        """Simulation time of the next step anything outside can see: a stream's next message, a
+        commander update (COMMANDER_EVERY steps), a change the commander has to announce. The
+        steps between are run when it comes, so an idle vehicle wakes 50 times a second, not 200.
+        With a delay line (--link-*) every step: the lines deliver at steps."""
+        v = self.vehicle
+        dt = v.rates.physics_dt
+        if self.impaired or self.commander.changed or self.commander.statustexts:
+            return v.time + dt
+        commander = v.time + (COMMANDER_EVERY - self._steps % COMMANDER_EVERY) * dt
+        return max(v.time + dt, min(commander, *(streams.next_due() for _, streams in self.links)))
+
     def _service(self, timeout: float) -> None:
         ready, _, _ = select.select([link for link, _ in self.links], [], [], max(0.0, timeout))
+        if ready:
+            self._catch_up()            # a message is handled at the simulation time it arrived at
         for link, streams in self.links:
             if link not in ready:
                 continue
@@ -193,18 +215,14 @@ class VehicleProcess:
 
     def run(self, should_stop: Callable[[], bool], max_sim_time: float | None = None) -> None:
         """Run until should_stop() is true (checked at least every few ms of wall time)."""
-        dt = self.vehicle.rates.physics_dt
         clock = self.clock
         while not should_stop():
-            n = 0
-            while n < MAX_CATCHUP_STEPS and clock.lag(self.vehicle.time + dt) >= 0.0:
-                self._step()
-                n += 1
+            self._catch_up()
             if clock.lag(self.vehicle.time) * clock.speed_factor > MAX_BURST_SIM_S:
                 clock.resync(self.vehicle.time)
             if max_sim_time is not None and self.vehicle.time >= max_sim_time:
                 break
-            wait = clock.wall_deadline(self.vehicle.time + dt) - time.monotonic()
+            wait = clock.wall_deadline(self._next_wake()) - time.monotonic()
             self._service(min(wait, 0.05))
 
     def close(self) -> None:

@@ -328,6 +328,7 @@ class StreamSchedule:
             self._defaults[mid] = 1.0 / hz
             self._interval[mid] = 1.0 / hz
             self._due[mid] = 0.0
+        self._next = 0.0                # the earliest due time (due() recomputes it)
 
     def set_interval(self, msg_id: int, interval_us: float) -> bool:
         """SET_MESSAGE_INTERVAL semantics: -1 stops, 0 restores the default, else microseconds."""
@@ -347,10 +348,17 @@ class StreamSchedule:
             interval = max(interval_us * 1e-6, 1.0 / MAX_RATE_HZ)
         self._interval[msg_id] = interval
         self._due.setdefault(msg_id, 0.0)
+        self._next = self.next_due()
         return True
+
+    def next_due(self) -> float:
+        """Simulation time the next message is due at (inf when nothing streams)."""
+        return min(self._due.values(), default=float("inf"))
 
     def due(self, t: float) -> list[mav.MAVLink_message]:
         """Messages whose time has come at simulation time t."""
+        if t + 1e-9 < self._next:
+            return []                   # most physics steps: nothing is due on this link
         out = []
         for mid, when in self._due.items():
             if t + 1e-9 >= when:
@@ -358,4 +366,5 @@ class StreamSchedule:
                 interval = self._interval[mid]
                 nxt = when + interval
                 self._due[mid] = nxt if nxt > t else t + interval
+        self._next = self.next_due()
         return out

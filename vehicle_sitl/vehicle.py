@@ -79,6 +79,7 @@ class SimVehicle:
         v = IDLE_FRACTION * self.params.v0
         self._idle_volts = (v, v, v, v)
         # a steady wind's steps, drawn once (Wind.step would return the mean every time)
+        self._resting = False            # the last steps, disarmed in a steady wind, changed nothing
         self._steady_wind = self.wind.step(self._dt) if self.wind.steady else None
         self._steady_winds = np.tile(self._steady_wind, (self._control_every, 1)) if self.wind.steady else None
         self._steps = 0
@@ -187,22 +188,32 @@ class SimVehicle:
 
     def _run(self, steps: int) -> None:
         dt, fw, obs = self._dt, self._firmware, self.observer
+        drive = self._drive()
+        if self._resting and drive == DISARMED:
+            self._tick(steps)           # at rest, motors off, steady wind: the steps change nothing
+            return
         if self._steady_winds is not None:
             winds, self.wind_now = self._steady_winds[:steps], self._steady_wind
         else:
             drawn = [self.wind.step(dt) for _ in range(steps)]
             winds, self.wind_now = np.array(drawn), drawn[-1]
+        before = tuple(self.state)
         if obs is None:
             nxt, self.on_ground, self.volts, fw.prev_err, fw.primed, _ = run_steps(
-                tuple(self.state), winds, dt, self._rates, self._drive(), self.commands, fw.prev_err, fw.primed,
+                before, winds, dt, self._rates, drive, self.commands, fw.prev_err, fw.primed,
                 fw.constants, self._idle_volts, False, (0.0, 0.0, 0.0), *_NO_OBSERVER)
         else:
             nxt, self.on_ground, self.volts, fw.prev_err, fw.primed, obs.value = run_steps(
-                tuple(self.state), winds, dt, self._rates, self._drive(), self.commands, fw.prev_err, fw.primed,
+                before, winds, dt, self._rates, drive, self.commands, fw.prev_err, fw.primed,
                 fw.constants, self._idle_volts, True, obs.value, *self._observer)
+        # A step that left the state as it was will again, with the same inputs: exactly at rest.
+        self._resting = drive == DISARMED and self._steady_winds is not None and nxt == before
         self.state = State._make(nxt)
+        self._tick(steps)
+
+    def _tick(self, steps: int) -> None:
         for _ in range(steps):
-            self.time += dt
+            self.time += self._dt
         self._steps += steps
 
     def _sensed_step(self) -> None:
