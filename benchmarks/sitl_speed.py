@@ -6,8 +6,11 @@ velocity and acceleration setpoints at 50 Hz of *simulation* time along a circle
 in simulation time is what "unchanged" means: when the machine cannot keep up, the client's
 replies arrive later in simulation time and the vehicles' loops fall behind.
 
-    .venv/bin/python -m benchmarks.sitl_speed [--quick] [--truth off|retry|router]
+    .venv/bin/python -m benchmarks.sitl_speed [--quick] [--counts 1,3] [--speeds ...] [--idle S]
+                                              [--truth off|retry|router]
 
+--idle S: afterwards, each fleet size disarmed at x1 with no client for S seconds: CPU (% of
+one core) and resident memory per vehicle, with the truth publisher off and on.
 --truth: `off` runs the vehicles with --no-truth; `retry` with their truth publisher on and no
 router to reach (it keeps retrying); `router` with a zenoh router in this process receiving
 every truth sample (the rate it received is printed in vehicle-time Hz per vehicle).
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import select
 import socket
 import sys
@@ -45,6 +49,7 @@ def in_process_rate(seconds: float = 20.0) -> tuple[float, float]:
     v = SimVehicle(state=hover_state(z=ALT))
     v.arm(True)
     v.setpoint = Setpoint(position=(1.0, 1.0, 2.5), yaw=0.0)
+    v.step()                                  # loads the compiled physics (physics.py) before timing
     n = int(seconds * v.rates.physics_hz)
     t0 = time.perf_counter()
     for _ in range(n):
@@ -123,6 +128,51 @@ def _truth_rate(seen: Collector, count: int) -> float:
     return min((len(ts) - 1) / max(ts[-1] - ts[0], 1e-9) for ts in per.values())
 
 
+def _tree(pid: int) -> list[int]:
+    """pid and all its descendants (a `--count N` parent starts one process per vehicle)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            todo += [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def _cpu_s(pids: list[int]) -> float:
+    ticks = 0
+    for p in pids:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            ticks += int(fields[11]) + int(fields[12])          # utime + stime
+        except OSError:
+            pass
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mb(pid: int) -> float:
+    text = Path(f"/proc/{pid}/status").read_text()
+    return int(next(ln.split()[1] for ln in text.splitlines() if ln.startswith("VmRSS"))) / 1024
+
+
+def idle(count: int, seconds: float, truth: bool) -> tuple[float, float]:
+    """(CPU % of one core, resident MB) per vehicle of `count` disarmed vehicles at x1 with no
+    client, measured over `seconds` after a 5 s settling (start-up and the compiled physics'
+    loading excluded)."""
+    fleet = Fleet(count=count, speed_factor=1.0, extra=["--zenoh", zenoh_endpoint()] if truth else []).start()
+    try:
+        time.sleep(5.0)
+        vehicles = [p for p in _tree(fleet.proc.pid) if count == 1 or p != fleet.proc.pid]
+        c0, w0 = _cpu_s(vehicles), time.monotonic()
+        time.sleep(seconds)
+        cpu = (_cpu_s(vehicles) - c0) / (time.monotonic() - w0)
+        return 100.0 * cpu / count, sum(_rss_mb(p) for p in vehicles) / count
+    finally:
+        fleet.stop()
+
+
 def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[float, float, float | None]:
     """(achieved real-time factor, worst vehicle's RMS tracking error in m, truth Hz received
     or None) for one run."""
@@ -185,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer speed factors, shorter runs")
     ap.add_argument("--speeds", default=None, help="comma-separated speed factors to run")
     ap.add_argument("--counts", default="1,3", help="comma-separated fleet sizes to run")
+    ap.add_argument("--idle", type=float, default=20.0,
+                    help="seconds to measure idle vehicles' CPU and memory over (0: not measured)")
     ap.add_argument("--truth", choices=("off", "retry", "router"), default="off",
                     help="the vehicles' ground-truth publisher: off, on without a router, on with one")
     a = ap.parse_args(argv)
@@ -208,6 +260,15 @@ def main(argv: list[str] | None = None) -> int:
             base = rms if base is None else base
             got = "—" if hz is None else f"{hz:.1f} Hz"
             print(f"| {count} | {k} | {reached:.2f} | {rms * 1000:.1f} mm | {rms / base:.2f} | {got} |", flush=True)
+    if a.idle > 0:
+        print(f"\nidle at x1 (disarmed, no client), per vehicle over {a.idle:g} s; target <= 3 % of a core\n")
+        print("| vehicles | truth publisher | CPU (% of a core) | resident memory |")
+        print("|---:|---|---:|---:|")
+        for count in (int(n) for n in a.counts.split(",")):
+            for truth in (False, True):
+                print(f"measuring {count} idle mlcs sitl ...", file=sys.stderr, flush=True)
+                cpu, rss = idle(count, a.idle, truth)
+                print(f"| {count} | {'on, no router' if truth else 'off'} | {cpu:.2f} % | {rss:.0f} MB |", flush=True)
     return 0
 
 

@@ -149,20 +149,15 @@ class SimConfig:
                      **({"dryden": DrydenParameters.low_altitude(LEVELS[self.turbulence] * self.wind_mean_m_s,
                                                                  2.0).as_dict()}
                         if self.turbulence != "none" else {})},
-            "drag_kg_s": self.drag_kg_s,
-            "seed": self.seed,
-            "feedforward": self.feedforward,
-            "jacobian": self.jacobian,
-            "vehicle_control_hz": self.vehicle_control_hz,
+            "drag_kg_s": self.drag_kg_s, "seed": self.seed,
+            "feedforward": self.feedforward, "jacobian": self.jacobian,
+            "vehicle_control_hz": self.vehicle_control_hz, "physics_hz": self.physics_hz,
             # what it really runs at: every round(physics/control)-th physics step
             "vehicle_control_hz_actual": round(Rates(self.physics_hz, self.vehicle_control_hz).control_hz_actual, 3),
-            "physics_hz": self.physics_hz,
-            "gains_override": self.gains is not None,
-            "compensation": self.compensation,
+            "gains_override": self.gains is not None, "compensation": self.compensation,
             "vehicle_observer": self.vehicle_observer,
             "sensors": sensor_preset(self.sensors).numbers(),
         }
-
 
 
 def default_pads(mission: Mission, clearance: float) -> np.ndarray:
@@ -251,8 +246,12 @@ class SimFleet:
             for v in self.vehicles:             # nothing passes between them inside a tick
                 v.advance(self._every)
             self._step += self._every
-            self._tick += 1
-            return
+        else:
+            self._steps_through_radio()
+        self._tick += 1
+
+    def _steps_through_radio(self) -> None:
+        """A tick's physics steps one at a time, delivering what the delayed links hold."""
         for _ in range(self._every):
             if not self._uplink.immediate:
                 for _, sent, (i, sp) in self._uplink.arrived(self._step):
@@ -264,7 +263,6 @@ class SimFleet:
             self._step += 1
             if not self._telemetry.line.immediate:
                 self._telemetry.push(tuple(v.estimate for v in self.vehicles), self._step)
-        self._tick += 1
 
     def _auto(self, t: float) -> None:
         for s, (t_loss, t_back) in self._losses.items():
@@ -480,6 +478,9 @@ def build_simulation(mission: Mission, config: SimConfig | None = None,
 
 def run_simulation(flight: Flight, fleet: SimFleet, config: SimConfig) -> SimResult:
     """Fly a built simulation; its performance gets the simulated and wall time it took."""
+    SimVehicle().advance(1)         # the compiled physics and tick load (≈ 0.3 s) before the clock starts
+
+    flight.layer.step(0, flight.layer.xi_d[0])
     wall0 = time.perf_counter()
     outcome = flight.run()
     wall = time.perf_counter() - wall0

@@ -5,6 +5,7 @@ clock and to the prediction."""
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -105,3 +106,36 @@ def test_a_vehicle_whose_clock_goes_back_rebooted_and_is_never_flown_again(view)
         time.sleep(0.01)
     assert fv.lost() == [1] and "restarted" in fv.why_lost(1)
     assert fv.state(1).state.t == newest                        # its new states are never used
+
+
+def test_waiting_for_the_reference_vehicle_is_not_woken_by_the_others():
+    """The flight waits for the reference vehicle's next state: another vehicle's state is
+    counted but does not wake it (nine vehicles' 450 states a second would, for nothing); the
+    reference's own state does, at once."""
+    session, _ = open_router()
+    fv, pubs = FleetView(session, [1, 2]), tm.Publishers(session)
+
+    def publish(sysid: int) -> None:
+        pubs.put(tm.uav_state(sysid), tm.State(sysid=sysid, t=1.0, position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0),
+                                               attitude=(0.0, 0.0, 0.0), local_ned=(0.0, 0.0, -1.0),
+                                               received=time.time()))
+
+    def wait_while(publish_sysid: int, seen: int) -> tuple[int, float]:
+        out: list[float] = []
+        waiter = threading.Thread(target=lambda: out.extend((fv.wait_update(seen, 1.0, 1), time.monotonic())))
+        waiter.start()
+        time.sleep(0.1)
+        t0 = time.monotonic()
+        publish(publish_sysid)
+        waiter.join(3.0)
+        return int(out[0]), out[1] - t0
+
+    try:
+        seen = fv.wait_update(-1, 0.0)
+        counter, woke_after = wait_while(2, seen)
+        assert counter == seen + 1 and woke_after > 0.8           # counted, slept on to the timeout
+        counter, woke_after = wait_while(1, counter)
+        assert counter == seen + 2 and woke_after < 0.3
+    finally:
+        fv.close()
+        session.close()

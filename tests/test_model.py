@@ -384,3 +384,23 @@ def test_wind_has_no_effect_without_drag():
     _, dragged = sim_vehicle(hover_state(*x0, params=pp), sp, 5.0, params=pp,
                              wind=Wind(mean=(3.0, -2.0, 0.5), gust_sigma=2.0, seed=3))
     assert np.abs(dragged[:, 1:4] - calm[:, 1:4]).max() > 0.01
+
+
+def test_a_vehicle_at_rest_disarmed_stays_bit_for_bit_and_flies_when_armed():
+    """Disarmed on the ground with its rotors stopped, a step leaves the state exactly as it was,
+    so SimVehicle skips the arithmetic (docs/design.md §6): time still advances, nothing else
+    moves; disarmed in the air it falls; armed it flies as a vehicle that never rested."""
+    resting, fresh = SimVehicle(hover_state(x=1.0, y=2.0)), SimVehicle(hover_state(x=1.0, y=2.0))
+    for v in (resting, fresh):
+        v.state = v.state._replace(w1=0.0, w2=0.0, w3=0.0, w4=0.0)
+    start = resting.state
+    resting.advance(2002)                    # whole controller periods (7 steps), as `fresh` starts at one
+    assert resting.state == start and resting.time == pytest.approx(10.01)
+    for v in (resting, fresh):
+        v.arm(True)
+        v.setpoint = Setpoint(position=(1.0, 2.0, 1.0), velocity=(0.0, 0.0, 0.0), yaw=0.0)
+        v.advance(1400)
+    assert resting.state == fresh.state and resting.state.z == pytest.approx(1.0, abs=0.05)
+    falling = SimVehicle(hover_state(z=5.0))
+    falling.advance(100)
+    assert falling.state.z < 4.9

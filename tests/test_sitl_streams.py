@@ -84,6 +84,29 @@ def test_identity_streams_and_simulation_time(fleet_factory):
             c.close()
 
 
+def test_an_idle_vehicle_wakes_for_what_it_sends_not_every_physics_step(fleet_factory):
+    """Disarmed at x1 its loop sleeps until the next stream message or commander update is due
+    (50 a second), not every 5 ms physics step (200): what keeps an idle vehicle under 3 % of a
+    core (docs/design.md §6). Its 50 Hz streams still leave at their simulation times (above)."""
+    fleet = fleet_factory(1, extra=["--no-truth"])
+    c = streaming_client(fleet, 0)
+    try:
+        got = collect(c, {"LOCAL_POSITION_NED"}, sim_s=1.0)
+        assert rate_hz(got["LOCAL_POSITION_NED"]) >= 49.0
+        status = f"/proc/{fleet.proc.pid}/task/{fleet.proc.pid}/status"      # the loop's own thread
+
+        def sleeps() -> int:
+            with open(status) as f:
+                return next(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches"))
+
+        s0, w0 = sleeps(), time.monotonic()
+        time.sleep(3.0)
+        per_s = (sleeps() - s0) / (time.monotonic() - w0)
+        assert 40.0 <= per_s < 120.0, per_s
+    finally:
+        c.close()
+
+
 # ----- 2. local frame per vehicle ------------------------------------------------------------
 def _frames(fleet) -> tuple[list, list, list]:
     local, glob, home = [], [], []
