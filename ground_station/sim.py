@@ -39,7 +39,7 @@ from vehicle_sitl.controller import DEFAULT_GAINS, Setpoint
 from vehicle_sitl.model import ArDroneParams, State, vehicle_wind, with_drag
 from vehicle_sitl.turbulence import LEVELS, DrydenParameters
 from vehicle_sitl.sensors import PRESETS, sensor_preset
-from vehicle_sitl.vehicle import Rates, SimVehicle
+from vehicle_sitl.vehicle import Rates, SimVehicle, warm_up
 
 _NO_ACC = (None, None, None)
 ESTIMATE_CONVERGED_M = 10.0    # σ below it: the estimator has its first fixes (it starts knowing nothing)
@@ -478,9 +478,8 @@ def build_simulation(mission: Mission, config: SimConfig | None = None,
 
 def run_simulation(flight: Flight, fleet: SimFleet, config: SimConfig) -> SimResult:
     """Fly a built simulation; its performance gets the simulated and wall time it took."""
-    SimVehicle().advance(1)         # the compiled physics and tick load (≈ 0.3 s) before the clock starts
-
-    flight.layer.step(0, flight.layer.xi_d[0])
+    warm_up()                       # the compiled physics and tick load (≈ 0.3 s) before the clock starts
+    flight.layer.warm_up()
     wall0 = time.perf_counter()
     outcome = flight.run()
     wall = time.perf_counter() - wall0

@@ -58,3 +58,46 @@ def test_compiled_kernels_give_the_interpreted_bits():
     assert np.linalg.norm(moved[-1] - [1.0, 2.0, 1.5]) < 0.2        # it flew to the setpoint
     assert compiled["vehicle"] == interpreted["vehicle"]
     assert compiled["kinematics"] == interpreted["kinematics"]
+
+
+# Every compiled kernel's signatures after the warm-ups mlcs sim, mlcs sitl and mlcs fly run
+# before their clocks, then after flights that take every path (sensed and ideal, observer on
+# and off, wind, the ground station's compensation, jacobian measured and desired, landing, a
+# spare taking a lost vehicle's vertex).
+WARM_PROGRAM = r"""
+import json
+import numba
+from vehicle_sitl import physics
+from vehicle_sitl.vehicle import warm_up
+from ground_station.formation import kernels
+from ground_station.planner.mission import load_mission
+from ground_station.sim import SimConfig, build_simulation
+
+def signatures():
+    return {f"{m.__name__}.{n}": [str(s) for s in f.signatures] for m in (physics, kernels)
+            for n, f in vars(m).items() if isinstance(f, numba.core.dispatcher.Dispatcher)}
+
+configs = [SimConfig(duration_s=3.0, land=True, sensors="rtk", wind_mean_m_s=1.0, wind_gust_m_s=0.3,
+                     drag_kg_s=0.17, compensation="adaptive", jacobian="desired"),
+           SimConfig(duration_s=3.0, vehicle_observer=False, noise_m=0.002, latency_s=0.02),
+           SimConfig(duration_s=55.0, link_losses=((2, 45.0),))]
+names = ("tetrahedron", "circle-yaw", "hexagon-spare")
+flights = [build_simulation(load_mission(name), cfg)[0] for name, cfg in zip(names, configs)]
+warm_up()
+for flight in flights:
+    flight.layer.warm_up()
+warm = signatures()
+for flight in flights:
+    flight.run()
+print(json.dumps({"warm": warm, "flown": signatures()}))
+"""
+
+
+def test_warm_up_compiles_everything_a_flight_calls():
+    """A kernel first compiled mid-flight holds the GIL for seconds (mlcs fly once lost a vehicle
+    to offboard loss that way): after the warm-ups, flying must compile nothing more."""
+    out = subprocess.run([sys.executable, "-c", WARM_PROGRAM], capture_output=True, text=True, timeout=240,
+                         check=True)
+    seen = json.loads(out.stdout)
+    assert seen["warm"]["vehicle_sitl.physics.run_steps"] and seen["warm"]["ground_station.formation.kernels.layer_tick"]
+    assert seen["flown"] == seen["warm"]

@@ -19,6 +19,7 @@ from .params import ParamError
 from .turbulence import LEVELS
 from .runner import VehicleConfig, VehicleProcess, log
 from .sensors import PRESETS
+from .vehicle import warm_up
 
 DEFAULT_HOME = SITL_HOME
 DEFAULT_SPACING_M = 3.0
@@ -172,6 +173,7 @@ def run_fleet(a: argparse.Namespace, argv: list[str]) -> int:
     """Start --count vehicle processes and stop them all on Ctrl-C / SIGTERM."""
     base = [sys.executable, "-m", "vehicle_sitl"]
     rest = _strip_count(argv)
+    warm_up()           # compiled once into numba's cache: the children load it instead of each compiling
     children = [subprocess.Popen(base + rest + ["--instance", str(i)]) for i in range(a.count)]
     stop = {"flag": False}
 

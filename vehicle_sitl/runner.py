@@ -26,7 +26,7 @@ from .params import Params
 from .sensors import sensor_preset
 from .streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetry
 from .truth import TRUTH_EVERY, TruthPublisher
-from .vehicle import Rates, SimVehicle
+from .vehicle import Rates, SimVehicle, warm_up
 
 COMMANDER_EVERY = 4          # physics steps per commander update (50 Hz at 200 Hz physics)
 MAX_CATCHUP_STEPS = 20       # at most this many steps before servicing the sockets again
@@ -80,6 +80,7 @@ class VehicleProcess:
     """Builds the vehicle and its links from a config and runs the loop until told to stop."""
 
     def __init__(self, cfg: VehicleConfig) -> None:
+        warm_up()           # compiled before the clock starts and the links open
         self.cfg = cfg
         params = Params(cfg.sysid)
         if cfg.params_file is not None:

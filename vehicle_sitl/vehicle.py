@@ -15,7 +15,7 @@ from the measured acceleration.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -249,3 +249,21 @@ class SimVehicle:
         for fix in sensors.vertical.step(self.time, truth):
             est.fuse_vertical(fix)
         self._estimate = None
+
+
+def warm_up() -> None:
+    """Compile every kernel a vehicle flies with (or load it from numba's cache) before any clock
+    or link runs. A first compile holds the GIL for seconds: met mid-flight, it stalls the whole
+    process (on a cold cache mlcs fly's setpoints once stopped for 6 s and a vehicle left
+    offboard). Each path runs once: ideal sensors and sensed, with and without the observer,
+    disarmed, idle and flying, in a gusty wind."""
+    setpoint = Setpoint(position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0), acceleration=(0.0, 0.0, 0.0), yaw=0.0)
+    for sensors in ("ideal", "rtk"):
+        for gains in (DEFAULT_GAINS, replace(DEFAULT_GAINS, disturbance_tau_s=0.0)):
+            v = SimVehicle(wind=Wind(mean=(0.5, 0.0, 0.0), gust_sigma=0.2, seed=0), gains=gains,
+                           sensors=PRESETS[sensors])
+            v.advance(v._control_every)
+            v.arm(True)
+            v.advance(v._control_every)
+            v.setpoint = setpoint
+            v.advance(2 * v._control_every)

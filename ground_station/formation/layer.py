@@ -119,3 +119,11 @@ class FormationLayer:
             lyapunov=lyapunov,
             rot_error=rot,
         )
+
+    def warm_up(self) -> None:
+        """Compile the formation kernels (or load them from numba's cache) before a flight's clock
+        starts: a first compile holds the GIL for seconds, and met at the mission's first tick it
+        once stopped mlcs fly's setpoints, keep-alive included, for 6 s."""
+        self.step(0, self.xi_d[0])
+        measure(self.xi_d[0], self.q_d[0])
+        jacobian_inverse(self.q_d[0])
