@@ -1,10 +1,13 @@
 """Simulation cost of the SITL vehicle: in-process steps per second, and the real-time factor
 `mlcs sitl --count N` reaches at each speed factor while a client flies it in offboard.
 
-The client behaves like our ground station: it follows the vehicles' clock, sending position,
-velocity and acceleration setpoints at 50 Hz of *simulation* time along a circle. Tracking
-in simulation time is what "unchanged" means: when the machine cannot keep up, the client's
-replies arrive later in simulation time and the vehicles' loops fall behind.
+The client behaves like our ground station: it asks for the stream rates mlcs fly asks for,
+follows the vehicles' clock (a state's stamp advanced by the scaled wall time since it came, as
+mlcs fly's fleet view does) and sends position, velocity and acceleration setpoints at 50 Hz
+of *simulation* time along a circle. Tracking in simulation time is what "unchanged" means:
+when the machine cannot keep up, the client's replies arrive later in simulation time and the
+vehicles' loops fall behind. A vehicle that left offboard or disarmed (its setpoints came
+more than 1 s of its time apart) shows as tracking "inf".
 
     .venv/bin/python -m benchmarks.sitl_speed [--quick] [--counts 1,3] [--speeds ...] [--idle S]
                                               [--truth off|retry|router]
@@ -34,6 +37,8 @@ from sitl_fleet import Fleet, zenoh_endpoint  # noqa: E402
 from zenoh_helpers import Collector, open_router  # noqa: E402
 
 from bridge import telemetry as tm  # noqa: E402
+from ground_station.fleet_view import MAX_EXTRAPOLATION_S  # noqa: E402
+from ground_station.mavlink_fleet import SLOW_STREAMS_HZ  # noqa: E402
 
 from vehicle_sitl.controller import Setpoint  # noqa: E402
 from vehicle_sitl.model import hover_state  # noqa: E402
@@ -61,7 +66,9 @@ def in_process_rate(seconds: float = 20.0) -> tuple[float, float]:
 class Client:
     """A minimal MAVLink client for one vehicle: raw socket, pymavlink framing."""
 
-    def __init__(self, port: int, sysid: int) -> None:
+    def __init__(self, port: int, sysid: int, speed: float) -> None:
+        self.speed = speed
+        self.rx_at = 0.0                 # monotonic time the newest LOCAL_POSITION_NED arrived
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.setblocking(False)
@@ -89,7 +96,7 @@ class Client:
             for m in self.mav.parse_buffer(data) or []:
                 kind = m.get_type()
                 if kind == "LOCAL_POSITION_NED":
-                    self.t_sim = m.time_boot_ms / 1000.0
+                    self.t_sim, self.rx_at = m.time_boot_ms / 1000.0, time.monotonic()
                     self.pos = (m.x, m.y, m.z)
                 elif kind == "HEARTBEAT":
                     self.custom_mode = m.custom_mode
@@ -108,12 +115,19 @@ class Client:
         return ((RADIUS * c, RADIUS * s, -ALT), (-RADIUS * w * s, RADIUS * w * c, 0.0),
                 (-RADIUS * w * w * c, -RADIUS * w * w * s, 0.0))
 
+    def clock(self) -> float:
+        """The vehicle's time now: its newest state's stamp advanced by the (scaled) wall time since
+        it arrived, at most 0.25 s, as mlcs fly's fleet view keeps it (FleetView.vehicle_time):
+        at x20 the 2 ms a reply takes are 40 ms of the vehicle's time."""
+        return self.t_sim + min(self.speed * (time.monotonic() - self.rx_at), MAX_EXTRAPOLATION_S)
+
     def send_setpoint(self) -> None:
-        """One setpoint per 1/CLIENT_HZ of the vehicle's time (no-op in between)."""
+        """One setpoint per 1/CLIENT_HZ of the vehicle's time (no-op in between), for the
+        vehicle's time now."""
         if self.t_sim < self.next_sp:
             return
         self.next_sp = self.t_sim + 1.0 / CLIENT_HZ
-        (n, e, d), (vn, ve, vd), (an, ae, ad) = self.reference(self.t_sim)
+        (n, e, d), (vn, ve, vd), (an, ae, ad) = self.reference(self.clock())
         self.mav.set_position_target_local_ned_send(0, self.sysid, 1, mav.MAV_FRAME_LOCAL_NED, POS_VEL_ACC,
                                                     n, e, d, vn, ve, vd, an, ae, ad, 0, 0)
 
@@ -186,7 +200,7 @@ def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[f
             seen = Collector()
             router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
     fleet = Fleet(count=count, speed_factor=speed, extra=extra).start()
-    clients = [Client(fleet.api_remote_port(i), i + 1) for i in range(count)]
+    clients = [Client(fleet.api_remote_port(i), i + 1, speed) for i in range(count)]
     try:
         def pump(wall_s: float, each=None) -> None:
             end = time.monotonic() + wall_s
@@ -197,6 +211,9 @@ def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[f
                     if each is not None:
                         each(c)
         pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
+        for c in clients:                             # the stream rates mlcs fly asks for
+            for msg_id, hz in SLOW_STREAMS_HZ.items():
+                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
         for c in clients:
             c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         # Waits scale with the speed factor: an armed vehicle that idles on the ground for
