@@ -59,12 +59,14 @@ class FleetView:
         self._delay: dict[int, float] = {}    # sysid -> one-way delay of the least-delayed states, vehicle s
         self._restarted: dict[int, str] = {}  # sysid -> what showed it rebooted (never flown again)
         self._subs = [
-            session.declare_subscriber("mlcs/uav/*/state", self._on_state),
+            session.declare_subscriber("mlcs/uav/*/state", telemetry.inline(self._on_state)),
             session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
         ]
 
     # ----- zenoh callbacks (zenoh's threads) ----------------------------------------------
     def _on_state(self, sample) -> None:
+        """Inline (telemetry.inline): on the bridge's reader thread as it puts the state, or on
+        zenoh's for another process's; it only decodes and takes the view's lock."""
         try:
             st = telemetry.decode(sample)
         except Exception:  # noqa: BLE001 - a foreign publisher must not stop the flight

@@ -61,12 +61,14 @@ class TruthView:
         self._raw_count = 0
         self.refused = 0                                  # samples of a frame or vehicle not ours
         self._conditions: dict[int, dict] = {}            # sysid -> what that SITL vehicle simulates
-        self._sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, self._on_sample) if session is not None else None
+        self._sub = (session.declare_subscriber(tm.SIM_TRUTH_ALL, tm.inline(self._on_sample))
+                     if session is not None else None)
         self._sub_conditions = (session.declare_subscriber(tm.SIM_CONDITIONS_ALL, self._on_conditions)
                                 if session is not None else None)
 
     def _on_sample(self, sample) -> None:
-        """zenoh's thread, at 50 Hz of vehicle time per vehicle: keep the payload, nothing more."""
+        """zenoh's thread (inline, telemetry.inline), at 50 Hz of vehicle time per vehicle: keep
+        the payload, nothing more."""
         payload, text = sample.payload.to_bytes(), str(sample.encoding)
         if self._tap is not None:
             self._tap(str(sample.key_expr), payload, text)
