@@ -433,17 +433,14 @@ def open_session_with(cfg: zenoh.Config, role: Role, path: str | None = None,
         raise ConfigError(f"cannot open zenoh {role} session ({where}): {detail} -- {hint}") from None
 
 
-# ----- subscribing ------------------------------------------------------------------------------
+# ----- subscribing and publishing ---------------------------------------------------------------
 def inline(callback: Callable[[Any], Any]) -> zenoh.handlers.Callback:
-    """A subscriber callback run on the thread that delivers the sample (zenoh's network thread,
-    or the putting thread for this process's own puts) instead of on a Python thread of its own:
-    that hop is a thread wake and a GIL hand-over for every sample, and a ground station flying
-    nine vehicles hears 450 states and 450 truth samples a second. Only for callbacks that
-    never block: they hold up zenoh's thread. (zenoh-python's `indirect=False`, marked unstable.)"""
+    """A subscriber callback run on the thread delivering the sample (zenoh's, or the putter's),
+    not on a Python thread of its own: that hop costs a wake and a GIL hand-over per sample, 900
+    a second at grid-9. Never for a callback that blocks. (zenoh-python's unstable `indirect`.)"""
     return zenoh.handlers.Callback(callback, indirect=False)
 
 
-# ----- publishing -------------------------------------------------------------------------------
 def qos_for(cls: type[_Msg]) -> dict:
     """declare_publisher keyword arguments of a schema: events BLOCK, telemetry DROP + express."""
     if cls is Event:
