@@ -9,8 +9,8 @@ the connection (pymavlink's udpin writes to every address it has heard, as QGrou
 each vehicle takes only what is addressed to it.
 
 pymavlink's sending is not thread-safe (sequence numbers, signing state), so every send goes
-through the wire's lock. The reader parses frames in batches and hands each to every link on
-the wire, sends our GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start
+through the wire's lock. The reader parses each datagram as it arrives (UDP; streams: in
+batches) and hands each frame to every link on the wire, sends our GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start
 talking to us), a TIMESYNC request per link at 4 Hz (bridge.round_trip: the link's round trip)
 and flushes the tlogs once a second. With a signing key every frame we send is signed and
 unsigned ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
 
 from bridge import signature_check
 from bridge.link_errors import VehicleAddress
@@ -31,7 +32,7 @@ from bridge.round_trip import RoundTrip
 from bridge.tlog import Tlog
 
 HEARTBEAT_PERIOD_S = 1.0           # our GCS heartbeat, wall time (MAVLink: 1 Hz)
-READ_BATCH = 512                   # messages parsed before the reader checks its clock again
+READ_BATCH = 512                   # frames of a stream parsed before the reader checks its clock again
 READER_POLL_S = 0.05               # longest the reader sleeps in select()
 TLOG_FLUSH_S = 1.0
 RADIO_STATUS_ID = 109              # the one message MAVLink signing lets through unsigned
@@ -184,6 +185,7 @@ class _Wire:
 
     def _read_loop(self) -> None:
         conn = self._conn
+        receive = _datagram_receiver(conn) if isinstance(conn, mavutil.mavudp) else _stream_receiver(conn)
         next_hb = next_sync = time.monotonic()
         next_flush = next_hb + TLOG_FLUSH_S
         while not self._stop.is_set():
@@ -203,13 +205,8 @@ class _Wire:
                 for h in holders:
                     if h.tlog is not None:
                         h.tlog.flush()
-            drained = False
             try:
-                for _ in range(READ_BATCH):
-                    m = conn.recv_msg()
-                    if m is None:
-                        drained = True
-                        break
+                for m in receive(min(READER_POLL_S, max(0.0, min(next_hb, next_sync) - time.monotonic()))):
                     for h in self._holders:
                         h.on_message(m)
             except Exception:  # noqa: BLE001 - socket errors, a closed connection
@@ -221,12 +218,65 @@ class _Wire:
             if self.signing_key is not None:
                 for h in holders:
                     h.stats.unsigned_dropped = conn.mav.signing.reject_count
-            if drained:
-                wait = min(READER_POLL_S, max(0.0, min(next_hb, next_sync) - time.monotonic()))
-                try:
-                    conn.select(wait)
-                except Exception:  # noqa: BLE001
-                    self._stop.wait(wait)
+
+
+def _datagram_receiver(conn: Any) -> Callable[[float], Iterable[MAVLinkMessage]]:
+    """receive(wait): the frames of the next datagram on a UDP connection (none if nothing came
+    within `wait` s), parsed by pymavlink's codec (CRC, signing) straight from a blocking read.
+
+    mavfile's recv_msg/select path costs about twice the parse per frame (a select, a second,
+    empty read ending in an exception, its per-system bookkeeping, which nothing here reads);
+    at 9 vehicles x 95 frames/s that was 5 % of a core. What of mavudp.recv the sending side
+    needs is kept: the peers heard (udpin sends to each, as QGroundControl does) and the
+    vehicle's address after a broadcast.
+    """
+    sock, mav = conn.port, conn.mav
+    sock.setblocking(True)
+
+    def receive(wait: float) -> Iterable[MAVLinkMessage]:
+        sock.settimeout(wait)
+        try:
+            data, peer = sock.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except (TimeoutError, BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return ()
+        if conn.udp_server:
+            if peer not in conn.clients:
+                conn.clients.add(peer)
+            conn.clients_last_alive[peer] = time.time()
+        elif conn.broadcast:
+            conn.last_address = peer
+        m = mav.parse_char(data)
+        if m is None:
+            return ()
+        frames = [m]
+        while mav.buf_len() > 0:           # PX4 packs several frames into one datagram
+            m = mav.parse_char(b"")
+            if m is None:
+                break
+            frames.append(m)
+        stamp = time.time()
+        for m in frames:
+            m._timestamp = stamp
+        return frames
+    return receive
+
+
+def _stream_receiver(conn: Any) -> Callable[[float], Iterable[MAVLinkMessage]]:
+    """receive(wait): up to READ_BATCH frames already buffered on a stream (serial, tcp) by
+    mavfile, or, when there are none, a select() of up to `wait` s and nothing."""
+    def receive(wait: float) -> Iterator[MAVLinkMessage]:
+        for _ in range(READ_BATCH):
+            m = conn.recv_msg()
+            if m is None:
+                break
+            yield m
+        else:
+            return
+        try:
+            conn.select(wait)
+        except Exception:  # noqa: BLE001 - a closed port: the next read raises
+            time.sleep(wait)
+    return receive
 
 
 def _allow_unsigned(mav: Any, msg_id: int) -> bool:

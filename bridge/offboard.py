@@ -12,6 +12,7 @@ ground station's ENU fleet frame is `bridge.frames`' job.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -30,14 +31,18 @@ def _check_vec(name: str, v: Any) -> Vec3 | None:
     if v is None:
         return None
     try:
-        vals = tuple(float(c) for c in v)
+        x, y, z = v
+        vals = (float(x), float(y), float(z))
     except (TypeError, ValueError):
-        raise ValueError(f"setpoint {name} must be 3 numbers, got {v!r}") from None
-    if len(vals) != 3:
-        raise ValueError(f"setpoint {name} must be 3 numbers, got {len(vals)}")
-    if not all(math.isfinite(c) for c in vals):
+        try:
+            n = len(v)
+        except TypeError:
+            n = None
+        got = f"{n}" if n is not None and n != 3 else repr(v)
+        raise ValueError(f"setpoint {name} must be 3 numbers, got {got}") from None
+    if not (math.isfinite(vals[0]) and math.isfinite(vals[1]) and math.isfinite(vals[2])):
         raise ValueError(f"setpoint {name} {vals} is not finite")
-    return vals  # type: ignore[return-value]
+    return vals
 
 
 def _check_scalar(name: str, v: Any) -> float | None:
@@ -68,21 +73,28 @@ class NedSetpoint:
     yaw_rate: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("position", "velocity", "acceleration"):
-            object.__setattr__(self, name, _check_vec(name, getattr(self, name)))
-        for name in ("yaw", "yaw_rate"):
-            object.__setattr__(self, name, _check_scalar(name, getattr(self, name)))
+        # 450 setpoints a second at grid-9: checked field by field, no loop over names
+        put = object.__setattr__
+        put(self, "position", _check_vec("position", self.position))
+        put(self, "velocity", _check_vec("velocity", self.velocity))
+        put(self, "acceleration", _check_vec("acceleration", self.acceleration))
+        put(self, "yaw", _check_scalar("yaw", self.yaw))
+        put(self, "yaw_rate", _check_scalar("yaw_rate", self.yaw_rate))
         if self.position is None and self.velocity is None and self.acceleration is None \
                 and self.yaw is None and self.yaw_rate is None:
             raise ValueError("setpoint has no field: PX4 ignores a setpoint with everything masked out")
 
     def type_mask(self) -> int:
         """PX4's SET_POSITION_TARGET_LOCAL_NED type_mask: a field left None is ignored."""
-        def xyz(v: Vec3 | None) -> tuple[bool, bool, bool]:
-            return (v is not None,) * 3  # type: ignore[return-value]
-        return TypeMask(position=xyz(self.position), velocity=xyz(self.velocity),
-                        acceleration=xyz(self.acceleration), yaw=self.yaw is not None,
-                        yaw_rate=self.yaw_rate is not None).encode()
+        return _type_mask(self.position is not None, self.velocity is not None, self.acceleration is not None,
+                          self.yaw is not None, self.yaw_rate is not None)
+
+
+@functools.cache
+def _type_mask(position: bool, velocity: bool, acceleration: bool, yaw: bool, yaw_rate: bool) -> int:
+    """The type_mask of one combination of used fields (32 in all: computed once each)."""
+    return TypeMask(position=(position,) * 3, velocity=(velocity,) * 3, acceleration=(acceleration,) * 3,
+                    yaw=yaw, yaw_rate=yaw_rate).encode()
 
 
 def setpoint_message(sp: NedSetpoint, time_boot_ms: int, target_system: int | None) -> MAVLinkMessage:
