@@ -68,7 +68,7 @@ class Inbox:
     def deliver(self, m: MAVLinkMessage) -> None:
         """Hand `m` to every waiter it satisfies, then to every listener (on the reader thread)."""
         with self._lock:
-            waiters = list(self._waiters)
+            waiters = list(self._waiters) if self._waiters else ()
             listeners = self._listeners
         for w in waiters:
             if w.event.is_set():

@@ -82,6 +82,7 @@ class VehicleLink:
         self._state = threading.Condition()     # the vehicle's heartbeat
         self._heartbeat: MAVLinkMessage | None = None
         self._heartbeat_at: float | None = None  # monotonic
+        self._mode: Mode | None = None          # of that heartbeat: asked for at every tick
         self._latest: dict[str, MAVLinkMessage] = {}
         self._inbox = Inbox(self.stats, self._not_on_reader)
         self._params = ParamProtocol(self._address, self._wire.send, self._inbox)
@@ -111,8 +112,7 @@ class VehicleLink:
     @property
     def mode(self) -> Mode | None:
         """PX4 mode of the last vehicle heartbeat (None before one, or for a mode we do not fly)."""
-        hb = self._heartbeat
-        return None if hb is None else Mode.from_custom_mode(hb.custom_mode)
+        return self._mode
 
     @property
     def armed(self) -> bool:
@@ -244,6 +244,7 @@ class VehicleLink:
             self.round_trip.note(m)
         if is_autopilot_heartbeat(m):
             with self._state:
+                self._mode = Mode.from_custom_mode(m.custom_mode)
                 self._heartbeat = m
                 self._heartbeat_at = time.monotonic()
                 self._state.notify_all()

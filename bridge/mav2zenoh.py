@@ -99,7 +99,7 @@ class _Vehicle:
     t: float = 0.0                       # newest vehicle time seen, s since boot
     home: tuple[float, float, float, tuple[float, float, float]] | None = None
     offset: tuple[float, float, float] | None = None
-    attitude: tuple[float, float, float] | None = None
+    attitude: tuple[float, float, float] | None = None   # ENU, rounded to RADIANS
     token: Any = None
     alive: bool = False
     ever_alive: bool = False
@@ -282,7 +282,7 @@ class TelemetryBridge:
         local = (float(m.x), float(m.y), float(m.z))
         st = tm.State(sysid=v.sysid, t=m.time_boot_ms / 1000.0,
                       position=rounded(FleetFrame.to_fleet_enu(local, v.offset), METRES),
-                      velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=rounded(v.attitude, RADIANS),
+                      velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=v.attitude,
                       local_ned=local, received=wall)
         v.state = st
         if v.clock is not None and v.clock.steady:
@@ -290,8 +290,8 @@ class TelemetryBridge:
         out.append((tm.uav_state(v.sysid), st))
 
     def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
-        if _finite(m.roll, m.pitch, m.yaw):
-            v.attitude = attitude_ned_to_enu(m.roll, m.pitch, m.yaw)
+        if _finite(m.roll, m.pitch, m.yaw):         # rounded once here, not at each of the states it goes into
+            v.attitude = rounded(attitude_ned_to_enu(m.roll, m.pitch, m.yaw), RADIANS)
 
     def _on_home(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
         home = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3, (m.x, m.y, m.z))

@@ -18,6 +18,8 @@ unsigned ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
 
 from __future__ import annotations
 
+import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -185,7 +187,15 @@ class _Wire:
 
     def _read_loop(self) -> None:
         conn = self._conn
-        receive = _datagram_receiver(conn) if isinstance(conn, mavutil.mavudp) else _stream_receiver(conn)
+        if not isinstance(conn, mavutil.mavudp):
+            self._serve(conn, _stream_receiver(conn))
+            return
+        # The reader's own socket object on the connection's socket: its timeout (a poll before
+        # each read) must not also put a poll before each of the senders' writes.
+        with socket.socket(fileno=os.dup(conn.port.fileno())) as sock:
+            self._serve(conn, _datagram_receiver(conn, sock))
+
+    def _serve(self, conn: Any, receive: Callable[[float], Iterable[MAVLinkMessage]]) -> None:
         next_hb = next_sync = time.monotonic()
         next_flush = next_hb + TLOG_FLUSH_S
         while not self._stop.is_set():
@@ -220,8 +230,9 @@ class _Wire:
                     h.stats.unsigned_dropped = conn.mav.signing.reject_count
 
 
-def _datagram_receiver(conn: Any) -> Callable[[float], Iterable[MAVLinkMessage]]:
-    """receive(wait): the frames of the next datagram on a UDP connection (none if nothing came
+def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iterable[MAVLinkMessage]]:
+    """receive(wait): the frames of the next datagram on a UDP connection, read from `sock` (a
+    second socket object on its socket, used by the reader alone; none if nothing came
     within `wait` s), parsed by pymavlink's codec (CRC, signing) straight from a blocking read.
 
     mavfile's recv_msg/select path costs about twice the parse per frame (a select, a second,
@@ -230,8 +241,7 @@ def _datagram_receiver(conn: Any) -> Callable[[float], Iterable[MAVLinkMessage]]
     needs is kept: the peers heard (udpin sends to each, as QGroundControl does) and the
     vehicle's address after a broadcast.
     """
-    sock, mav = conn.port, conn.mav
-    sock.setblocking(True)
+    mav = conn.mav
 
     def receive(wait: float) -> Iterable[MAVLinkMessage]:
         sock.settimeout(wait)

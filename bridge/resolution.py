@@ -18,4 +18,6 @@ RAD_PER_S_MOTOR = 3  # rotor speeds, 1 mrad/s
 
 def rounded(values: Iterable[float], digits: int) -> tuple[float, ...]:
     """Each value rounded to `digits` decimals (NaN and inf stay as they are)."""
-    return tuple(round(float(v), digits) for v in values)
+    if hasattr(values, "tolist"):       # a numpy array: Python floats round faster than numpy's
+        values = values.tolist()
+    return tuple([round(float(v), digits) for v in values])

@@ -177,16 +177,20 @@ class FormationView:
         self._trail: deque[tuple[float, ...]] = deque()
         self._path_ns: int | None = None
         self._sysids: list[int] = []                # formation order, as FormationError names it
+        self._kinds: dict[str, str] = {}            # key -> "newest", "each" or "ignored" (_VIEWED's answer)
 
     # ----- what comes in --------------------------------------------------------------------------
     def offer(self, key: str, payload: bytes, encoding: str, ns: int) -> None:
         """A sample of ours as it came on zenoh. Of states, health and formation states only the
         newest of each key is drawn, so they are decoded when the scene is (at 10 Hz, not at
         every sample); errors and events are decoded now. Keys the view does not read are ignored."""
-        m = _VIEWED.match(key)
-        if m is None:
+        kind = self._kinds.get(key)
+        if kind is None:
+            m = _VIEWED.match(key)
+            kind = self._kinds[key] = "ignored" if m is None else "newest" if m.group("newest") else "each"
+        if kind == "ignored":
             return
-        if m.group("newest"):
+        if kind == "newest":
             with self._lock:
                 self._newest[key] = (payload, encoding, ns)
         else:

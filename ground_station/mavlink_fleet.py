@@ -56,7 +56,8 @@ AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (re-sent 3 times inside)
 AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way one read fails 13 % of the time
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
-SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 5.0, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0,      # read by nothing here
+                   mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
                    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
                    mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, mav.MAVLINK_MSG_ID_ALTITUDE: 1.0,
                    mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0}

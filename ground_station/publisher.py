@@ -67,7 +67,7 @@ def setpoint_messages(t: float, sysids: Sequence[int], targets: Sequence[Target]
 
 def tick_messages(tick: MissionTick) -> list[tuple[str, telemetry.FormationState | telemetry.FormationError]]:
     cmd, xi = tick.command, tick.xi
-    per = [float(np.linalg.norm(cmd.xi_d[3 * i:3 * i + 3] - xi[3 * i:3 * i + 3])) for i in range(len(xi) // 3)]
+    per = np.sqrt(np.square(cmd.xi_d - xi).reshape(-1, 3).sum(axis=1)).tolist()   # each vehicle's distance
     return [(telemetry.FORMATION_STATE, telemetry.FormationState(
         t=tick.t, q_d=tick.q_d.tolist(), q=tick.q.tolist(), xi_d=cmd.xi_d.tolist(), xi=xi.tolist(),
         lyapunov=float(cmd.lyapunov))),
