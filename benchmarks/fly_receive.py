@@ -1,0 +1,90 @@
+"""What receiving N vehicles costs `mlcs fly`, without flying: the steadiest part of its CPU.
+
+    .venv/bin/python -m benchmarks.fly_receive [--counts 3,9] [--seconds 20] [--repeats 1]
+
+`mlcs sitl --count N` (disarmed, truth on) and, in this process, what `mlcs fly` connects with
+(`MavlinkFleet.connect`: one link and reader per vehicle, the bridge onto zenoh, the fleet and
+truth views, mlcs fly's stream rates). Then for `--seconds` it only receives: this process's
+CPU (% of one core) and per vehicle, its link readers' share (per-thread CPU), the frames a
+second each vehicle's link parsed, and the CPU per frame. A flight adds the main thread's
+tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves with the host's
+load by ±5 points run to run; this part moves less, so side by side it shows what a change
+to the receive path is worth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+
+from bridge import telemetry  # noqa: E402
+from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
+
+SETTLE_S = 3.0     # after connecting: the stream-rate changes and the first health have settled
+
+
+def _thread_cpu_s() -> dict[int, float]:
+    """CPU seconds (user + system) of each thread of this process, by native id."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            stat = Path(f"/proc/self/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def measure(n: int, seconds: float) -> tuple[float, float, float, float]:
+    """(CPU %, readers' CPU %, frames/s per vehicle, µs per frame) receiving n idle vehicles."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
+    session = telemetry.open_session("router", None, endpoint)
+    mf = MavlinkFleet(session, [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(n)],
+                      Path(tempfile.mkdtemp(prefix="fly-receive-")), 50.0, count=n)
+    try:
+        mf.connect()
+        time.sleep(SETTLE_S)
+        readers = {t.native_id for t in threading.enumerate() if t.name.startswith("mavlink-reader")}
+        a, c0, t0 = _thread_cpu_s(), time.process_time(), time.monotonic()
+        rx0 = sum(lk.stats.rx_messages for lk in mf.links)
+        time.sleep(seconds)
+        b, cpu, wall = _thread_cpu_s(), time.process_time() - c0, time.monotonic() - t0
+        frames = sum(lk.stats.rx_messages for lk in mf.links) - rx0
+    finally:
+        mf.close()
+        session.close()
+        fleet.stop()
+    reader_cpu = sum(b[t] - a.get(t, 0.0) for t in readers if t in b)
+    return 100 * cpu / wall, 100 * reader_cpu / wall, frames / wall / n, 1e6 * cpu / max(frames, 1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--counts", default="3,9", help="fleet sizes, comma-separated")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds of receiving measured (default 20)")
+    p.add_argument("--repeats", type=int, default=1, help="measurements per size")
+    a = p.parse_args(argv)
+    print("| N | run | CPU (% of a core) | per vehicle | readers | frames/s per vehicle | µs CPU per frame |")
+    print("|---|---|---|---|---|---|---|")
+    for n in (int(c) for c in a.counts.split(",")):
+        for k in range(a.repeats):
+            cpu, readers, rate, per_frame = measure(n, a.seconds)
+            print(f"| {n} | {k + 1} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {rate:.1f} | {per_frame:.0f} |",
+                  flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
