@@ -14,10 +14,12 @@ SPEED ?= 5
 demo: .venv/stamp
 	$(PY) -m ground_station.demo --speed-factor $(SPEED)
 
-# The fast tests on both cores (pytest-xdist), then the real-process tests one at a time: their
-# vehicles keep real time, and two tests' fleets sharing two cores would slow each other down.
+# The fast tests on both cores (pytest-xdist), the real-process tests two at a time, then the
+# `serial` ones alone: their fleets fly against time or accuracy bounds, and two fleets sharing
+# two cores would slow each other down.
 test: test-fast
-	$(PY) -m pytest -q -m "sitl and not slow and not px4"
+	$(PY) -m pytest -q -m "sitl and not serial and not slow and not px4" -n 2
+	$(PY) -m pytest -q -m "sitl and serial and not slow and not px4"
 
 test-fast: .venv/stamp
 	$(PY) -m pytest -q -m "not sitl and not px4" -n 2

@@ -97,6 +97,7 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
     return out
 
 
+@pytest.mark.serial
 @pytest.mark.timeout(240)
 def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     """A shortened circle-yaw: exit 0, errors within the paper's bounds measured on the SITL
@@ -260,6 +261,7 @@ def test_vehicle_that_never_connects_aborts_before_arming(fleet3, tmp_path):
     assert "never connected" in report["ended"]
 
 
+@pytest.mark.serial
 @pytest.mark.timeout(180)
 def test_vehicle_killed_mid_flight_others_land(fleet3, tmp_path):
     proc = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw"), stdout=subprocess.PIPE,

@@ -89,6 +89,7 @@ def check_flight(r: subprocess.CompletedProcess, fleet, tmp_path: Path, mission:
     return report
 
 
+@pytest.mark.serial
 @pytest.mark.sitl
 @pytest.mark.timeout(240)
 def test_tetrahedron_flies_over_mavlink_within_10_mm(fleet_factory, tmp_path):

@@ -90,6 +90,7 @@ def _speed(c: MavClient, wall_s: float) -> float:
     return (b.time_boot_ms - a.time_boot_ms) / 1000.0 / (w1 - w0)
 
 
+@pytest.mark.serial
 @pytest.mark.timeout(90)
 def test_truth_never_slows_the_vehicle(fleet_factory):
     """At x10: without a router (the publisher retrying in the background) and then with one
