@@ -1,0 +1,66 @@
+"""The link reader over UDP, against a vehicle that is a plain socket: what arrives in one datagram."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from bridge.link import VehicleLink
+from sitl_fleet import free_udp_port, mav
+
+HOST = "127.0.0.1"
+
+
+def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer():
+    """PX4 packs several frames into one UDP datagram; the reader parses each datagram itself
+    (not through mavfile), so every frame of it, a corrupt stretch counted as bad, and our
+    heartbeat still reaching the vehicle that spoke first (udpin)."""
+    port = free_udp_port()
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind((HOST, 0))
+    vehicle.settimeout(0.2)
+    enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    heartbeat = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                              mav.MAV_STATE_STANDBY, 3).pack(enc)
+    stop = threading.Event()
+
+    def announce() -> None:                  # bounded: at most 15 heartbeats over 3 s
+        for _ in range(15):
+            if stop.wait(0.2):
+                return
+            vehicle.sendto(heartbeat, (HOST, port))
+    threading.Thread(target=announce, daemon=True).start()
+    link = VehicleLink(f"udpin://{HOST}:{port}")
+    seen: list[str] = []
+    try:
+        link.open(timeout=3.0)
+        stop.set()
+        link.add_listener(lambda m: seen.append(m.get_type()))
+        packed = (mav.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(enc)
+                  + mav.MAVLink_attitude_message(1000, 0.01, 0.02, 0.5, 0.0, 0.0, 0.0).pack(enc)
+                  + b"\x00\x01\x02"
+                  + mav.MAVLink_system_time_message(0, 1000).pack(enc))
+        vehicle.sendto(packed, (HOST, port))
+        deadline = time.monotonic() + 2.0
+        while "SYSTEM_TIME" not in seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [k for k in seen if k != "HEARTBEAT"] == ["LOCAL_POSITION_NED", "ATTITUDE", "SYSTEM_TIME"]
+        assert link.latest("LOCAL_POSITION_NED").x == 1.0 and link.latest("ATTITUDE").yaw == pytest.approx(0.5)
+        assert link.stats.rx_bad == 1          # the three stray bytes, and nothing lost after them
+        got = []
+        deadline = time.monotonic() + 2.5      # our GCS heartbeat goes out at 1 Hz
+        while time.monotonic() < deadline and not got:
+            try:
+                data = vehicle.recv(1024)
+            except TimeoutError:
+                continue
+            got = [m for m in (mav.MAVLink(None).parse_buffer(data) or [])
+                   if m.get_type() == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS]
+        assert got, "our heartbeat never reached the vehicle that spoke to the udpin port"
+    finally:
+        stop.set()
+        link.close()
+        vehicle.close()
