@@ -10,9 +10,9 @@ each vehicle takes only what is addressed to it.
 
 pymavlink's sending is not thread-safe (sequence numbers, signing state), so every send goes
 through the wire's lock. The reader parses each datagram as it arrives (UDP; streams: in
-batches) and hands each frame to every link on the wire, sends our GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start
-talking to us), a TIMESYNC request per link at 4 Hz (bridge.round_trip: the link's round trip)
-and flushes the tlogs once a second. With a signing key every frame we send is signed and
+batches) and hands each frame to every link on the wire, sends our GCS heartbeat at 1 Hz
+(over udpout/tcp it is what makes the vehicle start talking to us), a TIMESYNC request per
+link at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlogs once a second. With a signing key every frame we send is signed and
 unsigned ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
 """
 
@@ -35,7 +35,7 @@ from bridge.tlog import Tlog
 
 HEARTBEAT_PERIOD_S = 1.0           # our GCS heartbeat, wall time (MAVLink: 1 Hz)
 READ_BATCH = 512                   # frames of a stream parsed before the reader checks its clock again
-READER_POLL_S = 0.05               # longest the reader sleeps in select()
+READER_POLL_S = 0.05               # longest the reader waits for a frame (a read, or select() on a stream)
 TLOG_FLUSH_S = 1.0
 RADIO_STATUS_ID = 109              # the one message MAVLink signing lets through unsigned
 
@@ -233,7 +233,8 @@ class _Wire:
 def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iterable[MAVLinkMessage]]:
     """receive(wait): the frames of the next datagram on a UDP connection, read from `sock` (a
     second socket object on its socket, used by the reader alone; none if nothing came
-    within `wait` s), parsed by pymavlink's codec (CRC, signing) straight from a blocking read.
+    within `wait` s), parsed by pymavlink's codec (CRC, signing, every frame of a packed
+    datagram) straight from a blocking read.
 
     mavfile's recv_msg/select path costs about twice the parse per frame (a select, a second,
     empty read ending in an exception, its per-system bookkeeping, which nothing here reads);
@@ -250,20 +251,11 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
         except (TimeoutError, BlockingIOError, InterruptedError, ConnectionRefusedError):
             return ()
         if conn.udp_server:
-            if peer not in conn.clients:
-                conn.clients.add(peer)
+            conn.clients.add(peer)
             conn.clients_last_alive[peer] = time.time()
         elif conn.broadcast:
             conn.last_address = peer
-        m = mav.parse_char(data)
-        if m is None:
-            return ()
-        frames = [m]
-        while mav.buf_len() > 0:           # PX4 packs several frames into one datagram
-            m = mav.parse_char(b"")
-            if m is None:
-                break
-            frames.append(m)
+        frames = mav.parse_buffer(data) or ()      # PX4 packs several frames into one datagram
         stamp = time.time()
         for m in frames:
             m._timestamp = stamp

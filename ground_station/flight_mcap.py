@@ -49,20 +49,18 @@ class JsonChannels:
     def __init__(self, context: foxglove.Context) -> None:
         self._ctx = context
         self._channels: dict[str, foxglove.Channel] = {}
-        self._log: dict[str, Callable[[bytes, int], None]] = {}
 
     def log(self, key: str, cls: type | None, payload: bytes, log_time_ns: int) -> None:
         """A payload on `key`; cls None: a schemaless JSON channel (not one of our schemas)."""
-        log = self._log.get(key)
-        if log is None:
+        ch = self._channels.get(key)
+        if ch is None:
             schema = None if cls is None else foxglove.Schema(
                 name=cls.schema, encoding="jsonschema", data=msgspec.json.encode(msgspec.json.schema(cls)))
             ch = foxglove.Channel(key, schema=schema, message_encoding="json", context=self._ctx)
             self._channels[key] = ch
-            # The payload is JSON bytes already: the channel's own log() would check its
-            # encoding and type at every one of ~2000 samples a second (grid-9).
-            log = self._log[key] = ch.base.log
-        log(payload, log_time_ns)
+        # The payload is JSON bytes already: the channel's own log() would check its encoding
+        # and type at every one of ~2000 samples a second (grid-9).
+        ch.base.log(payload, log_time_ns)
 
 
 class FlightMcap(FlightObserver):
