@@ -15,7 +15,6 @@ to the receive path is worth.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import threading
@@ -26,24 +25,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
+from benchmarks.sitl_speed import cpu_seconds  # noqa: E402
 from bridge import telemetry  # noqa: E402
 from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
 
 SETTLE_S = 3.0     # after connecting: the stream-rate changes and the first health have settled
-
-
-def _thread_cpu_s() -> dict[int, float]:
-    """CPU seconds (user + system) of each thread of this process, by native id."""
-    tick = os.sysconf("SC_CLK_TCK")
-    out = {}
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            stat = Path(f"/proc/self/task/{tid}/stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
-    return out
 
 
 def measure(n: int, seconds: float) -> tuple[float, float, float, float]:
@@ -51,22 +37,22 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float]:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
     session = telemetry.open_session("router", None, endpoint)
-    mf = MavlinkFleet(session, [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(n)],
-                      Path(tempfile.mkdtemp(prefix="fly-receive-")), 50.0, count=n)
-    try:
-        mf.connect()
-        time.sleep(SETTLE_S)
-        readers = {t.native_id for t in threading.enumerate() if t.name.startswith("mavlink-reader")}
-        a, c0, t0 = _thread_cpu_s(), time.process_time(), time.monotonic()
-        rx0 = sum(lk.stats.rx_messages for lk in mf.links)
-        time.sleep(seconds)
-        b, cpu, wall = _thread_cpu_s(), time.process_time() - c0, time.monotonic() - t0
-        frames = sum(lk.stats.rx_messages for lk in mf.links) - rx0
-    finally:
-        mf.close()
-        session.close()
-        fleet.stop()
-    reader_cpu = sum(b[t] - a.get(t, 0.0) for t in readers if t in b)
+    with tempfile.TemporaryDirectory(prefix="fly-receive-") as tlogs:
+        mf = MavlinkFleet(session, [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(n)],
+                          Path(tlogs), 50.0, count=n)
+        try:
+            mf.connect()
+            time.sleep(SETTLE_S)
+            readers = [t.native_id for t in threading.enumerate() if t.name.startswith("mavlink-reader")]
+            r0, c0, t0 = cpu_seconds(readers, "self"), time.process_time(), time.monotonic()
+            rx0 = sum(lk.stats.rx_messages for lk in mf.links)
+            time.sleep(seconds)
+            reader_cpu, cpu, wall = cpu_seconds(readers, "self") - r0, time.process_time() - c0, time.monotonic() - t0
+            frames = sum(lk.stats.rx_messages for lk in mf.links) - rx0
+        finally:
+            mf.close()
+            session.close()
+            fleet.stop()
     return 100 * cpu / wall, 100 * reader_cpu / wall, frames / wall / n, 1e6 * cpu / max(frames, 1)
 
 

@@ -155,11 +155,14 @@ def _tree(pid: int) -> list[int]:
     return out
 
 
-def _cpu_s(pids: list[int]) -> float:
+def cpu_seconds(pids: list[int], process: int | str | None = None) -> float:
+    """CPU seconds (user + system) these processes have used; with `process` (a pid or "self"),
+    these threads of it (native ids)."""
+    base = "/proc" if process is None else f"/proc/{process}/task"
     ticks = 0
     for p in pids:
         try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            fields = Path(f"{base}/{p}/stat").read_text().rsplit(")", 1)[1].split()
             ticks += int(fields[11]) + int(fields[12])          # utime + stime
         except OSError:
             pass
@@ -179,9 +182,9 @@ def idle(count: int, seconds: float, truth: bool) -> tuple[float, float]:
     try:
         time.sleep(5.0)
         vehicles = [p for p in _tree(fleet.proc.pid) if count == 1 or p != fleet.proc.pid]
-        c0, w0 = _cpu_s(vehicles), time.monotonic()
+        c0, w0 = cpu_seconds(vehicles), time.monotonic()
         time.sleep(seconds)
-        cpu = (_cpu_s(vehicles) - c0) / (time.monotonic() - w0)
+        cpu = (cpu_seconds(vehicles) - c0) / (time.monotonic() - w0)
         return 100.0 * cpu / count, sum(_rss_mb(p) for p in vehicles) / count
     finally:
         fleet.stop()
