@@ -64,3 +64,23 @@ def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer(
         stop.set()
         link.close()
         vehicle.close()
+
+
+def test_frames_are_checked_with_the_compiled_crc_and_it_agrees_with_mavlinks():
+    """Every frame we and the SITL vehicles parse or pack is CRC'd; pymavlink takes fastcrc's
+    compiled CRC-16/MCRF4XX when it is installed (5x faster frames, docs/design.md §8) and
+    falls back, silently, to a Python loop — so its presence is checked, and its answers
+    against that loop's."""
+    import random
+
+    from bridge.mavlink2 import mavlink
+    from pymavlink.dialects.v20 import common
+
+    assert mavlink.x25crc is mavlink._x25crc_fast and common.x25crc is common._x25crc_fast
+    rng = random.Random(11)
+    for n in (0, 1, 9, 40, 255, 280):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        fast, slow = mavlink.x25crc(data), mavlink._x25crc_slow(data)
+        fast.accumulate(b"\x59")               # a message's CRC_EXTRA goes in after its bytes
+        slow.accumulate(b"\x59")
+        assert fast.crc == slow.crc
