@@ -17,6 +17,10 @@ that instant, found through the wall-clock stamps of the samples — the vehicle
 apart (separate processes, each slowing down on its own when the machine is busy), so one
 offset fixed at the start would drift. Between two samples the position is the cubic Hermite
 curve through both positions and velocities (exact for cubic motion).
+
+The samples wait in zenoh's own ring buffer and a thread of ours takes them 50 times a
+second, a few at a time: a Python callback on zenoh's network thread would take the GIL from the link readers
+for every sample, 450 a second at grid-9 (docs/design.md §8).
 """
 
 from __future__ import annotations
@@ -28,12 +32,15 @@ import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import zenoh
 
 from bridge import telemetry as tm
 from bridge.frames import FleetFrame
 
 MAX_SAMPLES = 200_000         # per vehicle: over an hour of vehicle time at 50 Hz
 _HEADER = struct.Struct("<IH")   # a kept payload's length, then its encoding's
+RING_PER_VEHICLE = 1000       # samples zenoh holds per vehicle between drains: 20 s at x1
+DRAIN_WALL_S = 0.02           # how often a thread empties it: a sample waits no longer than a tick
 MAX_GAP_S = 0.25              # vehicle s: samples further apart do not bracket a time (DROP lost many)
 ORIGIN_TOLERANCE_M = 1.0      # HOME_POSITION rounds the origin to ~1 cm; another vehicle is metres away
 Vec3 = tuple[float, float, float]
@@ -54,6 +61,7 @@ class TruthView:
         self._frame = frame
         self._origin_offset = origin_offset
         self._lock = threading.Lock()
+        self._draining = threading.Lock()
         self._rows: dict[int, list[tuple[float, ...]]] = {s: [] for s in self.sysids}   # t, wall, p, v
         # Payloads not decoded yet, length-prefixed in an anonymous temporary file: 150 a second
         # at x1 would grow a half-hour flight's ground station by ~150 MB (benchmarks/soak.py).
@@ -61,14 +69,40 @@ class TruthView:
         self._raw_count = 0
         self.refused = 0                                  # samples of a frame or vehicle not ours
         self._conditions: dict[int, dict] = {}            # sysid -> what that SITL vehicle simulates
-        self._sub = (session.declare_subscriber(tm.SIM_TRUTH_ALL, tm.inline(self._on_sample))
+        self._capacity = RING_PER_VEHICLE * max(1, len(self.sysids))
+        self._sub = (session.declare_subscriber(tm.SIM_TRUTH_ALL,
+                                                zenoh.handlers.RingChannel(self._capacity))
                      if session is not None else None)
+        self._stop = threading.Event()
+        self._drainer = None
+        if self._sub is not None:
+            self._drainer = threading.Thread(target=self._drain_every, name="truth-drain", daemon=True)
+            self._drainer.start()
         self._sub_conditions = (session.declare_subscriber(tm.SIM_CONDITIONS_ALL, self._on_conditions)
                                 if session is not None else None)
 
+    def _drain_every(self) -> None:
+        while not self._stop.wait(DRAIN_WALL_S):
+            self._drain()
+
+    def _drain(self) -> None:
+        """Take what zenoh's ring holds now (bounded: at most its capacity), payloads only; one
+        drain at a time, so the payloads stay in their order of arrival."""
+        with self._draining:
+            self._take(self._sub)
+
+    def _take(self, sub) -> None:
+        for _ in range(self._capacity):
+            try:
+                sample = sub.try_recv()
+            except Exception:  # noqa: BLE001 - undeclared at shutdown
+                return
+            if sample is None:
+                return
+            self._on_sample(sample)
+
     def _on_sample(self, sample) -> None:
-        """zenoh's thread (inline, telemetry.inline), at 50 Hz of vehicle time per vehicle: keep
-        the payload, nothing more."""
+        """One sample from the ring (50 Hz of vehicle time per vehicle): keep the payload, nothing more."""
         payload, text = sample.payload.to_bytes(), str(sample.encoding)
         if self._tap is not None:
             self._tap(str(sample.key_expr), payload, text)
@@ -96,7 +130,9 @@ class TruthView:
             return dict(self._conditions)
 
     def _decode(self) -> None:
-        """Decode the payloads kept so far, in their order of arrival."""
+        """Decode the payloads kept so far, in their order of arrival (the ring's too)."""
+        if self._sub is not None:
+            self._drain()
         with self._lock:
             if self._raw.closed:
                 return
@@ -164,6 +200,9 @@ class TruthView:
         return pos, times
 
     def close(self) -> None:
+        self._stop.set()
+        if self._drainer is not None:
+            self._drainer.join(1.0)
         for sub in (self._sub, self._sub_conditions):
             if sub is not None:
                 try:
