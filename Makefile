@@ -38,7 +38,12 @@ test-px4: .venv/stamp
 bench: .venv/stamp
 	$(PY) -m benchmarks.sitl_speed
 	$(PY) -m benchmarks.sim_speed
+	$(PY) -m benchmarks.sim_scaling
 	$(PY) -m benchmarks.fly_latency
+	$(PY) -m benchmarks.fly_scaling
+	$(PY) -m benchmarks.fly_receive
+	$(PY) -m benchmarks.fly_tick
+	$(PY) -m benchmarks.mavlink_codec
 	$(PY) -m benchmarks.conditions
 	$(PY) -m benchmarks.fly_vs_sim
 	$(PY) -m benchmarks.lossy_links

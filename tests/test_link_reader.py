@@ -68,7 +68,7 @@ def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer(
 
 def test_frames_are_checked_with_the_compiled_crc_and_it_agrees_with_mavlinks():
     """Every frame we and the SITL vehicles parse or pack is CRC'd; pymavlink takes fastcrc's
-    compiled CRC-16/MCRF4XX when it is installed (5x faster frames, docs/design.md §8) and
+    compiled CRC-16/MCRF4XX when it is installed (2-4x cheaper frames, docs/design.md §8) and
     falls back, silently, to a Python loop — so its presence is checked, and its answers
     against that loop's."""
     import random
