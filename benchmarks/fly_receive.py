@@ -5,8 +5,9 @@
 `mlcs sitl --count N` (disarmed, truth on) and, in this process, what `mlcs fly` connects with
 (`MavlinkFleet.connect`: one link and reader per vehicle, the bridge onto zenoh, the fleet and
 truth views, mlcs fly's stream rates). Then for `--seconds` it only receives: this process's
-CPU (% of one core) and per vehicle, its link readers' share (per-thread CPU), the frames a
-second each vehicle's link parsed, and the CPU per frame. A flight adds the main thread's
+CPU (% of one core) and per vehicle, its link readers' share and zenoh's threads' (per-thread
+CPU: the truth arrives on zenoh's), the frames a second each vehicle's link parsed, and the
+CPU per frame. A flight adds the main thread's
 tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves with the host's
 load by ±5 points run to run; this part moves less, so side by side it shows what a change
 to the receive path is worth.
@@ -15,6 +16,7 @@ to the receive path is worth.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import threading
@@ -30,10 +32,25 @@ from bridge import telemetry  # noqa: E402
 from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
 
 SETTLE_S = 3.0     # after connecting: the stream-rate changes and the first health have settled
+ZENOH_THREADS = ("rx-", "tx-", "acc-", "net-", "app-")   # the names zenoh's runtime gives its threads
 
 
-def measure(n: int, seconds: float) -> tuple[float, float, float, float]:
-    """(CPU %, readers' CPU %, frames/s per vehicle, µs per frame) receiving n idle vehicles."""
+def _zenoh_threads() -> list[int]:
+    """This process's zenoh runtime threads (native ids), by their names in /proc."""
+    out = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            name = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+        except OSError:
+            continue
+        if name.startswith(ZENOH_THREADS):
+            out.append(int(tid))
+    return out
+
+
+def measure(n: int, seconds: float) -> tuple[float, float, float, float, float]:
+    """(CPU %, readers' CPU %, zenoh threads' CPU %, frames/s per vehicle, µs per frame)
+    receiving n idle vehicles."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
     session = telemetry.open_session("router", None, endpoint)
@@ -44,16 +61,20 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float]:
             mf.connect()
             time.sleep(SETTLE_S)
             readers = [t.native_id for t in threading.enumerate() if t.name.startswith("mavlink-reader")]
-            r0, c0, t0 = cpu_seconds(readers, "self"), time.process_time(), time.monotonic()
+            zenoh = _zenoh_threads()
+            r0, z0 = cpu_seconds(readers, "self"), cpu_seconds(zenoh, "self")
+            c0, t0 = time.process_time(), time.monotonic()
             rx0 = sum(lk.stats.rx_messages for lk in mf.links)
             time.sleep(seconds)
-            reader_cpu, cpu, wall = cpu_seconds(readers, "self") - r0, time.process_time() - c0, time.monotonic() - t0
+            reader_cpu, zenoh_cpu = cpu_seconds(readers, "self") - r0, cpu_seconds(zenoh, "self") - z0
+            cpu, wall = time.process_time() - c0, time.monotonic() - t0
             frames = sum(lk.stats.rx_messages for lk in mf.links) - rx0
         finally:
             mf.close()
             session.close()
             fleet.stop()
-    return 100 * cpu / wall, 100 * reader_cpu / wall, frames / wall / n, 1e6 * cpu / max(frames, 1)
+    return (100 * cpu / wall, 100 * reader_cpu / wall, 100 * zenoh_cpu / wall, frames / wall / n,
+            1e6 * cpu / max(frames, 1))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,13 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of receiving measured (default 20)")
     p.add_argument("--repeats", type=int, default=1, help="measurements per size")
     a = p.parse_args(argv)
-    print("| N | run | CPU (% of a core) | per vehicle | readers | frames/s per vehicle | µs CPU per frame |")
-    print("|---|---|---|---|---|---|---|")
+    print("| N | run | CPU (% of a core) | per vehicle | readers | zenoh's threads | frames/s per vehicle "
+          "| µs CPU per frame |")
+    print("|---|---|---|---|---|---|---|---|")
     for n in (int(c) for c in a.counts.split(",")):
         for k in range(a.repeats):
-            cpu, readers, rate, per_frame = measure(n, a.seconds)
-            print(f"| {n} | {k + 1} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {rate:.1f} | {per_frame:.0f} |",
-                  flush=True)
+            cpu, readers, zenoh, rate, per_frame = measure(n, a.seconds)
+            print(f"| {n} | {k + 1} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
+                  f"| {per_frame:.0f} |", flush=True)
     return 0
 
 
