@@ -19,8 +19,8 @@ offset fixed at the start would drift. Between two samples the position is the c
 curve through both positions and velocities (exact for cubic motion).
 
 The samples wait in zenoh's own ring buffer and a thread of ours takes them 50 times a
-second, a few at a time: a Python callback on zenoh's network thread would take the GIL from the link readers
-for every sample, 450 a second at grid-9 (docs/design.md §8).
+second, a few at a time: a Python callback on zenoh's network thread would take the GIL from
+the link readers for every sample, 450 a second at grid-9 (docs/design.md §8).
 """
 
 from __future__ import annotations
@@ -88,18 +88,17 @@ class TruthView:
     def _drain(self) -> None:
         """Take what zenoh's ring holds now (bounded: at most its capacity), payloads only; one
         drain at a time, so the payloads stay in their order of arrival."""
+        if self._sub is None:
+            return
         with self._draining:
-            self._take(self._sub)
-
-    def _take(self, sub) -> None:
-        for _ in range(self._capacity):
-            try:
-                sample = sub.try_recv()
-            except Exception:  # noqa: BLE001 - undeclared at shutdown
-                return
-            if sample is None:
-                return
-            self._on_sample(sample)
+            for _ in range(self._capacity):
+                try:
+                    sample = self._sub.try_recv()
+                except Exception:  # noqa: BLE001 - undeclared at shutdown
+                    return
+                if sample is None:
+                    return
+                self._on_sample(sample)
 
     def _on_sample(self, sample) -> None:
         """One sample from the ring (50 Hz of vehicle time per vehicle): keep the payload, nothing more."""
@@ -131,8 +130,7 @@ class TruthView:
 
     def _decode(self) -> None:
         """Decode the payloads kept so far, in their order of arrival (the ring's too)."""
-        if self._sub is not None:
-            self._drain()
+        self._drain()
         with self._lock:
             if self._raw.closed:
                 return
