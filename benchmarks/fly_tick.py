@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
 from benchmarks.sim_scaling import MISSIONS  # noqa: E402
+from benchmarks.sitl_flight import fly_args  # noqa: E402
 from ground_station import flight, flight_mcap, fly_cli, mavlink_fleet, publisher  # noqa: E402
 
 PARTS = [   # (label, class, method), in the order printed; indented labels are inside the one above
@@ -52,7 +53,8 @@ class _Meter:
         def metered(*args, **kwargs):
             if threading.get_ident() != self.thread_id or not (outermost or self.in_mission):
                 return method(*args, **kwargs)
-            self.in_mission = True
+            if outermost:
+                self.in_mission = True
             t0 = time.thread_time()
             try:
                 return method(*args, **kwargs)
@@ -77,10 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     fleet = Fleet(count=a.count, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
     try:
         with tempfile.TemporaryDirectory(prefix="fly-tick-") as runs:
-            args = [MISSIONS[a.count], *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"]
-                                            for i in range(a.count)), []),
-                    "--listen", endpoint, "--runs", runs, "--duration", f"{a.duration:g}"]
-            code = fly_cli.main(args)
+            code = fly_cli.main(fly_args(MISSIONS[a.count], fleet, endpoint, runs, duration=a.duration))
     finally:
         fleet.stop()
         for cls, name, method in originals:

@@ -21,6 +21,16 @@ RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
 OFFBOARD_RE = re.compile(r"vehicle (\d+): .*offboard \d+ setpoints in [\d.]+ s \(([\d.]+) Hz\)")
 
 
+def fly_args(mission: str, fleet: Fleet, endpoint: str, runs: Path | str, k: float = 1.0,
+             duration: float | None = None) -> list[str]:
+    """mlcs fly's arguments for `mission` against every vehicle of `fleet` (their API links),
+    with its router listening on `endpoint` and its run folder under `runs`."""
+    vehicles = [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(fleet.count)]
+    args = [mission, *sum((["--vehicle", url] for url in vehicles), []),
+            "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs)]
+    return args if duration is None else [*args, "--duration", f"{duration:g}"]
+
+
 def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: tuple[str, ...] = (),
         fly_flags: tuple[str, ...] = (), truth: bool = True, mission_s: float = 200.0, count: int = 3) -> dict:
     """Fly `mission` (of `count` vehicles) at speed factor k; the report.json dict plus `_wall_s`,
@@ -31,11 +41,8 @@ def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: 
     extra = [*sitl_flags, *(["--zenoh", endpoint] if truth else ["--no-truth"])]
     fleet = Fleet(count=count, speed_factor=k, extra=extra).start()
     runs.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
-           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(count)), []),
-           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), *fly_flags]
-    if duration is not None:
-        cmd += ["--duration", f"{duration:g}"]
+    cmd = [sys.executable, "-m", "ground_station.fly_cli",
+           *fly_args(mission, fleet, endpoint, runs, k, duration), *fly_flags]
     budget = ((duration if duration is not None else mission_s) + 120.0) / k + 60.0  # + take-off ... landing
     t0 = time.monotonic()
     with open(runs / "fly_cli.stderr", "w") as err:
