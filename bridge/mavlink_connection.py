@@ -12,8 +12,9 @@ pymavlink's sending is not thread-safe (sequence numbers, signing state), so eve
 through the wire's lock. The reader parses each datagram as it arrives (UDP; streams: in
 batches) and hands each frame to every link on the wire, sends our GCS heartbeat at 1 Hz
 (over udpout/tcp it is what makes the vehicle start talking to us), a TIMESYNC request per
-link at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlogs once a second. With a signing key every frame we send is signed and
-unsigned ones are dropped, except RADIO_STATUS, which our own radio cannot sign.
+link at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlogs once a second.
+With a signing key every frame we send is signed and unsigned ones are dropped, except
+RADIO_STATUS, which our own radio cannot sign.
 """
 
 from __future__ import annotations
