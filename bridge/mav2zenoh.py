@@ -285,8 +285,8 @@ class TelemetryBridge:
                       velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=v.attitude,
                       local_ned=local, received=wall)
         v.state = st
-        if v.clock is not None and v.clock.steady:
-            v.latencies.append(now - v.clock.our_time(st.t))
+        if v.clock is not None and v.clock.steady:      # its age when it arrived, not when it was read
+            v.latencies.append(now - max(0.0, time.time() - wall) - v.clock.our_time(st.t))
         out.append((tm.uav_state(v.sysid), st))
 
     def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:

@@ -9,10 +9,11 @@ the connection (pymavlink's udpin writes to every address it has heard, as QGrou
 each vehicle takes only what is addressed to it.
 
 pymavlink's sending is not thread-safe (sequence numbers, signing state), so every send goes
-through the wire's lock. The reader parses each datagram as it arrives (UDP; streams: in
-batches) and hands each frame to every link on the wire, sends our GCS heartbeat at 1 Hz
-(over udpout/tcp it is what makes the vehicle start talking to us), a TIMESYNC request per
-link at 4 Hz (bridge.round_trip: the link's round trip) and flushes the tlogs once a second.
+through the wire's lock. The reader parses each datagram as it arrives (UDP, stamped with the
+kernel's arrival time; streams: in batches) and hands each frame to every link on the wire,
+sends our GCS heartbeat at 1 Hz (over udpout/tcp it is what makes the vehicle start talking to
+us), a TIMESYNC request per link at 4 Hz (bridge.round_trip: the link's round trip) and
+flushes the tlogs once a second.
 With a signing key every frame we send is signed and unsigned ones are dropped, except
 RADIO_STATUS, which our own radio cannot sign.
 """
@@ -20,7 +21,10 @@ RADIO_STATUS, which our own radio cannot sign.
 from __future__ import annotations
 
 import os
+import platform
 import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -39,6 +43,12 @@ READ_BATCH = 512                   # frames of a stream parsed before the reader
 READER_POLL_S = 0.05               # longest the reader waits for a frame (a read, or select() on a stream)
 TLOG_FLUSH_S = 1.0
 RADIO_STATUS_ID = 109              # the one message MAVLink signing lets through unsigned
+# Linux's SO_TIMESTAMPNS (= its SCM_TIMESTAMPNS; Python's socket module does not name it): 35 on
+# the architectures with the generic socket ABI; sparc, parisc, alpha and mips number it otherwise.
+SO_TIMESTAMPNS = 35
+# Only 64-bit ones: there a struct timespec is two 64-bit integers (tv_sec, tv_nsec).
+_GENERIC_SOCKET_ABI = {"x86_64", "aarch64", "riscv64", "ppc64le", "s390x"}
+_TIMESPEC = struct.Struct("@qq")
 
 _wires: dict[str, "_Wire"] = {}    # the open connections of this process, by connection string
 _wires_lock = threading.Lock()
@@ -235,7 +245,13 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
     """receive(wait): the frames of the next datagram on a UDP connection, read from `sock` (a
     second socket object on its socket, used by the reader alone; none if nothing came
     within `wait` s), parsed by pymavlink's codec (CRC, signing, every frame of a packed
-    datagram) straight from a blocking read.
+    datagram) straight from a blocking read, each stamped (`_timestamp`, time.time() scale)
+    with the datagram's arrival.
+
+    The arrival is the kernel's receive time (SO_TIMESTAMPNS) where Linux gives it: a reader
+    held up (the GIL, a busy core) reads a datagram late, and stamping it "now" made a state
+    look fresher than it was and hid that wait from the latency the report gives. Elsewhere
+    it is the time of the read.
 
     mavfile's recv_msg/select path costs about twice the parse per frame (a select, a second,
     empty read ending in an exception, its per-system bookkeeping, which nothing here reads);
@@ -244,11 +260,13 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
     vehicle's address after a broadcast.
     """
     mav = conn.mav
+    stamped = _kernel_stamps(sock)
+    ancillary = socket.CMSG_SPACE(_TIMESPEC.size) if stamped else 0
 
     def receive(wait: float) -> Iterable[MAVLinkMessage]:
         sock.settimeout(wait)
         try:
-            data, peer = sock.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            data, anc, _flags, peer = sock.recvmsg(mavutil.UDP_MAX_PACKET_LEN, ancillary)
         except (TimeoutError, BlockingIOError, InterruptedError, ConnectionRefusedError):
             return ()
         if conn.udp_server:
@@ -257,11 +275,31 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
         elif conn.broadcast:
             conn.last_address = peer
         frames = mav.parse_buffer(data) or ()      # PX4 packs several frames into one datagram
-        stamp = time.time()
+        stamp = _arrival(anc)
         for m in frames:
             m._timestamp = stamp
         return frames
     return receive
+
+
+def _kernel_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram's arrival on `sock`; False where it cannot."""
+    if sys.platform != "linux" or platform.machine() not in _GENERIC_SOCKET_ABI:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _arrival(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """The kernel's arrival stamp among a datagram's ancillary data (time.time() scale), or now."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            seconds, nanoseconds = _TIMESPEC.unpack_from(data)
+            return seconds + nanoseconds * 1e-9
+    return time.time()
 
 
 def _stream_receiver(conn: Any) -> Callable[[float], Iterable[MAVLinkMessage]]:

@@ -89,7 +89,7 @@ class RoundTrip:
             if m.ts1 not in self._pending:
                 return
             del self._pending[m.ts1]
-            now_ns = time.monotonic_ns()
+            now_ns = arrived_ns(m)
             rtt = (now_ns - m.ts1) / 1e9
             if 0.0 <= rtt <= MAX_RTT_S:
                 self._rtts.append(rtt)
@@ -131,3 +131,14 @@ class RoundTrip:
         residual = float(np.sqrt(np.mean((vehicle - (rate * ours + start)) ** 2)) / rate)
         anchor = good[-1]          # the newest: mapping recent stamps extrapolates the least
         return VehicleClock(float(rate), float(anchor[0]), float(anchor[1]), residual)
+
+
+def arrived_ns(m: MAVLinkMessage) -> int:
+    """Our monotonic clock (ns) when `m` arrived: its arrival stamp (`_timestamp`, time.time()
+    scale, the kernel's for a UDP datagram) moved onto the monotonic clock, or now if it has none.
+    A reader held up for a while must not add that wait to a round trip."""
+    now_ns = time.monotonic_ns()
+    stamp = getattr(m, "_timestamp", None)
+    if stamp is None:
+        return now_ns
+    return now_ns - max(0, int((time.time() - stamp) * 1e9))

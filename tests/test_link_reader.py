@@ -84,3 +84,103 @@ def test_frames_are_checked_with_the_compiled_crc_and_it_agrees_with_mavlinks():
         fast.accumulate(b"\x59")               # a message's CRC_EXTRA goes in after its bytes
         slow.accumulate(b"\x59")
         assert fast.crc == slow.crc
+
+
+HOLD_S = 0.3      # how long a listener holds the reader up in the arrival tests
+
+
+def _plain_vehicle(port: int) -> tuple[socket.socket, mav.MAVLink, threading.Event]:
+    """A vehicle that is a plain socket, announcing itself to the udpin `port` (at most 15
+    heartbeats over 3 s, until the returned event is set)."""
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind((HOST, 0))
+    vehicle.settimeout(0.2)
+    enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    heartbeat = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
+                                              mav.MAV_STATE_STANDBY, 3).pack(enc)
+    stop = threading.Event()
+
+    def announce() -> None:
+        for _ in range(15):
+            if stop.wait(0.2):
+                return
+            vehicle.sendto(heartbeat, (HOST, port))
+    threading.Thread(target=announce, daemon=True).start()
+    return vehicle, enc, stop
+
+
+def _needs_kernel_stamps() -> None:
+    from bridge.mavlink_connection import _kernel_stamps
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        if not _kernel_stamps(s):
+            pytest.skip("this platform gives no kernel arrival stamps (the read's time is used)")
+
+
+def test_a_datagram_read_late_is_stamped_with_its_arrival_not_its_read():
+    """A reader held up (here by a listener that sleeps; in a flight by the GIL or a busy core)
+    reads a datagram late: its frames carry the kernel's arrival time, so the state's age and
+    the report's latency include that wait instead of hiding it."""
+    _needs_kernel_stamps()
+    port = free_udp_port()
+    vehicle, enc, stop = _plain_vehicle(port)
+    link = VehicleLink(f"udpin://{HOST}:{port}")
+    held, seen = threading.Event(), {}
+
+    def listener(m) -> None:
+        if m.get_type() == "LOCAL_POSITION_NED":
+            held.set()
+            time.sleep(HOLD_S)
+        elif m.get_type() == "ATTITUDE":
+            seen.update(stamp=m._timestamp, read=time.time())
+    try:
+        link.open(timeout=3.0)
+        stop.set()
+        link.add_listener(listener)
+        vehicle.sendto(mav.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0, 0, 0).pack(enc), (HOST, port))
+        assert held.wait(2.0)
+        sent = time.time()
+        vehicle.sendto(mav.MAVLink_attitude_message(1000, 0.0, 0.0, 0.5, 0, 0, 0).pack(enc), (HOST, port))
+        deadline = time.monotonic() + 2.0
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert seen, "the attitude never reached the listener"
+        assert seen["read"] - sent > HOLD_S / 2          # it was read late ...
+        assert abs(seen["stamp"] - sent) < 0.05          # ... and stamped when it came
+    finally:
+        stop.set()
+        link.close()
+        vehicle.close()
+
+
+def test_a_timesync_answer_read_late_does_not_lengthen_the_round_trip():
+    """The round trip ends when the vehicle's answer arrives, not when a held-up reader gets to
+    it: an answer sent at once but read HOLD_S late is a round trip of milliseconds."""
+    _needs_kernel_stamps()
+    port = free_udp_port()
+    vehicle, enc, stop = _plain_vehicle(port)
+    link = VehicleLink(f"udpin://{HOST}:{port}")
+    link.add_listener(lambda m: time.sleep(HOLD_S) if m.get_type() == "SYSTEM_TIME" else None)
+    try:
+        link.open(timeout=3.0)
+        stop.set()
+        request = None
+        deadline = time.monotonic() + 3.0     # the link asks at 4 Hz
+        while request is None and time.monotonic() < deadline:
+            try:
+                data = vehicle.recv(1024)
+            except TimeoutError:
+                continue
+            request = next((m for m in (mav.MAVLink(None).parse_buffer(data) or [])
+                            if m.get_type() == "TIMESYNC" and m.tc1 == 0), None)
+        assert request is not None, "the link sent no TIMESYNC request"
+        answer = mav.MAVLink_timesync_message(123_000_000, request.ts1).pack(enc)
+        vehicle.sendto(mav.MAVLink_system_time_message(0, 1000).pack(enc) + answer, (HOST, port))
+        deadline = time.monotonic() + HOLD_S + 2.0
+        while link.round_trip.samples() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.round_trip.samples() == 1
+        assert link.round_trip.median_s() < 0.05         # not the HOLD_S the reader was held up
+    finally:
+        stop.set()
+        link.close()
+        vehicle.close()
