@@ -44,6 +44,7 @@ bench: .venv/stamp
 	$(PY) -m benchmarks.fly_receive
 	$(PY) -m benchmarks.fly_tick
 	$(PY) -m benchmarks.mavlink_codec
+	$(PY) -m benchmarks.spaced_frames
 	$(PY) -m benchmarks.conditions
 	$(PY) -m benchmarks.fly_vs_sim
 	$(PY) -m benchmarks.lossy_links
