@@ -12,13 +12,12 @@ from bridge.link import VehicleLink
 from sitl_fleet import free_udp_port, mav
 
 HOST = "127.0.0.1"
+HOLD_S = 0.3      # how long a listener holds the reader up in the arrival tests
 
 
-def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer():
-    """PX4 packs several frames into one UDP datagram; the reader parses each datagram itself
-    (not through mavfile), so every frame of it, a corrupt stretch counted as bad, and our
-    heartbeat still reaching the vehicle that spoke first (udpin)."""
-    port = free_udp_port()
+def _plain_vehicle(port: int) -> tuple[socket.socket, mav.MAVLink, threading.Event]:
+    """A vehicle that is a plain socket, announcing itself to the udpin `port` (at most 15
+    heartbeats over 3 s, until the returned event is set)."""
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vehicle.bind((HOST, 0))
     vehicle.settimeout(0.2)
@@ -27,12 +26,28 @@ def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer(
                                               mav.MAV_STATE_STANDBY, 3).pack(enc)
     stop = threading.Event()
 
-    def announce() -> None:                  # bounded: at most 15 heartbeats over 3 s
+    def announce() -> None:
         for _ in range(15):
             if stop.wait(0.2):
                 return
             vehicle.sendto(heartbeat, (HOST, port))
     threading.Thread(target=announce, daemon=True).start()
+    return vehicle, enc, stop
+
+
+def _needs_kernel_stamps() -> None:
+    from bridge.mavlink_connection import _kernel_stamps
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        if not _kernel_stamps(s):
+            pytest.skip("this platform gives no kernel arrival stamps (the read's time is used)")
+
+
+def test_udp_reader_takes_every_frame_of_a_packed_datagram_and_answers_the_peer():
+    """PX4 packs several frames into one UDP datagram; the reader parses each datagram itself
+    (not through mavfile), so every frame of it, a corrupt stretch counted as bad, and our
+    heartbeat still reaching the vehicle that spoke first (udpin)."""
+    port = free_udp_port()
+    vehicle, enc, stop = _plain_vehicle(port)
     link = VehicleLink(f"udpin://{HOST}:{port}")
     seen: list[str] = []
     try:
@@ -84,36 +99,6 @@ def test_frames_are_checked_with_the_compiled_crc_and_it_agrees_with_mavlinks():
         fast.accumulate(b"\x59")               # a message's CRC_EXTRA goes in after its bytes
         slow.accumulate(b"\x59")
         assert fast.crc == slow.crc
-
-
-HOLD_S = 0.3      # how long a listener holds the reader up in the arrival tests
-
-
-def _plain_vehicle(port: int) -> tuple[socket.socket, mav.MAVLink, threading.Event]:
-    """A vehicle that is a plain socket, announcing itself to the udpin `port` (at most 15
-    heartbeats over 3 s, until the returned event is set)."""
-    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    vehicle.bind((HOST, 0))
-    vehicle.settimeout(0.2)
-    enc = mav.MAVLink(None, srcSystem=7, srcComponent=1)
-    heartbeat = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0,
-                                              mav.MAV_STATE_STANDBY, 3).pack(enc)
-    stop = threading.Event()
-
-    def announce() -> None:
-        for _ in range(15):
-            if stop.wait(0.2):
-                return
-            vehicle.sendto(heartbeat, (HOST, port))
-    threading.Thread(target=announce, daemon=True).start()
-    return vehicle, enc, stop
-
-
-def _needs_kernel_stamps() -> None:
-    from bridge.mavlink_connection import _kernel_stamps
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        if not _kernel_stamps(s):
-            pytest.skip("this platform gives no kernel arrival stamps (the read's time is used)")
 
 
 def test_a_datagram_read_late_is_stamped_with_its_arrival_not_its_read():
