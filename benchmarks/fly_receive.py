@@ -6,8 +6,9 @@
 (`MavlinkFleet.connect`: one link and reader per vehicle, the bridge onto zenoh, the fleet and
 truth views, mlcs fly's stream rates). Then for `--seconds` it only receives: this process's
 CPU (% of one core) and per vehicle, its link readers' share and zenoh's threads' (per-thread
-CPU: the truth arrives on zenoh's), the frames a second each vehicle's link parsed, and the
-CPU per frame. A flight adds the main thread's
+CPU: the truth arrives on zenoh's), the frames a second each vehicle's link parsed, the
+CPU per frame and, sampled for 5 s after, how long a frame waited from its datagram's arrival
+(the kernel's stamp) until it was handed over. A flight adds the main thread's
 tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves with the host's
 load by ±5 points run to run; this part moves less, so side by side it shows what a change
 to the receive path is worth.
@@ -16,6 +17,7 @@ to the receive path is worth.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -26,11 +28,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+import numpy as np  # noqa: E402
 
 from benchmarks.sitl_speed import cpu_seconds  # noqa: E402
 from bridge import telemetry  # noqa: E402
 from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
 
+WAIT_SAMPLE_S = 5.0   # after the CPU: the frames' waits are sampled for this long
 SETTLE_S = 3.0     # after connecting: the stream-rate changes and the first health have settled
 ZENOH_THREADS = ("rx-", "tx-", "acc-", "net-", "app-")   # the names zenoh's runtime gives its threads
 
@@ -48,9 +52,10 @@ def _zenoh_threads() -> list[int]:
     return out
 
 
-def measure(n: int, seconds: float) -> tuple[float, float, float, float, float]:
-    """(CPU %, readers' CPU %, zenoh threads' CPU %, frames/s per vehicle, µs per frame)
-    receiving n idle vehicles."""
+def measure(n: int, seconds: float) -> tuple[float, float, float, float, float, float, float]:
+    """(CPU %, readers' CPU %, zenoh threads' CPU %, frames/s per vehicle, µs per frame, and the
+    median and 99th percentile of a frame's wait from its datagram's arrival to the link handing
+    it over, ms) receiving n idle vehicles."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
     session = telemetry.open_session("router", None, endpoint)
@@ -69,12 +74,28 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float, float]:
             reader_cpu, zenoh_cpu = cpu_seconds(readers, "self") - r0, cpu_seconds(zenoh, "self") - z0
             cpu, wall = time.process_time() - c0, time.monotonic() - t0
             frames = sum(lk.stats.rx_messages for lk in mf.links) - rx0
+            waits = _waits(mf.links, WAIT_SAMPLE_S)
         finally:
             mf.close()
             session.close()
             fleet.stop()
     return (100 * cpu / wall, 100 * reader_cpu / wall, 100 * zenoh_cpu / wall, frames / wall / n,
-            1e6 * cpu / max(frames, 1))
+            1e6 * cpu / max(frames, 1), *(1000 * float(np.percentile(waits, q)) for q in (50, 99)))
+
+
+def _waits(links: list, seconds: float) -> list[float]:
+    """How long each frame waited (s) from its datagram's arrival (the kernel's stamp) until a
+    listener added after the bridge's got it (its parse and the bridge's work included), for
+    `seconds` after the CPU was measured (the listener's own cost stays out of the CPU
+    figures): the wait that stamping frames at the read used to hide."""
+    waits: list[float] = []
+    listener = lambda m: waits.append(time.time() - m._timestamp)   # noqa: E731
+    for lk in links:
+        lk.add_listener(listener)
+    time.sleep(seconds)
+    for lk in links:
+        lk.remove_listener(listener)
+    return list(waits) or [math.nan]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,13 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=1, help="measurements per size")
     a = p.parse_args(argv)
     print("| N | run | CPU (% of a core) | per vehicle | readers | zenoh's threads | frames/s per vehicle "
-          "| µs CPU per frame |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| µs CPU per frame | wait before handed over, median / p99 (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for n in (int(c) for c in a.counts.split(",")):
         for k in range(a.repeats):
-            cpu, readers, zenoh, rate, per_frame = measure(n, a.seconds)
+            cpu, readers, zenoh, rate, per_frame, wait, wait99 = measure(n, a.seconds)
             print(f"| {n} | {k + 1} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
-                  f"| {per_frame:.0f} |", flush=True)
+                  f"| {per_frame:.0f} | {wait:.2f} / {wait99:.2f} |", flush=True)
     return 0
 
 
