@@ -45,7 +45,7 @@ from bridge.resolution import METRES, RADIANS, rounded  # noqa: E402
 from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
-from bridge.round_trip import RoundTrip, VehicleClock  # noqa: E402
+from bridge.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -286,7 +286,7 @@ class TelemetryBridge:
                       local_ned=local, received=wall)
         v.state = st
         if v.clock is not None and v.clock.steady:      # its age when it arrived, not when it was read
-            v.latencies.append(now - max(0.0, time.time() - wall) - v.clock.our_time(st.t))
+            v.latencies.append(arrived_ns(m) / 1e9 - v.clock.our_time(st.t))
         out.append((tm.uav_state(v.sysid), st))
 
     def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:

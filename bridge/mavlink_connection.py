@@ -260,8 +260,7 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
     vehicle's address after a broadcast.
     """
     mav = conn.mav
-    stamped = _kernel_stamps(sock)
-    ancillary = socket.CMSG_SPACE(_TIMESPEC.size) if stamped else 0
+    ancillary = socket.CMSG_SPACE(_TIMESPEC.size) if _kernel_stamps(sock) else 0
 
     def receive(wait: float) -> Iterable[MAVLinkMessage]:
         sock.settimeout(wait)
