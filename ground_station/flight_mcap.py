@@ -40,6 +40,7 @@ from ground_station.publisher import event_messages, setpoint_messages, tick_mes
 SCENE_RATE_HZ = 10.0
 _WRITE_OPTIONS = MCAPWriteOptions(compression_threads=0)   # zstd's worker threads cost more than they save here
 MAX_PENDING = 2000
+_UNKNOWN = object()       # a tapped sample's route when its encoding is not one of our schemas
 
 
 class JsonChannels:
@@ -52,15 +53,20 @@ class JsonChannels:
 
     def log(self, key: str, cls: type | None, payload: bytes, log_time_ns: int) -> None:
         """A payload on `key`; cls None: a schemaless JSON channel (not one of our schemas)."""
+        self.channel_log(key, cls)(payload, log_time_ns)
+
+    def channel_log(self, key: str, cls: type | None) -> Callable[[bytes, int], None]:
+        """log(payload, log_time_ns) of `key`'s channel, made on first use.
+
+        The payload is JSON bytes already: the channel's own log() would check its encoding and
+        type at every one of ~2000 samples a second (grid-9)."""
         ch = self._channels.get(key)
         if ch is None:
             schema = None if cls is None else foxglove.Schema(
                 name=cls.schema, encoding="jsonschema", data=msgspec.json.encode(msgspec.json.schema(cls)))
             ch = foxglove.Channel(key, schema=schema, message_encoding="json", context=self._ctx)
             self._channels[key] = ch
-        # The payload is JSON bytes already: the channel's own log() would check its encoding
-        # and type at every one of ~2000 samples a second (grid-9).
-        ch.base.log(payload, log_time_ns)
+        return ch.base.log
 
 
 class FlightMcap(FlightObserver):
@@ -84,8 +90,10 @@ class FlightMcap(FlightObserver):
         origin = (mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_m) if mission.origin else SITL_HOME
         self.view = FormationView(self._ctx, desired_path(mission), origin, on_error=self._failed)
         self._positions = positions
-        self._pending: deque[tuple[str, bytes, str, float]] = deque()   # tapped, not yet written
-        self._classes: dict[str, type | None] = {}       # encoding -> our schema
+        self._pending: deque[tuple[str, bytes, str, float]] = deque()   # tapped (monotonic), not yet written
+        self._routes: dict[tuple[str, str], object] = {}  # (key, encoding) -> _route's answer
+        self._clock: tuple[Callable[[], float], float] = (lambda: 0.0, 1.0)   # tap()
+        self._heard_t = 0.0                               # flight time of the last tapped sample written
         self._t = 0.0                                     # flight time of the current tick
         self._next_scene = 0.0
         self.errors = 0
@@ -107,33 +115,68 @@ class FlightMcap(FlightObserver):
             except Exception as e:  # noqa: BLE001 - recording must never stop a flight
                 self._failed(f"cannot record {key}", e)
 
-    def record_sample(self, key: str, payload: bytes, encoding: str, t: float) -> None:
+    def tap(self, now: Callable[[], float], speed_factor: float) -> tm.Tap:
+        """`record_sample`, as the telemetry.Publishers tap of `mlcs fly`, putting what it hears
+        on the flight's time line: `now()` is the flight time (vehicle s), which runs
+        `speed_factor` times the wall clock."""
+        self._clock = (now, speed_factor)
+        return self.record_sample
+
+    def record_sample(self, key: str, payload: bytes, encoding: str) -> None:
         """A zenoh sample the flight did not make itself (`mlcs fly`: the bridge's state and
-        health, the vehicles' truth) as it came, at flight time t; unknown schemas are skipped.
-        Any thread: queued, and written in a batch on the flight's next tick (one lock and no
-        decoding per sample: what keeps recording under 2 % of a core)."""
-        self._pending.append((key, payload, encoding, t))
+        health, the vehicles' truth) as it came; unknown schemas are skipped. Any thread:
+        stamped with the wall clock, queued, and written in a batch on the flight's next tick at
+        the flight time it was heard at (`tap`). No lock, no decoding and no look at the
+        fleet's clock (its view's lock) per sample: the fleet's clock is read once a batch."""
+        self._pending.append((key, payload, encoding, time.monotonic()))
         if len(self._pending) >= MAX_PENDING:            # no ticks for a while (the safe state)
             self._drain()
 
     def _drain(self) -> None:
+        """Write the tapped samples: ~150 a drain at grid-9, so each takes its key's route (its
+        channel, how the view takes it) from a cache, and the newest of the drawn keys go to the
+        view under one lock."""
         with self._lock:
             if self.closed:
                 return
-            pending, classes, log = self._pending, self._classes, self._json.log
+            pending, routes, base_ns = self._pending, self._routes, self._base_ns
+            newest: dict[str, tuple[bytes, str, int]] = {}
+            now, speed_factor = self._clock
+            wall_now, t = time.monotonic(), self._heard_t
+            try:
+                t_now = now()
+            except Exception:  # noqa: BLE001 - a fleet without a clock (yet, or any more): the last time
+                t_now = t
             while pending:
-                key, payload, encoding, t = pending.popleft()
-                cls = classes.get(encoding, ...)
-                if cls is ...:
-                    cls = classes[encoding] = tm.SCHEMAS.get(tm.schema_of(encoding))
-                if cls is None:
-                    continue
+                key, payload, encoding, heard = pending.popleft()
+                # the flight time it was heard at, never before the last one written: the fleet's
+                # clock moves by a state's jitter between drains, and log times must not go back
+                t = max(t, t_now - speed_factor * (wall_now - heard))
+                route = routes.get((key, encoding))
                 try:
-                    ns = self._ns(t)
-                    log(key, cls, payload, ns)
-                    self.view.offer(key, payload, encoding, ns)
+                    if route is None:
+                        route = routes[(key, encoding)] = self._route(key, encoding)
+                    if route is _UNKNOWN:
+                        continue
+                    log, kind = route
+                    ns = base_ns + int(round(t * 1e9))
+                    log(payload, ns)
+                    if kind == "newest":
+                        newest[key] = (payload, encoding, ns)
+                    elif kind == "each":
+                        self.view.offer(key, payload, encoding, ns)
                 except Exception as e:  # noqa: BLE001 - recording must never stop a flight
                     self._failed(f"cannot record {key}", e)
+            self._heard_t = t
+            if newest:
+                self.view.offer_newest(newest)
+
+    def _route(self, key: str, encoding: str) -> tuple[Callable[[bytes, int], None], str] | object:
+        """Where a key's samples go: its channel's log and the view's kind, or _UNKNOWN (not our schema)."""
+        cls = tm.SCHEMAS.get(tm.schema_of(encoding))
+        if cls is None:
+            return _UNKNOWN
+        return self._json.channel_log(key, cls), self.view.kind(key)
 
     def _failed(self, what: str, e: Exception) -> None:
         self.errors += 1

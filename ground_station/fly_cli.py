@@ -201,8 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         session.close()
         print(f"mlcs fly: {e}; nothing was armed", file=sys.stderr)
         return EXIT_FAILED
-    tap = None if recording is None else (lambda key, payload, encoding:
-                                          recording.record_sample(key, payload, encoding, fleet.now()))
+    tap = None if recording is None else recording.tap(lambda: fleet.now(), a.speed_factor)
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
                          origin=mission.origin, tap=tap, audit=mission, force=a.force, count=mission.vehicles)

@@ -184,10 +184,7 @@ class FormationView:
         """A sample of ours as it came on zenoh. Of states, health and formation states only the
         newest of each key is drawn, so they are decoded when the scene is (at 10 Hz, not at
         every sample); errors and events are decoded now. Keys the view does not read are ignored."""
-        kind = self._kinds.get(key)
-        if kind is None:
-            m = _VIEWED.match(key)
-            kind = self._kinds[key] = "ignored" if m is None else "newest" if m.group("newest") else "each"
+        kind = self.kind(key)
         if kind == "ignored":
             return
         if kind == "newest":
@@ -195,6 +192,19 @@ class FormationView:
                 self._newest[key] = (payload, encoding, ns)
         else:
             self._decode(key, payload, encoding, ns)
+
+    def kind(self, key: str) -> str:
+        """How `offer` treats a key's samples: "newest" (only the last is drawn), "each" or "ignored"."""
+        kind = self._kinds.get(key)
+        if kind is None:
+            m = _VIEWED.match(key)
+            kind = self._kinds[key] = "ignored" if m is None else "newest" if m.group("newest") else "each"
+        return kind
+
+    def offer_newest(self, samples: dict[str, tuple[bytes, str, int]]) -> None:
+        """offer() for a batch of "newest" keys' last samples, key -> (payload, encoding, ns): one lock."""
+        with self._lock:
+            self._newest.update(samples)
 
     def _decode(self, key: str, payload: bytes, encoding: str, ns: int) -> None:
         try:

@@ -199,3 +199,38 @@ def test_the_whole_circle_yaw_stays_under_20_mb(tmp_path):
     assert sim_main(["circle-yaw", "--quiet", "--out", str(tmp_path)]) == 0
     size = (tmp_path / "flight.mcap").stat().st_size
     assert 2e6 < size < 20e6, size
+
+
+def test_heard_samples_are_logged_at_the_flight_time_they_were_heard_at(tmp_path, monkeypatch):
+    """`mlcs fly`'s tap (FlightMcap.tap): a sample is stamped with the wall clock when
+    heard and written at the next drain at the flight time of that instant (the fleet's clock
+    read once, the wall time since scaled by the speed factor), never before the one before it;
+    a sample of a schema not ours is left out."""
+    from ground_station import flight_mcap
+    from ground_station.flight_mcap import FlightMcap
+    from ground_station.planner.mission import load_mission
+    wall = [100.0]
+    monkeypatch.setattr(flight_mcap.time, "monotonic", lambda: wall[0])
+    flight_t = [0.0]
+    rec = FlightMcap(tmp_path / "f.mcap", load_mission("circle-yaw"), start_wall=1000.0, own_messages=False)
+    tap = rec.tap(lambda: flight_t[0], 5.0)
+    st = tm.State(sysid=1, t=0.0, position=[1.0, 2.0, 3.0], velocity=[0.0, 0.0, 0.0], attitude=[0.0, 0.0, 0.0],
+                  local_ned=[2.0, 1.0, -3.0], received=0.0)
+    payload, encoding = tm.encode(st)
+    for heard in (100.0, 100.1, 100.2):                       # heard 0.2, 0.1 and 0 wall s before the drain
+        wall[0] = heard
+        tap("mlcs/uav/1/state", payload, encoding)
+    tap("mlcs/uav/1/other", b"{}", "application/json;not.Ours/1")
+    flight_t[0] = 30.0                                          # the fleet's clock at the drain
+    rec.on_tick("mission", 30.0)
+    wall[0] = 100.3
+    tap("mlcs/uav/1/state", payload, encoding)
+    flight_t[0] = 29.0                                          # the clock went back by a state's jitter
+    wall[0] = 100.35
+    rec.on_tick("mission", 30.1)
+    rec.close()
+    with open(tmp_path / "f.mcap", "rb") as f:
+        logged = [(ch.topic, (msg.log_time - 1000 * 10**9) / 1e9) for _, ch, msg in make_reader(f).iter_messages()
+                  if ch.topic.startswith("mlcs/")]
+    assert [k for k, _ in logged] == ["mlcs/uav/1/state"] * 4
+    assert [t for _, t in logged] == pytest.approx([29.0, 29.5, 30.0, 30.0])
