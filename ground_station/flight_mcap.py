@@ -139,7 +139,7 @@ class FlightMcap(FlightObserver):
         with self._lock:
             if self.closed:
                 return
-            pending, routes, base_ns = self._pending, self._routes, self._base_ns
+            pending, routes = self._pending, self._routes
             newest: dict[str, tuple[bytes, str, int]] = {}
             now, speed_factor = self._clock
             wall_now, t = time.monotonic(), self._heard_t
@@ -159,7 +159,7 @@ class FlightMcap(FlightObserver):
                     if route is _UNKNOWN:
                         continue
                     log, kind = route
-                    ns = base_ns + int(round(t * 1e9))
+                    ns = self._ns(t)
                     log(payload, ns)
                     if kind == "newest":
                         newest[key] = (payload, encoding, ns)

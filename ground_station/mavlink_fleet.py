@@ -60,8 +60,9 @@ SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0,      # read by n
                    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
                    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
                    mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, mav.MAVLINK_MSG_ID_ALTITUDE: 1.0,
-                   mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0,   # health (battery, pre-arm, landed) at 2:
-                   mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0, mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}  # touchdown <0.5 s
+                   mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0,
+                   mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,                # the health: battery, pre-arm
+                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}        # landed: a touchdown seen within 0.5 s
 
 
 class MavlinkFleet:
