@@ -56,6 +56,7 @@ AUDIT_PARAM_TIMEOUT_WALL_S = 3.0   # per parameter read (re-sent 3 times inside)
 AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way one read fails 13 % of the time
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
+DELAYS_EVERY_WALL_S = 0.5      # the link delays are taken again this often, not at every tick (they move slowly)
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0,      # read by nothing here
                    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
                    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
@@ -101,6 +102,9 @@ class MavlinkFleet:
         self._ground_z: dict[int, float] = {}
         self._received: float | None = None
         self._velocities = np.zeros((0, 3))
+        self._delays_due = -math.inf             # monotonic time the link delays are next taken (observe)
+        self._uplink_s = 0.0
+        self._accuracy: tuple[list, np.ndarray | None] = ([], None)   # position_accuracy's reports and answer
         self._altitude = 0.0
         self._gone: set[int] = set()            # every vehicle lost() has reported
         self._retired: set[int] = set()         # out of the flight (retire): no setpoints, no offboard
@@ -188,13 +192,16 @@ class MavlinkFleet:
     def _measure_delays(self) -> None:
         """Each vehicle's one-way delay into the fleet view (vehicle seconds): how old its
         least-delayed recent states were on arrival, measured on the vehicle's TIMESYNC clock
-        (bridge.round_trip), else half the link's shortest round trip (no clock yet)."""
+        (bridge.round_trip), else half the link's shortest round trip (no clock yet); and the
+        uplink's (uplink_delay_s)."""
         for link in self.links:
             age = self.bridge.state_latency_s(link.sysid)
             if age is None and (rtt := link.round_trip.min_s()) is not None:
                 age = rtt / 2.0
             if age is not None:
                 self.view.set_delay(link.sysid, self.speed_factor * age)
+        rtts = [rtt for rtt in (lk.round_trip.median_s() for lk in self.links) if rtt is not None]
+        self._uplink_s = self.speed_factor * float(np.mean(rtts)) / 2.0 if rtts else 0.0
 
     def _request_home(self, sysid: int) -> None:
         """The bridge asks for a vehicle's HOME_POSITION until it has one (bridge thread)."""
@@ -353,7 +360,9 @@ class MavlinkFleet:
 
     # ----- control ------------------------------------------------------------------------------
     def observe(self) -> np.ndarray:
-        self._measure_delays()
+        if (now := time.monotonic()) >= self._delays_due:
+            self._delays_due = now + DELAYS_EVERY_WALL_S
+            self._measure_delays()
         view = self.view
         samples = [view.state(s) for s in self.sysids]
         self._received = max(sample.state.received for sample in samples)   # true receipt
@@ -365,12 +374,18 @@ class MavlinkFleet:
 
     def position_accuracy(self) -> np.ndarray | None:
         """(n,) σ of each vehicle's position estimate, m, as its EKF reports it in ESTIMATOR_STATUS:
-        hypot(pos_horiz_accuracy, pos_vert_accuracy); None until every vehicle has reported one."""
+        hypot(pos_horiz_accuracy, pos_vert_accuracy); None until every vehicle has reported one
+        (asked at every tick, reported at 1 Hz: the answer is kept while the reports are the same)."""
         reports = [lk.latest("ESTIMATOR_STATUS") for lk in self.links]
-        if not reports or any(r is None for r in reports):
-            return None
-        acc = np.array([math.hypot(r.pos_horiz_accuracy, r.pos_vert_accuracy) for r in reports])
-        return acc if np.isfinite(acc).all() else None
+        kept, acc = self._accuracy
+        if len(kept) == len(reports) and all(r is k for r, k in zip(reports, kept)):
+            return acc
+        acc = None
+        if reports and not any(r is None for r in reports):
+            acc = np.array([math.hypot(r.pos_horiz_accuracy, r.pos_vert_accuracy) for r in reports])
+            acc = acc if np.isfinite(acc).all() else None
+        self._accuracy = (reports, acc)
+        return acc
 
     def truth(self) -> None:
         """None while flying: at a tick the truth of its own time has rarely reached the ground
@@ -379,31 +394,21 @@ class MavlinkFleet:
 
     def truth_at(self, flight_times: np.ndarray) -> tuple[np.ndarray | None, dict[str, object]]:
         """After the flight: the vehicles' true fleet-ENU positions (N, n, 3) at these flight
-        times (NaN where their truth does not bracket one), None when no vehicle published
-        truth (a real drone has none); and figures for the report's performance.
-
-        A flight time t is the reference vehicle's clock at t + _t0[ref]; every other vehicle
-        is taken at its own time at that instant (TruthView.positions). truth_clock_drift_s is
-        how far that is, at most, from t + _t0[s] (the offsets at connection)."""
+        times, None when no vehicle published truth (a real drone has none), and figures for
+        the report's performance (TruthView.at_flight_times: a flight time t is the reference
+        vehicle's clock at t + _t0[ref])."""
         view = self.truth_view
         if view is None or not self._t0 or not any(view.samples(s) for s in self.sysids):
             return None, {}
-        ref = self._ref() or self.sysids[0]     # a vehicle heard throughout, if one
-        t = np.asarray(flight_times, dtype=float).reshape(-1)
-        pos, times = view.positions(t + self._t0[ref], ref)
-        drift = np.abs(times - (t[:, None] + np.array([self._t0[s] for s in self.sysids])))
-        return pos, {"truth_ticks_missing": int((~np.isfinite(pos).all(axis=(1, 2))).sum()),
-                     "truth_clock_drift_s": round(float(np.nanmax(drift)), 4) if np.isfinite(drift).any() else None,
-                     "truth_refused": view.refused}
+        return view.at_flight_times(flight_times, self._t0, self._ref() or self.sysids[0])   # heard throughout, if one
 
     def state_received_at(self) -> float | None:
         return self._received
 
     def uplink_delay_s(self) -> float:
         """Half the links' median round trip (vehicle s; 0 before any TIMESYNC answer): what a
-        setpoint sent now takes, on average, to reach its vehicle."""
-        rtts = [rtt for rtt in (lk.round_trip.median_s() for lk in self.links) if rtt is not None]
-        return self.speed_factor * float(np.mean(rtts)) / 2.0 if rtts else 0.0
+        setpoint sent now takes, on average, to reach its vehicle (as of the last _measure_delays)."""
+        return self._uplink_s
 
     def send(self, targets: Sequence[Target]) -> None:
         for link, tg in zip(self.links, targets):
@@ -490,11 +495,6 @@ class MavlinkFleet:
         return round(missed / (got + missed), 4) if got + missed else None
 
     def close(self) -> None:
-        for lk in self.links:
-            lk.close()
-        if self.view is not None:
-            self.view.close()
-        if self.truth_view is not None:
-            self.truth_view.close()
-        if self.bridge is not None:
-            self.bridge.close()
+        for part in (*self.links, self.view, self.truth_view, self.bridge):
+            if part is not None:
+                part.close()

@@ -197,6 +197,19 @@ class TruthView:
             pos[:, k] = _hermite(b, times[:, k])
         return pos, times
 
+    def at_flight_times(self, flight_times: np.ndarray, t0: dict[int, float], ref: int
+                        ) -> tuple[np.ndarray, dict[str, object]]:
+        """The vehicles' true positions (N, n, 3) at these flight times (NaN where their truth does
+        not bracket one): a flight time t is vehicle `ref`'s clock at t + t0[ref], and every other
+        vehicle is taken at its own time at that instant (positions); and figures for the report.
+        truth_clock_drift_s is how far that is, at most, from t + t0[s] (the offsets at connection)."""
+        t = np.asarray(flight_times, dtype=float).reshape(-1)
+        pos, times = self.positions(t + t0[ref], ref)
+        drift = np.abs(times - (t[:, None] + np.array([t0[s] for s in self.sysids])))
+        return pos, {"truth_ticks_missing": int((~np.isfinite(pos).all(axis=(1, 2))).sum()),
+                     "truth_clock_drift_s": round(float(np.nanmax(drift)), 4) if np.isfinite(drift).any() else None,
+                     "truth_refused": self.refused}
+
     def close(self) -> None:
         self._stop.set()
         if self._drainer is not None:

@@ -94,3 +94,23 @@ def test_restart_foreign_vehicle_and_unknown_frame(frame_and_view):
     assert not view.add(tm.Truth(**{**tm.to_builtins(sample(2, 1.0)), "sysid": 3}))   # not in the fleet
     blind = TruthView(None, [1], lambda: None, lambda s: None)
     assert not blind.add(sample(1, 1.0)) and blind.samples(1) == 0   # before the fleet frame is known
+
+
+def test_flight_times_are_the_reference_clock_and_the_drift_of_the_others_is_reported(frame_and_view):
+    """A flight time t is vehicle 1's clock at t + t0[1]; vehicle 2 runs 2 % slow, so at that
+    instant its own clock is 2 % of t behind t + t0[2] (t0: both clocks at one wall instant)."""
+    frame, view = frame_and_view
+    for k in range(300):
+        t = 10.0 + 0.02 * k
+        view.add(sample(1, t))
+        view.add(sample(2, clock(2, wall_of(1, t))))
+    t0 = {1: 10.0, 2: clock(2, wall_of(1, 10.0))}
+    flight = np.array([0.5, 2.0, 5.9, 7.0])            # the last is past vehicle 1's samples
+    pos, figures = view.at_flight_times(flight, t0, ref=1)
+    want = np.array([[fleet_position(frame, 1, t0[1] + t), fleet_position(frame, 2, clock(2, wall_of(1, t0[1] + t)))]
+                     for t in flight[:3]])
+    np.testing.assert_allclose(pos[:3], want, atol=1e-6)
+    assert np.isnan(pos[3]).all()
+    assert figures["truth_ticks_missing"] == 1
+    assert figures["truth_clock_drift_s"] == pytest.approx(0.02 * 5.9, abs=1e-4)
+    assert figures["truth_refused"] == 0
