@@ -5,8 +5,10 @@
 pymavlink takes fastcrc's compiled CRC-16/MCRF4XX when fastcrc is installed and otherwise its
 Python loop. Both are measured side by side, each in fresh interpreters (the loop's with
 fastcrc hidden from its import) taking turns for `--rounds` rounds, on the frames mlcs fly handles most: parsing a
-LOCAL_POSITION_NED datagram (`parse_buffer`, what the link reader calls) and packing a
-SET_POSITION_TARGET_LOCAL_NED (what every setpoint costs). Medians over the rounds of the
+LOCAL_POSITION_NED datagram (`parse_buffer`, what the link reader calls for a datagram of
+several frames; for one of one frame, as PX4 sends them, it calls pymavlink's `decode` at once:
+bridge.mavlink_connection._whole_frame) and packing a SET_POSITION_TARGET_LOCAL_NED (what
+every setpoint costs). Medians over the rounds of the
 medians of `--repeats` timings of 5000 calls, in µs per frame, hot in the cache: a busy ground
 station pays more per frame, and this host's speed moves by up to 2x from minute to minute.
 """
@@ -23,13 +25,15 @@ import timeit
 
 def _measure(repeats: int) -> dict[str, float]:
     from bridge.mavlink2 import mavlink
+    from bridge.mavlink_connection import _whole_frame
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     datagram = mavlink.MAVLink_local_position_ned_message(1234, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(enc)
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     setpoint = mavlink.MAVLink_set_position_target_local_ned_message(
         1000, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111000000, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3, 0, 0, 0, 0.5, 0)
-    ops = {"parse LOCAL_POSITION_NED": lambda: parser.parse_buffer(datagram),
+    ops = {"parse LOCAL_POSITION_NED (parse_buffer)": lambda: parser.parse_buffer(datagram),
+           "parse LOCAL_POSITION_NED (one frame: decode)": lambda: _whole_frame(parser, datagram),
            "pack SET_POSITION_TARGET_LOCAL_NED": lambda: setpoint.pack(enc)}
     return {name: statistics.median(timeit.timeit(op, number=5000) / 5000 * 1e6 for _ in range(repeats))
             for name, op in ops.items()} | {"_compiled": mavlink.x25crc is mavlink._x25crc_fast}

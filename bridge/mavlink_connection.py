@@ -49,6 +49,7 @@ SO_TIMESTAMPNS = 35
 # Only 64-bit ones: there a struct timespec is two 64-bit integers (tv_sec, tv_nsec).
 _GENERIC_SOCKET_ABI = {"x86_64", "aarch64", "riscv64", "ppc64le", "s390x"}
 _TIMESPEC = struct.Struct("@qq")
+_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # header and CRC around a MAVLink 2 payload
 
 _wires: dict[str, "_Wire"] = {}    # the open connections of this process, by connection string
 _wires_lock = threading.Lock()
@@ -273,12 +274,36 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
             conn.clients_last_alive[peer] = time.time()
         elif conn.broadcast:
             conn.last_address = peer
-        frames = mav.parse_buffer(data) or ()      # PX4 packs several frames into one datagram
+        frames = _whole_frame(mav, data)
+        if frames is None:
+            frames = mav.parse_buffer(data) or ()  # several frames in one datagram, MAVLink 1, junk
         stamp = _arrival(anc)
         for m in frames:
             m._timestamp = stamp
         return frames
     return receive
+
+
+def _whole_frame(mav: Any, data: bytes) -> list[MAVLinkMessage] | None:
+    """[its frame] when a datagram is exactly one MAVLink 2 frame (what PX4 and mlcs sitl send)
+    and the parser holds no part of another, decoded by pymavlink's own `decode` (CRC and
+    signature checks as in parse_buffer, a bad frame as BAD_DATA, the parser's counters kept);
+    None for anything else, which parse_buffer takes. Its framing, byte run by byte run with a
+    second pass for more frames, was a quarter of a frame's parse (benchmarks.mavlink_codec)."""
+    n = len(data)
+    if n < _V2_OVERHEAD or data[0] != mavlink.PROTOCOL_MARKER_V2 or data[2] & ~mavlink.MAVLINK_IFLAG_SIGNED \
+            or not mav.robust_parsing or mav.buf_len() \
+            or n != data[1] + _V2_OVERHEAD + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] else 0):
+        return None
+    frame = bytearray(data)
+    mav.total_bytes_received += n
+    try:
+        m = mav.decode(frame)
+    except mavlink.MAVError as reason:
+        m = mavlink.MAVLink_bad_data(frame, reason.message)
+        mav.total_receive_errors += 1
+    mav.total_packets_received += 1
+    return [m]
 
 
 def _kernel_stamps(sock: socket.socket) -> bool:

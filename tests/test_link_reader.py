@@ -169,3 +169,58 @@ def test_a_timesync_answer_read_late_does_not_lengthen_the_round_trip():
         stop.set()
         link.close()
         vehicle.close()
+
+
+def test_a_datagram_of_one_frame_is_decoded_as_parse_buffer_decodes_it():
+    """What PX4 sends, one frame per datagram, skips parse_buffer's framing (mavlink_connection.
+    _whole_frame): the same message, the same BAD_DATA for a bad CRC or signature, the same
+    parser counters and signing state; anything else goes to parse_buffer."""
+    from bridge import signature_check
+    from bridge.mavlink2 import mavlink as mav      # the dialect the links parse with
+    from bridge.mavlink_connection import _whole_frame
+
+    key = bytes(range(32))
+
+    def parser(signed: bool) -> mav.MAVLink:
+        p = mav.MAVLink(None)
+        p.robust_parsing = True
+        if signed:
+            p.signing.secret_key = key
+            p.signing.sign_outgoing = False
+            signature_check.install(p)
+        return p
+
+    plain = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    signer = mav.MAVLink(None, srcSystem=7, srcComponent=1)
+    signer.signing.secret_key, signer.signing.sign_outgoing, signer.signing.link_id = key, True, 1
+    signer.signing.timestamp = 10_000_000
+    lpn = mav.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -3.0, 0.1, 0.0, 0.0)   # trailing zeros trimmed
+    frames = [lpn.pack(plain), mav.MAVLink_attitude_message(1000, 0.01, 0.02, 0.5, 0.0, 0.0, 0.0).pack(plain)]
+    bad_crc = bytearray(frames[0])
+    bad_crc[-1] ^= 0xFF
+    signed = [lpn.pack(signer), lpn.pack(signer)]
+    forged = bytearray(signed[1])
+    forged[-1] ^= 0xFF
+    for signing, datagrams in ((False, [*frames, bytes(bad_crc)]), (True, [signed[0], bytes(forged), signed[0], signed[1]])):
+        fast, slow = parser(signing), parser(signing)
+        kinds = []
+        for data in datagrams:
+            got, want = _whole_frame(fast, data), slow.parse_buffer(data) or []
+            assert got is not None and len(want) == 1
+            kinds.append(got[0].get_type())
+            assert got[0].get_type() == want[0].get_type()
+            if want[0].get_type() != "BAD_DATA":
+                assert got[0].to_dict() == want[0].to_dict() and got[0].get_msgbuf() == want[0].get_msgbuf()
+            for counter in ("total_packets_received", "total_receive_errors", "total_bytes_received"):
+                assert getattr(fast, counter) == getattr(slow, counter), counter
+            assert fast.signing.stream_timestamps == slow.signing.stream_timestamps
+        assert kinds == (["LOCAL_POSITION_NED", "ATTITUDE", "BAD_DATA"] if not signing else   # the bad CRC
+                         ["LOCAL_POSITION_NED", "BAD_DATA", "BAD_DATA", "LOCAL_POSITION_NED"])  # forged, replayed
+
+    p = parser(False)
+    other_flags = bytearray(frames[0])
+    other_flags[2] = 0x02
+    for data in (frames[0] + frames[1], frames[0][:-1], bytes(other_flags), b"\x00\x01\x02"):
+        assert _whole_frame(p, data) is None         # parse_buffer's: several, cut short, unknown flags, junk
+    p.parse_buffer(frames[0][:5])                      # the parser now holds part of a frame
+    assert _whole_frame(p, frames[1]) is None
