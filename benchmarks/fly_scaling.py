@@ -7,7 +7,9 @@ mission of that size (3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) with `ml
 `--duration` seconds of mission, the vehicles publishing their ground truth. From report.json:
 the lowest setpoint rate any vehicle got (vehicle-time Hz), the median and 99th-percentile
 state → setpoint latency (wall ms), the ground station's CPU (% of one core, whole flight) and
-per vehicle, and the largest peak formation error after T0 on truth (lengths, mm).
+per vehicle, and the largest peak formation error after T0 on truth (lengths, mm), beside the
+host's speed just before and after the flight (benchmarks.host_speed: the CPU time of a fixed
+Python workload, ms; the same code costs more CPU where it is slower).
 Targets from the issue for 9 vehicles at x1: >= 48 Hz to every vehicle, <= 5 ms median latency,
 <= 3 % of a core per vehicle.
 """
@@ -19,6 +21,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from benchmarks.host_speed import reference_ms
 from benchmarks.sim_scaling import MISSIONS
 from benchmarks.sitl_flight import fly
 from ground_station.report import ANGLE_KEYS
@@ -34,7 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
     try:
         for n in (int(c) for c in a.counts.split(",")):
+            before = reference_ms()
             rep = fly(MISSIONS[n], 1.0, a.duration, tmp / f"n{n}", count=n)
+            host = (before, reference_ms())
             perf = rep.get("performance", {})
             rates = perf.get("setpoint_rate_hz") or {}
             cpu = perf.get("cpu_percent_of_one_core")
@@ -42,17 +47,17 @@ def main(argv: list[str] | None = None) -> int:
                         if k not in ANGLE_KEYS and v.get("peak") is not None), default=float("nan"))
             rows.append((n, MISSIONS[n], rep.get("ended"), min(rates.values()) if rates else None,
                          perf.get("latency_ms_median"), perf.get("latency_ms_p99"), cpu,
-                         None if cpu is None else cpu / n, 1000.0 * peak, rep.get("errors_source")))
+                         None if cpu is None else cpu / n, 1000.0 * peak, rep.get("errors_source"), host))
         if a.keep is not None:
             shutil.copytree(tmp, a.keep, dirs_exist_ok=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print("| N | mission | ended | min setpoint rate (Hz) | latency median / p99 (ms) | CPU (% of a core) "
-          "| per vehicle | peak error (mm) | judged on |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n, m, ended, rate, lat, p99, cpu, per, peak, src in rows:
+          "| per vehicle | peak error (mm) | judged on | host reference before / after (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for n, m, ended, rate, lat, p99, cpu, per, peak, src, host in rows:
         print(f"| {n} | {m} | {ended} | {rate} | {lat} / {p99} | {cpu} | "
-              f"{'' if per is None else f'{per:.1f}'} | {peak:.1f} | {src} |")
+              f"{'' if per is None else f'{per:.1f}'} | {peak:.1f} | {src} | {host[0]:.1f} / {host[1]:.1f} |")
     return 0
 
 
