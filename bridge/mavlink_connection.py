@@ -20,6 +20,7 @@ RADIO_STATUS, which our own radio cannot sign.
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import socket
@@ -49,6 +50,9 @@ SO_TIMESTAMPNS = 35
 # Only 64-bit ones: there a struct timespec is two 64-bit integers (tv_sec, tv_nsec).
 _GENERIC_SOCKET_ABI = {"x86_64", "aarch64", "riscv64", "ppc64le", "s390x"}
 _TIMESPEC = struct.Struct("@qq")
+_TIMEVAL = struct.Struct("@ll")              # SO_RCVTIMEO's struct timeval (tv_sec, tv_usec)
+READ_TIMEOUT_STEP_S = 0.01                   # a UDP read's timeout, in whole steps of this
+READER_POLL_STEPS = round(READER_POLL_S / READ_TIMEOUT_STEP_S)
 _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # header and CRC around a MAVLink 2 payload
 
 _wires: dict[str, "_Wire"] = {}    # the open connections of this process, by connection string
@@ -262,9 +266,10 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
     """
     mav = conn.mav
     ancillary = socket.CMSG_SPACE(_TIMESPEC.size) if _kernel_stamps(sock) else 0
+    set_timeout = _read_timeout(sock)
 
     def receive(wait: float) -> Iterable[MAVLinkMessage]:
-        sock.settimeout(wait)
+        set_timeout(wait)
         try:
             data, anc, _flags, peer = sock.recvmsg(mavutil.UDP_MAX_PACKET_LEN, ancillary)
         except (TimeoutError, BlockingIOError, InterruptedError, ConnectionRefusedError):
@@ -304,6 +309,28 @@ def _whole_frame(mav: Any, data: bytes) -> list[MAVLinkMessage] | None:
         mav.total_receive_errors += 1
     mav.total_packets_received += 1
     return [m]
+
+
+def _read_timeout(sock: socket.socket) -> Callable[[float], None]:
+    """set(wait): make `sock`'s next reads give up after `wait` s, rounded up to READ_TIMEOUT_STEP_S.
+
+    On Linux the socket blocks and the kernel times the read out (SO_RCVTIMEO): one syscall a
+    datagram. Python's own timeout sets the blocking mode (an ioctl) and polls before each
+    read: three, at ~720 datagrams a second with nine vehicles. The rounding keeps the kernel's
+    timeout unchanged between most reads (a timer falls due at most one step late when the
+    vehicle is silent; frames that come re-check the timers at each one)."""
+    if sys.platform != "linux":
+        return sock.settimeout
+    sock.settimeout(None)                  # blocking (the sender's socket shares the mode: UDP sends do not wait)
+    current = [-1]
+
+    def set_timeout(wait: float) -> None:
+        steps = max(1, min(READER_POLL_STEPS, math.ceil(wait / READ_TIMEOUT_STEP_S)))
+        if steps != current[0]:
+            usec = steps * int(READ_TIMEOUT_STEP_S * 1e6)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(usec // 1_000_000, usec % 1_000_000))
+            current[0] = steps
+    return set_timeout
 
 
 def _kernel_stamps(sock: socket.socket) -> bool:

@@ -224,3 +224,70 @@ def test_a_datagram_of_one_frame_is_decoded_as_parse_buffer_decodes_it():
         assert _whole_frame(p, data) is None         # parse_buffer's: several, cut short, unknown flags, junk
     p.parse_buffer(frames[0][:5])                      # the parser now holds part of a frame
     assert _whole_frame(p, frames[1]) is None
+
+
+def test_a_read_times_out_in_the_kernel_rounded_up_to_whole_steps_never_zero():
+    """Over UDP the reader's socket blocks and the kernel ends a read (SO_RCVTIMEO: one syscall
+    a datagram, not an ioctl and a poll as well); the timeout is the wait rounded up to
+    READ_TIMEOUT_STEP_S, at least one step (0 would block for ever) and at most READER_POLL_S."""
+    import struct
+    import sys
+    from bridge.mavlink_connection import READ_TIMEOUT_STEP_S, READER_POLL_S, _read_timeout
+    if sys.platform != "linux":
+        pytest.skip("SO_RCVTIMEO is used on Linux only (elsewhere Python's own timeout)")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((HOST, 0))
+        set_timeout = _read_timeout(s)
+        assert s.gettimeout() is None                           # blocking: no poll before a read
+
+        def kernel_timeout() -> float:
+            sec, usec = struct.unpack("@ll", s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, 16))
+            return sec + usec * 1e-6
+        for wait, want in ((0.023, 0.03), (0.0, READ_TIMEOUT_STEP_S), (-1.0, READ_TIMEOUT_STEP_S),
+                           (7.0, READER_POLL_S), (0.01, 0.01)):
+            set_timeout(wait)
+            assert want - 1e-6 <= kernel_timeout() < want + 0.011, wait    # the kernel keeps it in ticks (HZ >= 100)
+        set_timeout(0.03)
+        t0 = time.monotonic()
+        with pytest.raises(BlockingIOError):                    # EAGAIN once the timeout ran out
+            s.recvmsg(2048)
+        assert 0.025 <= time.monotonic() - t0 < 0.5
+
+
+def test_a_silent_vehicle_still_gets_our_heartbeat_and_timesync_requests_and_the_reader_stops():
+    """The reader's timers run between the kernel's timeouts when no frame comes: our 1 Hz
+    heartbeat and the 4 Hz TIMESYNC requests keep reaching a vehicle that went quiet, and
+    closing the link ends the reader within a poll."""
+    from bridge.mavlink_connection import READER_POLL_S
+    port = free_udp_port()
+    vehicle, _enc, stop = _plain_vehicle(port)
+    link = VehicleLink(f"udpin://{HOST}:{port}")
+    try:
+        link.open(timeout=3.0)
+        stop.set()                                              # the vehicle says nothing more
+        time.sleep(0.3)
+        while True:                                             # what was sent before it went quiet
+            try:
+                vehicle.setblocking(False)
+                vehicle.recv(1024)
+            except BlockingIOError:
+                break
+        vehicle.settimeout(0.2)
+        kinds: list[str] = []
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            try:
+                data = vehicle.recv(1024)
+            except TimeoutError:
+                continue
+            kinds += [m.get_type() for m in mav.MAVLink(None).parse_buffer(data) or []]
+        assert 1 <= kinds.count("HEARTBEAT") <= 3                  # 1 Hz over 2 s
+        assert 6 <= kinds.count("TIMESYNC") <= 10                  # 4 Hz over 2 s
+        reader = link._wire._wire.reader
+        t0 = time.monotonic()
+        link.close()
+        assert not reader.is_alive() and time.monotonic() - t0 < READER_POLL_S + 0.5
+    finally:
+        stop.set()
+        link.close()
+        vehicle.close()
