@@ -216,7 +216,7 @@ def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[f
         pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
         for c in clients:                             # the stream rates mlcs fly asks for
             for msg_id, hz in SLOW_STREAMS_HZ.items():
-                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
         for c in clients:
             c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         # Waits scale with the speed factor: an armed vehicle that idles on the ground for

@@ -57,13 +57,13 @@ AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way 
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
 DELAYS_EVERY_WALL_S = 0.5      # the link delays are taken again this often, not at every tick (they move slowly)
-SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0,      # read by nothing here
-                   mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
+SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
                    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
-                   mav.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.0, mav.MAVLINK_MSG_ID_ALTITUDE: 1.0,
-                   mav.MAVLINK_MSG_ID_ATTITUDE_TARGET: 1.0,
                    mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,                # the health: battery, pre-arm
-                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0}        # landed: a touchdown seen within 0.5 s
+                   mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,        # landed: a touchdown seen within 0.5 s
+                   **{getattr(mav, f"MAVLINK_MSG_ID_{name}"): 0.0 for name in (    # read by nothing here: stopped
+                       "ATTITUDE_QUATERNION", "POSITION_TARGET_LOCAL_NED", "ALTITUDE", "ATTITUDE_TARGET",
+                       "SYSTEM_TIME", "MISSION_CURRENT")}}
 
 
 class MavlinkFleet:

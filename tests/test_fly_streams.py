@@ -1,0 +1,48 @@
+"""The streams mlcs fly asks each vehicle for (ground_station.mavlink_fleet.SLOW_STREAMS_HZ),
+against a real `mlcs sitl` vehicle: what the formation reads keeps coming at its rate, the
+slowed streams come at theirs, and what nothing reads is stopped (each frame read costs the
+ground station CPU)."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import pytest
+
+from ground_station.mavlink_fleet import SLOW_STREAMS_HZ, MavlinkFleet
+from sitl_fleet import mav
+from zenoh_helpers import open_router
+
+WINDOW_S = 3.0
+
+
+@pytest.mark.timeout(60)
+def test_the_fleet_stops_what_it_never_reads_and_slows_what_it_reads_rarely(fleet_factory, tmp_path):
+    router, _ = open_router()
+    sitl = fleet_factory(1)
+    fleet = MavlinkFleet(router, [f"udpin://127.0.0.1:{sitl.api_remote_port(0)}"], tmp_path, 50.0, count=1)
+    heard: collections.Counter = collections.Counter()
+    lock = threading.Lock()
+
+    def count(m) -> None:
+        with lock:
+            heard[m.get_msgId()] += 1
+    try:
+        fleet.connect()
+        time.sleep(0.5)                                   # a stream stopped in flight: its last frame
+        fleet.links[0].add_listener(count)
+        time.sleep(WINDOW_S)
+        fleet.links[0].remove_listener(count)
+    finally:
+        fleet.close()
+        router.close()
+    with lock:
+        rate = {msg_id: n / WINDOW_S for msg_id, n in heard.items()}
+    assert rate.get(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0) > 40       # PX4's onboard 50 Hz, kept
+    stopped = [msg_id for msg_id, hz in SLOW_STREAMS_HZ.items() if hz == 0]
+    assert len(stopped) >= 6 and not [m for m in stopped if m in heard], heard
+    for msg_id, hz in SLOW_STREAMS_HZ.items():
+        if hz > 0:
+            assert rate.get(msg_id, 0) == pytest.approx(hz, rel=0.35, abs=0.4), (msg_id, rate.get(msg_id))
