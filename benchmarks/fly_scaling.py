@@ -6,7 +6,7 @@ For each size it starts `mlcs sitl --count N` on free loopback ports and flies t
 mission of that size (3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) with `mlcs fly` for
 `--duration` seconds of mission, the vehicles publishing their ground truth. From report.json:
 the lowest setpoint rate any vehicle got (vehicle-time Hz), the median and 99th-percentile
-state → setpoint latency (wall ms), the ground station's CPU (% of one core, whole flight) and
+state → setpoint latency (wall ms), the ground station's CPU (% of one core, over the mission phase) and
 per vehicle, and the largest peak formation error after T0 on truth (lengths, mm), beside the
 host's speed just before and after the flight (benchmarks.host_speed: the CPU time of a fixed
 Python workload, ms; the same code costs more CPU where it is slower).

@@ -53,6 +53,7 @@ _TIMESPEC = struct.Struct("@qq")
 _TIMEVAL = struct.Struct("@ll")              # SO_RCVTIMEO's struct timeval (tv_sec, tv_usec)
 READ_TIMEOUT_STEP_S = 0.01                   # a UDP read's timeout, in whole steps of this
 READER_POLL_STEPS = round(READER_POLL_S / READ_TIMEOUT_STEP_S)
+SEND_TIMEOUT_S = 0.01                        # longest a UDP send may wait (half a 50 Hz tick)
 _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # header and CRC around a MAVLink 2 payload
 
 _wires: dict[str, "_Wire"] = {}    # the open connections of this process, by connection string
@@ -321,16 +322,23 @@ def _read_timeout(sock: socket.socket) -> Callable[[float], None]:
     vehicle is silent; frames that come re-check the timers at each one)."""
     if sys.platform != "linux":
         return sock.settimeout
-    sock.settimeout(None)                  # blocking (the sender's socket shares the mode: UDP sends do not wait)
+    # Blocking; the senders' socket shares the mode, so a send that would wait (a full send
+    # buffer) gives up after SEND_TIMEOUT_S and the frame is dropped, as it was non-blocking.
+    sock.settimeout(None)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(SEND_TIMEOUT_S))
     current = [-1]
 
     def set_timeout(wait: float) -> None:
         steps = max(1, min(READER_POLL_STEPS, math.ceil(wait / READ_TIMEOUT_STEP_S)))
         if steps != current[0]:
-            usec = steps * int(READ_TIMEOUT_STEP_S * 1e6)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(usec // 1_000_000, usec % 1_000_000))
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(steps * READ_TIMEOUT_STEP_S))
             current[0] = steps
     return set_timeout
+
+
+def _timeval(seconds: float) -> bytes:
+    usec = round(seconds * 1e6)
+    return _TIMEVAL.pack(usec // 1_000_000, usec % 1_000_000)
 
 
 def _kernel_stamps(sock: socket.socket) -> bool:

@@ -232,13 +232,15 @@ def test_a_read_times_out_in_the_kernel_rounded_up_to_whole_steps_never_zero():
     READ_TIMEOUT_STEP_S, at least one step (0 would block for ever) and at most READER_POLL_S."""
     import struct
     import sys
-    from bridge.mavlink_connection import READ_TIMEOUT_STEP_S, READER_POLL_S, _read_timeout
+    from bridge.mavlink_connection import READ_TIMEOUT_STEP_S, READER_POLL_S, SEND_TIMEOUT_S, _read_timeout
     if sys.platform != "linux":
         pytest.skip("SO_RCVTIMEO is used on Linux only (elsewhere Python's own timeout)")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((HOST, 0))
         set_timeout = _read_timeout(s)
         assert s.gettimeout() is None                           # blocking: no poll before a read
+        sec, usec = struct.unpack("@ll", s.getsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, 16))
+        assert SEND_TIMEOUT_S - 1e-6 <= sec + usec * 1e-6 < SEND_TIMEOUT_S + 0.011   # a send never blocks longer
 
         def kernel_timeout() -> float:
             sec, usec = struct.unpack("@ll", s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, 16))
