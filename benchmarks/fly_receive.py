@@ -1,6 +1,6 @@
 """What receiving N vehicles costs `mlcs fly`, without flying: the steadiest part of its CPU.
 
-    .venv/bin/python -m benchmarks.fly_receive [--counts 3,9] [--seconds 20] [--repeats 1]
+    .venv/bin/python -m benchmarks.fly_receive [--counts 3,9] [--seconds 20] [--repeats 1] [--against DIR]
 
 `mlcs sitl --count N` (disarmed, truth on) and, in this process, what `mlcs fly` connects with
 (`MavlinkFleet.connect`: one link and reader per vehicle, the bridge onto zenoh, the fleet and
@@ -11,7 +11,10 @@ CPU per frame and, sampled for 5 s after, how long a frame waited from its datag
 (the kernel's stamp) until it was handed over. A flight adds the main thread's
 tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves with the host's
 load by ±5 points run to run; this part moves less, so side by side it shows what a change
-to the receive path is worth.
+to the receive path is worth. `--against DIR` (e.g. `git worktree add /tmp/base <commit>`) runs
+the same measurement from that checkout at the same time, each with its own fleet: both see
+the same moments of a host whose speed swings twofold from minute to minute (two fleets load
+it more than one, so compare the rows with each other, not with a run alone).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -35,6 +39,7 @@ from bridge import telemetry  # noqa: E402
 from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
 
 WAIT_SAMPLE_S = 5.0   # after the CPU: the frames' waits are sampled for this long
+RUN_BUDGET_S = 180.0   # wall time one measurement of the other checkout may take (start, settle, measure, stop)
 SETTLE_S = 3.0     # after connecting: the stream-rate changes and the first health have settled
 ZENOH_THREADS = ("rx-", "tx-", "acc-", "net-", "app-")   # the names zenoh's runtime gives its threads
 
@@ -103,15 +108,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--counts", default="3,9", help="fleet sizes, comma-separated")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of receiving measured (default 20)")
     p.add_argument("--repeats", type=int, default=1, help="measurements per size")
+    p.add_argument("--against", type=Path, default=None, metavar="CHECKOUT",
+                   help="also run this benchmark from another checkout (e.g. a git worktree of an older "
+                        "commit) at the same time, and print its rows after this one's")
     a = p.parse_args(argv)
-    print("| N | run | CPU (% of a core) | per vehicle | readers | zenoh's threads | frames/s per vehicle "
+    other = None
+    if a.against is not None:                  # the same host moments for both: this host's speed swings 2x
+        other = subprocess.Popen([sys.executable, "-m", "benchmarks.fly_receive", "--counts", a.counts,
+                                  "--seconds", str(a.seconds), "--repeats", str(a.repeats)],
+                                 cwd=a.against, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    rows = [(n, k + 1, *measure(n, a.seconds)) for n in (int(c) for c in a.counts.split(","))
+            for k in range(a.repeats)]
+    print("| code | N | run | CPU (% of a core) | per vehicle | readers | zenoh's threads | frames/s per vehicle "
           "| µs CPU per frame | wait before handed over, median / p99 (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n in (int(c) for c in a.counts.split(",")):
-        for k in range(a.repeats):
-            cpu, readers, zenoh, rate, per_frame, wait, wait99 = measure(n, a.seconds)
-            print(f"| {n} | {k + 1} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
-                  f"| {per_frame:.0f} | {wait:.2f} / {wait99:.2f} |", flush=True)
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for n, run, cpu, readers, zenoh, rate, per_frame, wait, wait99 in rows:
+        print(f"| {ROOT.name} | {n} | {run} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
+              f"| {per_frame:.0f} | {wait:.2f} / {wait99:.2f} |", flush=True)
+    if other is not None:
+        out, _ = other.communicate(timeout=RUN_BUDGET_S * len(rows))
+        theirs = [line for line in out.splitlines() if line.startswith("| ") and line[2].isalnum()][1:]
+        if other.returncode != 0 or not theirs:
+            print(f"fly_receive in {a.against} failed (exit {other.returncode})", file=sys.stderr)
+            return 1
+        for line in theirs:
+            print(line if line.startswith(f"| {a.against.resolve().name} |") else f"| {a.against.resolve().name} {line}")
     return 0
 
 
