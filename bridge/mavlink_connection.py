@@ -326,13 +326,14 @@ def _read_timeout(sock: socket.socket) -> Callable[[float], None]:
     # buffer) gives up after SEND_TIMEOUT_S and the frame is dropped, as it was non-blocking.
     sock.settimeout(None)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(SEND_TIMEOUT_S))
-    current = [-1]
+    current = -1                           # the steps the kernel's read timeout is set to
 
     def set_timeout(wait: float) -> None:
+        nonlocal current
         steps = max(1, min(READER_POLL_STEPS, math.ceil(wait / READ_TIMEOUT_STEP_S)))
-        if steps != current[0]:
+        if steps != current:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(steps * READ_TIMEOUT_STEP_S))
-            current[0] = steps
+            current = steps
     return set_timeout
 
 
