@@ -37,6 +37,7 @@ from sitl_fleet import Fleet, zenoh_endpoint  # noqa: E402
 from zenoh_helpers import Collector, open_router  # noqa: E402
 
 from bridge import telemetry as tm  # noqa: E402
+from bridge.px4 import message_interval_us  # noqa: E402
 from ground_station.fleet_view import MAX_EXTRAPOLATION_S  # noqa: E402
 from ground_station.mavlink_fleet import SLOW_STREAMS_HZ  # noqa: E402
 
@@ -216,7 +217,7 @@ def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[f
         pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
         for c in clients:                             # the stream rates mlcs fly asks for
             for msg_id, hz in SLOW_STREAMS_HZ.items():
-                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
+                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, message_interval_us(hz))
         for c in clients:
             c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         # Waits scale with the speed factor: an armed vehicle that idles on the ground for

@@ -35,7 +35,7 @@ from bridge.mavlink_connection import MavlinkConnection
 from bridge.mavlink_url import parse_url, url_sysid
 from bridge.offboard import NedSetpoint, SetpointStream
 from bridge.params import ParamProtocol
-from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode
+from bridge.px4 import AUTOPILOT_COMPID, FORCE_ARM_MAGIC, Mode, message_interval_us
 from bridge.round_trip import RoundTrip
 from bridge.tlog import Tlog
 
@@ -350,10 +350,7 @@ class VehicleLink:
 
     def set_message_interval(self, msg_id: int, hz: float) -> int:
         """SET_MESSAGE_INTERVAL (511) on this link: hz > 0 sets the rate, 0 stops the stream."""
-        if not (math.isfinite(hz) and hz >= 0):
-            raise ValueError(f"message rate must be >= 0 Hz, got {hz}")
-        interval = -1.0 if hz == 0 else 1e6 / hz
-        return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+        return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, message_interval_us(hz))
 
     # ----- parameters --------------------------------------------------------------------
     def get_param(self, name: str, timeout: float = 3.0) -> float:

@@ -9,6 +9,7 @@ PX4 parameter reference (failsafe action numbering). See docs/design.md §7.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from enum import Enum
@@ -19,6 +20,14 @@ from pymavlink.dialects.v20 import common as mav
 SITL_HOME = (47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (lat deg, lon deg, alt m AMSL): our SITL vehicles' too, and where the
 in-process simulator's fleet frame is put on a map."""
+
+def message_interval_us(hz: float) -> float:
+    """SET_MESSAGE_INTERVAL's interval for a rate: 1e6 / hz µs, and -1 (stop) for 0 Hz (its 0
+    would restore the default rate instead). hz must be finite and >= 0."""
+    if not (math.isfinite(hz) and hz >= 0):
+        raise ValueError(f"message rate must be >= 0 Hz, got {hz}")
+    return -1.0 if hz == 0 else 1e6 / hz
+
 
 def sitl_api_urls(count: int = 3) -> list[str]:
     """Where PX4 SITL instances 0..count−1 send their API link (14540 + instance): the ground

@@ -18,7 +18,7 @@ from bridge.link import VehicleLink
 from bridge.link_errors import CommandError, LinkError, command_name
 from bridge.mavlink_url import parse_url
 from bridge.offboard import NedSetpoint
-from bridge.px4 import Mode
+from bridge.px4 import Mode, message_interval_us
 from sitl_fleet import FakeAutopilot, free_udp_port, mav
 
 K = 4                                  # simulation speed factor
@@ -120,6 +120,14 @@ def test_setpoint_type_mask_and_validation():
 def test_command_names():
     assert command_name(mav.MAV_CMD_COMPONENT_ARM_DISARM) == "ARM_DISARM"
     assert command_name(mav.MAV_CMD_NAV_TAKEOFF) == "NAV_TAKEOFF"
+
+
+def test_a_message_rate_becomes_set_message_intervals_interval_and_0_hz_stops_the_stream():
+    assert message_interval_us(50.0) == 20_000.0
+    assert message_interval_us(0.0) == -1.0                # MAVLink's 0 would restore the default rate
+    for bad in (-1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="message rate"):
+            message_interval_us(bad)
 
 
 # ----- against a scripted fake vehicle ---------------------------------------------------------
