@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -126,13 +127,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {ROOT.name} | {n} | {run} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
               f"| {per_frame:.0f} | {wait:.2f} / {wait99:.2f} |", flush=True)
     if other is not None:
-        out, _ = other.communicate(timeout=RUN_BUDGET_S * len(rows))
+        try:
+            out, _ = other.communicate(timeout=RUN_BUDGET_S * len(rows))
+        except subprocess.TimeoutExpired:
+            other.send_signal(signal.SIGINT)           # its measure() stops its fleet on the way out
+            out, _ = other.communicate(timeout=30.0)
+        name = a.against.resolve().name
         theirs = [line for line in out.splitlines() if line.startswith("| ") and line[2].isalnum()][1:]
         if other.returncode != 0 or not theirs:
             print(f"fly_receive in {a.against} failed (exit {other.returncode})", file=sys.stderr)
             return 1
-        for line in theirs:
-            print(line if line.startswith(f"| {a.against.resolve().name} |") else f"| {a.against.resolve().name} {line}")
+        for line in theirs:                            # an older checkout's rows have no code column
+            print(line if line.startswith(f"| {name} |") else f"| {name} {line}")
     return 0
 
 
