@@ -268,9 +268,9 @@ def test_a_silent_vehicle_still_gets_our_heartbeat_and_timesync_requests_and_the
         link.open(timeout=3.0)
         stop.set()                                              # the vehicle says nothing more
         time.sleep(0.3)
+        vehicle.setblocking(False)
         while True:                                             # what was sent before it went quiet
             try:
-                vehicle.setblocking(False)
                 vehicle.recv(1024)
             except BlockingIOError:
                 break
