@@ -182,14 +182,20 @@ def test_pubsub_through_router(clients):
     pub_s, sub_s = clients(), clients()
     got = Collector()
     sub = sub_s.declare_subscriber(tm.ALL, got)
-    time.sleep(0.2)
     pubs = tm.Publishers(pub_s)
     objs = sample_structs()
     keys = [tm.uav_state(2), tm.uav_health(2), tm.uav_setpoint(3), tm.FORMATION_STATE, tm.FORMATION_ERROR,
             tm.EVENTS]
+    # The router must know the subscriber before a DROP sample is put (bounded wait), and each
+    # sample is waited for before the next: six back to back under DROP may be dropped by
+    # design when the machine is loaded, which is not what this test is about.
+    deadline = time.monotonic() + 5.0
+    while not all(pubs.publisher(k, type(o)).matching_status.matching for k, o in zip(keys, objs)):
+        assert time.monotonic() < deadline, "the router never matched the subscriber"
+        time.sleep(0.01)
     for k, o in zip(keys, objs):
         assert pubs.put(k, o)
-    assert got.wait(lambda it: it[1] == tm.EVENTS, 5.0) is not None
+        assert got.wait(lambda it, k=k: it[1] == k, 5.0) is not None, k
     with got.cv:
         items = list(got.items)
     assert [k for _, k, *_ in items] == keys
