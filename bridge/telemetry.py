@@ -22,9 +22,7 @@ otherwise. Floats must be finite: JSON has no NaN (msgspec writes null, which fa
 Sessions: one process runs a router-mode session listening on ``tcp/127.0.0.1:7447`` (the
 ground station or `mlcs router`); every other process connects there as a client. Multicast
 scouting and gossip are off, so nothing leaves loopback. Config precedence: `load_config`.
-
-QoS: telemetry (state, health, setpoint, formation, truth) uses congestion control DROP and express
-(a stale sample is worth less than the next one), events BLOCK (none may be lost).
+QoS (`qos_for`): telemetry DROP (a stale sample is worth less than the next one), events BLOCK.
 """
 
 from __future__ import annotations
@@ -50,7 +48,6 @@ MIME = "application/json"
 
 class _Msg(msgspec.Struct, kw_only=True):
     """Base of every payload; `schema` is the name/version carried in the encoding."""
-
     schema: ClassVar[str] = ""
 
 
@@ -442,10 +439,13 @@ def inline(callback: Callable[[Any], Any]) -> zenoh.handlers.Callback:
 
 
 def qos_for(cls: type[_Msg]) -> dict:
-    """declare_publisher keyword arguments of a schema: events BLOCK, telemetry DROP + express."""
+    """declare_publisher keyword arguments: events BLOCK (none may be lost); truth DROP, batched (put
+    in bursts, judged after the flight: a burst is one network message, one wake of the router's)."""
     if cls is Event:
         return {"congestion_control": zenoh.CongestionControl.BLOCK}
-    return {"congestion_control": zenoh.CongestionControl.DROP, "express": True}
+    if cls is Truth:
+        return {"congestion_control": zenoh.CongestionControl.DROP}
+    return {"congestion_control": zenoh.CongestionControl.DROP, "express": True}   # the rest of telemetry
 
 
 Tap = Callable[[str, bytes, str], None]

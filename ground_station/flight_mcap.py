@@ -43,6 +43,14 @@ MAX_PENDING = 2000
 _UNKNOWN = object()       # a tapped sample's route when its encoding is not one of our schemas
 
 
+class _Due(msgspec.Struct):
+    """Of a truth sample only `wall`: the instant it was due by its vehicle's clock (time.time())."""
+    wall: float
+
+
+_DUE = msgspec.json.Decoder(_Due)
+
+
 class JsonChannels:
     """One MCAP JSON channel per zenoh key, its JSON schema made from our msgspec struct (so
     Foxglove and any reader know every field): what flight.mcap and `mlcs record` write."""
@@ -94,6 +102,7 @@ class FlightMcap(FlightObserver):
         self._routes: dict[tuple[str, str], object] = {}  # (key, encoding) -> _route's answer
         self._clock: tuple[Callable[[], float], float] = (lambda: 0.0, 1.0)   # tap()
         self._heard_t = 0.0                               # flight time of the last tapped sample written
+        self._due_t: dict[str, float] = {}                # truth key -> flight time of its last sample
         self._t = 0.0                                     # flight time of the current tick
         self._next_scene = 0.0
         self.errors = 0
@@ -126,7 +135,8 @@ class FlightMcap(FlightObserver):
         """A zenoh sample the flight did not make itself (`mlcs fly`: the bridge's state and
         health, the vehicles' truth) as it came; unknown schemas are skipped. Any thread:
         stamped with the wall clock, queued, and written in a batch on the flight's next tick at
-        the flight time it was heard at (`tap`). No lock, no decoding and no look at the
+        the flight time it was heard at (`tap`), a truth sample at the time it was due (a vehicle
+        puts its truth in bursts, vehicle_sitl.truth). No lock, no decoding and no look at the
         fleet's clock (its view's lock) per sample: the fleet's clock is read once a batch."""
         self._pending.append((key, payload, encoding, time.monotonic()))
         if len(self._pending) >= MAX_PENDING:            # no ticks for a while (the safe state)
@@ -147,6 +157,7 @@ class FlightMcap(FlightObserver):
                 t_now = now()
             except Exception:  # noqa: BLE001 - a fleet without a clock (yet, or any more): the last time
                 t_now = t
+            epoch = t_now - speed_factor * time.time()         # the flight time of time.time() = 0
             while pending:
                 key, payload, encoding, heard = pending.popleft()
                 # the flight time it was heard at, never before the last one written: the fleet's
@@ -158,8 +169,8 @@ class FlightMcap(FlightObserver):
                         route = routes[(key, encoding)] = self._route(key, encoding)
                     if route is _UNKNOWN:
                         continue
-                    log, kind = route
-                    ns = self._ns(t)
+                    log, kind, due = route
+                    ns = self._ns(self._due_at(key, payload, epoch, t_now, t) if due else t)
                     log(payload, ns)
                     if kind == "newest":
                         newest[key] = (payload, encoding, ns)
@@ -171,12 +182,24 @@ class FlightMcap(FlightObserver):
             if newest:
                 self.view.offer_newest(newest)
 
-    def _route(self, key: str, encoding: str) -> tuple[Callable[[bytes, int], None], str] | object:
-        """Where a key's samples go: its channel's log and the view's kind, or _UNKNOWN (not our schema)."""
+    def _due_at(self, key: str, payload: bytes, epoch: float, t_now: float, heard_t: float) -> float:
+        """The flight time a truth sample was due at (its `wall` on the flight's time line, `epoch`
+        being time.time() = 0's), never after the drain (another machine's clock) nor before its
+        key's last sample; heard_t when its payload has no `wall`."""
+        try:
+            t = min(t_now, epoch + self._clock[1] * _DUE.decode(payload).wall)
+        except msgspec.DecodeError:
+            t = heard_t
+        t = self._due_t[key] = max(t, self._due_t.get(key, t))
+        return t
+
+    def _route(self, key: str, encoding: str) -> tuple[Callable[[bytes, int], None], str, bool] | object:
+        """Where a key's samples go: its channel's log, the view's kind and whether it is stamped
+        with the time it was due (truth), or _UNKNOWN (not our schema)."""
         cls = tm.SCHEMAS.get(tm.schema_of(encoding))
         if cls is None:
             return _UNKNOWN
-        return self._json.channel_log(key, cls), self.view.kind(key)
+        return self._json.channel_log(key, cls), self.view.kind(key), cls is tm.Truth
 
     def _failed(self, what: str, e: Exception) -> None:
         self.errors += 1

@@ -18,9 +18,9 @@ apart (separate processes, each slowing down on its own when the machine is busy
 offset fixed at the start would drift. Between two samples the position is the cubic Hermite
 curve through both positions and velocities (exact for cubic motion).
 
-The samples wait in zenoh's own ring buffer and a thread of ours takes them 50 times a
-second, a few at a time: a Python callback on zenoh's network thread would take the GIL from
-the link readers for every sample, 450 a second at grid-9 (docs/design.md §8).
+The samples wait in zenoh's own ring buffer and a thread of ours takes them 10 times a
+second, as often as `mlcs sitl` puts a burst: a Python callback on zenoh's network thread would
+take the GIL from the link readers for every sample, 450 a second at grid-9 (docs/design.md §8).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from bridge.frames import FleetFrame
 MAX_SAMPLES = 200_000         # per vehicle: over an hour of vehicle time at 50 Hz
 _HEADER = struct.Struct("<IH")   # a kept payload's length, then its encoding's
 RING_PER_VEHICLE = 1000       # samples zenoh holds per vehicle between drains: 20 s at x1
-DRAIN_WALL_S = 0.02           # how often a thread empties it: a sample waits no longer than a tick
+DRAIN_WALL_S = 0.1            # how often a thread empties it (vehicle_sitl.truth's BURST_WALL_S)
 MAX_GAP_S = 0.25              # vehicle s: samples further apart do not bracket a time (DROP lost many)
 ORIGIN_TOLERANCE_M = 1.0      # HOME_POSITION rounds the origin to ~1 cm; another vehicle is metres away
 Vec3 = tuple[float, float, float]

@@ -234,3 +234,38 @@ def test_heard_samples_are_logged_at_the_flight_time_they_were_heard_at(tmp_path
                   if ch.topic.startswith("mlcs/")]
     assert [k for k, _ in logged] == ["mlcs/uav/1/state"] * 4
     assert [t for _, t in logged] == pytest.approx([29.0, 29.5, 30.0, 30.0])
+
+
+def test_truth_is_logged_at_the_flight_time_it_was_due_at(tmp_path, monkeypatch):
+    """A vehicle puts its truth in bursts (vehicle_sitl.truth): each sample of a burst heard at
+    once is written at the flight time its `wall` says it was due at (the speed factor scaling the
+    wall time before the drain), never after the drain (a clock ahead) nor before the key's last
+    sample; a payload without `wall` falls back to the time it was heard at."""
+    from ground_station import flight_mcap
+    from ground_station.flight_mcap import FlightMcap
+    from ground_station.planner.mission import load_mission
+    clock = [5000.0]
+    monkeypatch.setattr(flight_mcap.time, "monotonic", lambda: 100.0)      # every sample heard now
+    monkeypatch.setattr(flight_mcap.time, "time", lambda: clock[0])
+    flight_t = [30.0]
+    rec = FlightMcap(tmp_path / "f.mcap", load_mission("circle-yaw"), start_wall=1000.0, own_messages=False)
+    tap = rec.tap(lambda: flight_t[0], 2.0)
+
+    def truth(wall: float) -> tuple[bytes, str]:
+        return tm.encode(tm.Truth(sysid=1, t=0.0, wall=wall, origin=(47.0, 8.0, 400.0), local_position=(0.0, 0.0, 1.0),
+                                  velocity=(0.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0), body_rates=(0.0, 0.0, 0.0),
+                                  wind=(0.0, 0.0, 0.0), motor_speeds=None))
+    for wall in (4999.90, 4999.92, 4999.94, 4999.96, 4999.98, 5000.5):   # a burst, the last one's clock ahead
+        tap("mlcs/sim/1/truth", *truth(wall))
+    rec.on_tick("mission", 30.0)
+    clock[0], flight_t[0] = 5000.2, 30.4
+    tap("mlcs/sim/1/truth", *truth(4999.0))                              # due before the last one written
+    tap("mlcs/sim/2/truth", b"{}", truth(0.0)[1])                         # no wall: when it was heard
+    rec.on_tick("mission", 30.4)
+    rec.close()
+    with open(tmp_path / "f.mcap", "rb") as f:
+        logged = [(ch.topic, (msg.log_time - 1000 * 10**9) / 1e9) for _, ch, msg in make_reader(f).iter_messages()
+                  if ch.topic.startswith("mlcs/")]
+    assert [t for k, t in logged if k == "mlcs/sim/1/truth"] == pytest.approx(
+        [29.8, 29.84, 29.88, 29.92, 29.96, 30.0, 30.0], abs=1e-6)
+    assert [t for k, t in logged if k == "mlcs/sim/2/truth"] == pytest.approx([30.4], abs=1e-6)

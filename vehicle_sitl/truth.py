@@ -6,6 +6,9 @@ only hands each sample to `TruthPublisher.offer` (a bounded queue, the oldest dr
 full). A background thread opens a zenoh client session — retrying while no router is
 reachable, as `mlcs sitl` is usually started before `mlcs fly` — encodes and publishes with
 congestion control DROP; a zenoh client reconnects by itself when its router comes back.
+It puts the queue in bursts, every BURST_WALL_S or once BURST samples wait, so that zenoh sends
+a burst as one batch: one wake of the ground station's router threads instead of five (truth
+is judged after the flight, and flight.mcap logs each sample at the instant it was due).
 The same thread puts the vehicle's simulated conditions (mlcs/sim/<id>/conditions) on connect
 and every CONDITIONS_EVERY_WALL_S, for the ground station's run folder.
 """
@@ -26,7 +29,8 @@ TRUTH_EVERY = 4          # physics steps per sample: 50 Hz of vehicle time at 20
 QUEUE_LEN = 64           # samples held while the thread is behind (1.3 s of vehicle time)
 CONNECT_TIMEOUT_S = 1.0  # wall time one attempt waits for the router
 RETRY_WALL_S = 1.0       # wall time between attempts
-WAKE_WALL_S = 0.5        # the thread checks for a stop request at least this often
+BURST_WALL_S = 0.1       # wall time between bursts: five samples at x1
+BURST = 16               # samples that start a burst sooner (high speed factors; < QUEUE_LEN)
 CONDITIONS_EVERY_WALL_S = 2.0   # a ground station that connects later hears them this soon
 Vec3 = tuple[float, float, float]
 
@@ -62,7 +66,7 @@ class TruthPublisher:
         if len(self._queue) == QUEUE_LEN:
             self.dropped += 1
         self._queue.append((t, wall, state, wind))
-        if not self._wake.is_set():
+        if len(self._queue) >= BURST and not self._wake.is_set():
             self._wake.set()
 
     def message(self, t: float, wall: float, s: State, wind: Vec3) -> tm.Truth:
@@ -95,7 +99,7 @@ class TruthPublisher:
                 if self.conditions is not None and time.monotonic() - told >= CONDITIONS_EVERY_WALL_S:
                     pubs.put(tm.sim_conditions(self.sysid), self.conditions)
                     told = time.monotonic()
-                self._wake.wait(WAKE_WALL_S)
+                self._wake.wait(BURST_WALL_S)
                 self._wake.clear()
                 while self._queue and not self._stop.is_set():
                     if pubs.put(self.key, self.message(*self._queue.popleft())):
