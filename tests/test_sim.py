@@ -250,13 +250,6 @@ def test_cli_end_to_end_writes_the_run_folder(tmp_path):
     assert rep["errors_estimated"]["y_F"]["rms"] != rep["errors"]["y_F"]["rms"]
 
 
-def _cpu_seconds(pid: int) -> float:
-    """CPU time a process has used (Linux /proc), to signal it once it is past its set-up."""
-    import os
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 @pytest.mark.sitl
 def test_cli_sigterm_lands_the_fleet_and_writes_the_run_folder(tmp_path):
     """Like `mlcs fly`: SIGTERM mid-flight brings every vehicle down, the run folder says why."""
@@ -267,9 +260,12 @@ def test_cli_sigterm_lands_the_fleet_and_writes_the_run_folder(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "sim", "circle-yaw", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30.0
-    # imports + set-up take 1.3-3.3 s of CPU by machine, the 200 s mission 7-17 s: 5 s is inside it on both
-    while _cpu_seconds(proc.pid) < 5.0 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    # flight.mcap is opened just before the flight (and its signal handlers); 0.3 s later the flight
+    # is at most ~30 s of vehicle time in at this machine's fastest (x100; a CPU-time threshold
+    # was past the end of the flight once the host got twice as fast)
+    while not (out / "flight.mcap").exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
