@@ -1,6 +1,6 @@
 """What `mlcs fly` costs as the formation grows: 3, 6 and 9 SITL vehicles at x1, side by side.
 
-    .venv/bin/python -m benchmarks.fly_scaling [--counts 3,6,9] [--duration S] [--keep DIR]
+    .venv/bin/python -m benchmarks.fly_scaling [--counts 3,6,9] [--duration S] [--repeats K] [--keep DIR]
 
 For each size it starts `mlcs sitl --count N` on free loopback ports and flies the shipped
 mission of that size (3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) with `mlcs fly` for
@@ -11,7 +11,8 @@ per vehicle, and the largest peak formation error after T0 on truth (lengths, mm
 host's speed just before and after the flight (benchmarks.host_speed: the CPU time of a fixed
 Python workload, ms; the same code costs more CPU where it is slower).
 Targets from the issue for 9 vehicles at x1: >= 48 Hz to every vehicle, <= 5 ms median latency,
-<= 3 % of a core per vehicle.
+<= 3 % of a core per vehicle. --repeats K flies each size K times in turn (3, 6, 9, 3, 6, 9, ...),
+a row each, so one run shows how far the host moves the same flight's CPU.
 """
 
 from __future__ import annotations
@@ -31,14 +32,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--counts", default="3,6,9", help="formation sizes (3, 4, 6 or 9), comma-separated")
     p.add_argument("--duration", type=float, default=40.0, help="seconds of mission flown (default 40)")
+    p.add_argument("--repeats", type=int, default=1, help="flights of each size, taken in turn (default 1)")
     p.add_argument("--keep", type=Path, default=None, help="keep the run folders here")
     a = p.parse_args(argv)
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
     try:
-        for n in (int(c) for c in a.counts.split(",")):
+        for k, n in ((k, int(c)) for k in range(max(1, a.repeats)) for c in a.counts.split(",")):
             before = reference_ms()
-            rep = fly(MISSIONS[n], 1.0, a.duration, tmp / f"n{n}", count=n)
+            rep = fly(MISSIONS[n], 1.0, a.duration, tmp / (f"n{n}-{k + 1}" if k else f"n{n}"), count=n)
             host = (before, reference_ms())
             perf = rep.get("performance", {})
             rates = perf.get("setpoint_rate_hz") or {}
