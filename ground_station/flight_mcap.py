@@ -170,7 +170,7 @@ class FlightMcap(FlightObserver):
                     if route is _UNKNOWN:
                         continue
                     log, kind, due = route
-                    ns = self._ns(self._due_at(key, payload, epoch, t_now, t) if due else t)
+                    ns = self._ns(self._due_at(key, payload, epoch, speed_factor, t_now, t) if due else t)
                     log(payload, ns)
                     if kind == "newest":
                         newest[key] = (payload, encoding, ns)
@@ -182,12 +182,13 @@ class FlightMcap(FlightObserver):
             if newest:
                 self.view.offer_newest(newest)
 
-    def _due_at(self, key: str, payload: bytes, epoch: float, t_now: float, heard_t: float) -> float:
+    def _due_at(self, key: str, payload: bytes, epoch: float, speed_factor: float, t_now: float,
+                heard_t: float) -> float:
         """The flight time a truth sample was due at (its `wall` on the flight's time line, `epoch`
         being time.time() = 0's), never after the drain (another machine's clock) nor before its
         key's last sample; heard_t when its payload has no `wall`."""
         try:
-            t = min(t_now, epoch + self._clock[1] * _DUE.decode(payload).wall)
+            t = min(t_now, epoch + speed_factor * _DUE.decode(payload).wall)
         except msgspec.DecodeError:
             t = heard_t
         t = self._due_t[key] = max(t, self._due_t.get(key, t))
