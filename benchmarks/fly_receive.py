@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also run this benchmark from another checkout (e.g. a git worktree of an older "
                         "commit) at the same time, and print its rows after this one's")
     a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {a.repeats}")
     other = None
     if a.against is not None:                  # the same host moments for both: this host's speed swings 2x
         other = subprocess.Popen([sys.executable, "-m", "benchmarks.fly_receive", "--counts", a.counts,

@@ -35,10 +35,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=1, help="flights of each size, taken in turn (default 1)")
     p.add_argument("--keep", type=Path, default=None, help="keep the run folders here")
     a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {a.repeats}")
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
     try:
-        for k, n in ((k, int(c)) for k in range(max(1, a.repeats)) for c in a.counts.split(",")):
+        for k, n in ((k, int(c)) for k in range(a.repeats) for c in a.counts.split(",")):
             before = reference_ms()
             rep = fly(MISSIONS[n], 1.0, a.duration, tmp / (f"n{n}-{k + 1}" if k else f"n{n}"), count=n)
             host = (before, reference_ms())
