@@ -21,6 +21,7 @@ SITL_HOME = (47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (lat deg, lon deg, alt m AMSL): our SITL vehicles' too, and where the
 in-process simulator's fleet frame is put on a map."""
 
+
 def message_interval_us(hz: float) -> float:
     """SET_MESSAGE_INTERVAL's interval for a rate: 1e6 / hz µs, and -1 (stop) for 0 Hz (its 0
     would restore the default rate instead). hz must be finite and >= 0."""
