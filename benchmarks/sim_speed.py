@@ -23,7 +23,8 @@ from ground_station.formation.controller import control, measure
 from ground_station.formation.layer import FormationLayer
 from ground_station.planner.mission import load_mission
 from ground_station.report import error_metrics
-from ground_station.sim import SimConfig, simulate
+from ground_station.sim import simulate
+from ground_station.sim_config import SimConfig
 
 CONDITIONS: tuple[tuple[str, dict[str, object]], ...] = (
     ("ideal", {}),

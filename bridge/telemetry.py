@@ -214,11 +214,11 @@ class SimConditions(_Msg):
     observer: bool
     seed: int
     link: dict[str, Any]
+    model_error: dict[str, float] = {}     # its plant against the model it knows: mass_pct, thrust_pct, drag_pct
 
 
-SCHEMAS: dict[str, type[_Msg]] = {cls.schema: cls for cls in
-                                  (State, Health, SetpointMsg, FormationState, FormationError, Event, Truth,
-                                   SimConditions)}
+SCHEMAS: dict[str, type[_Msg]] = {cls.schema: cls for cls in (State, Health, SetpointMsg, FormationState,
+                                                               FormationError, Event, Truth, SimConditions)}
 def _enc_hook(obj: Any) -> Any:
     """numpy scalars and arrays (what the formation code computes with) as plain numbers/lists."""
     if hasattr(obj, "tolist"):

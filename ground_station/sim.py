@@ -26,138 +26,23 @@ import numpy as np
 from bridge.link_impairment import ImpairedLine, Impairment
 from ground_station.fleet import FleetError, Target
 from ground_station.flight import Flight, FlightConfig
-from ground_station.formation.controller import Gains
 from ground_station.formation.kinematics import inverse
 from ground_station.formation.layer import FormationLayer
 from ground_station.observer import FlightObserver
 from ground_station.planner.assembly import Leg, active_leg, default_clearance, descent_leg, takeoff_legs, takeoff_pads
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome
+from ground_station.sim_config import SimConfig
 from ground_station.sim_radio import Telemetry
 from ground_station.run_log import FormationSeries
 from vehicle_sitl.controller import DEFAULT_GAINS, Setpoint
 from vehicle_sitl.model import ArDroneParams, State, vehicle_wind, with_drag
-from vehicle_sitl.turbulence import LEVELS, DrydenParameters
-from vehicle_sitl.sensors import PRESETS, sensor_preset
+from vehicle_sitl.sensors import sensor_preset
 from vehicle_sitl.vehicle import Rates, SimVehicle, warm_up
 
 _NO_ACC = (None, None, None)
 ESTIMATE_CONVERGED_M = 10.0    # σ below it: the estimator has its first fixes (it starts knowing nothing)
 ESTIMATE_WAIT_S = 5.0
-SENSOR_PRESETS = tuple(PRESETS)   # what SimConfig.sensors takes
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Simulator conditions; the defaults are the paper's ideal ones (no drag, wind, delay, noise).
-
-    latency_s        one-way radio latency, s (≥ 0): telemetry to the ground station and setpoints
-                     to the vehicles are both delayed by it (ground_station.sim_radio)
-    jitter_s         each message's delay varies uniformly within ±jitter_s (order is kept)
-    prediction       predict delayed positions to the present, ξ + v·τ, and lead setpoints by the
-                     delay they will take to arrive (docs/design.md §5)
-    noise_m          white position noise on telemetry, σ in m
-    wind_mean_m_s    mean wind speed, blowing toward `wind_direction_deg` (ENU, from +x, CCW)
-    wind_gust_m_s    σ of the seeded Gauss–Markov gusts (time constant wind_tau_s)
-    turbulence       Dryden turbulence level (none, light, moderate, severe; vehicle_sitl.turbulence),
-                     scaled from the mean wind
-    shared_gusts     one gust and turbulence history for all vehicles, or (default) each its own,
-                     as `mlcs sitl` seeds them: the same seed gives the same wind in both
-                     Wind acts through drag only: with drag_kg_s = 0 it has no effect.
-    drag_kg_s        linear drag of each vehicle (≈ 0.17 for the ArDrone)
-    seed             seeds telemetry noise and gusts (reproducible runs)
-    feedforward      send ξ̈_ff (acceleration feed-forward); False: the paper's plain law
-    jacobian         "measured": ξ̇_r = J⁻¹(q)·q̇_r (eq. 5, controller.control); "desired": the
-                     feed-forward part mapped at q_d, smooth through θ_F = ±90° with noise
-                     (FormationLayer)
-    vehicle_control_hz, physics_hz   the vehicles' position-controller and physics rates
-    control_rate_hz  formation-layer rate (default: the mission's, 50 Hz); physics_hz must be a
-                     multiple of it
-    duration_s       fly only the first duration_s of the mission (default: all of it)
-    gains            override the mission's formation gains
-    land             fly the return and landing phases after the mission
-    pads             (3, 2) ground positions; default below ξ_d(0) (or, for a mission without
-                     assembly, below a home formation at the origin, so the layer has work to do)
-    clearance_m      spacing of pads and corner-cutting limit of the legs (default max(1, 2·min_sep))
-    compensation     "none" or "adaptive": the ground station's adaptive dynamic compensation
-                     (ground_station.compensation) on the mission's setpoints
-    vehicle_observer the vehicles' disturbance observer (vehicle_sitl.disturbance); False flies
-                     the controller as the paper's group wrote it
-    link_losses      ((sysid, t_s), ...): from flight time t_s on, the ground station hears nothing
-                     from that vehicle, which holds where it is (PX4's offboard-loss failsafe)
-    link_outages     ((sysid, t_s, duration_s), ...): as link_losses, but heard again (holding)
-                     after duration_s
-    sensors          sensor preset of every vehicle (vehicle_sitl.sensors: ideal, mocap, rtk, gps):
-                     each flies on its estimate and telemetry is that estimate; vehicle i is seeded
-                     with seed + i, as `mlcs sitl --seed` seeds instance i
-    """
-
-    latency_s: float = 0.0
-    jitter_s: float = 0.0
-    prediction: bool = True
-    noise_m: float = 0.0
-    wind_mean_m_s: float = 0.0
-    wind_gust_m_s: float = 0.0
-    wind_direction_deg: float = 0.0
-    wind_tau_s: float = 2.0
-    turbulence: str = "none"
-    shared_gusts: bool = False
-    drag_kg_s: float = 0.0
-    seed: int = 0
-    feedforward: bool = True
-    jacobian: str = "measured"
-    vehicle_control_hz: float = 30.0
-    physics_hz: float = 200.0
-    control_rate_hz: float | None = None
-    duration_s: float | None = None
-    gains: Gains | None = None
-    land: bool = True
-    pads: tuple[tuple[float, float], ...] | None = None
-    clearance_m: float | None = None
-    link_losses: tuple[tuple[int, float], ...] = ()
-    link_outages: tuple[tuple[int, float, float], ...] = ()
-    compensation: str = "none"
-    vehicle_observer: bool = True
-    sensors: str = "ideal"
-
-    def __post_init__(self) -> None:
-        sensor_preset(self.sensors)
-        for name in ("latency_s", "jitter_s", "noise_m", "wind_mean_m_s", "wind_gust_m_s", "drag_kg_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
-        for name in ("vehicle_control_hz", "physics_hz", "wind_tau_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"{name} must be finite and > 0, got {v}")
-        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        if self.turbulence not in LEVELS:
-            raise ValueError(f"turbulence must be one of {', '.join(LEVELS)}, got {self.turbulence!r}")
-
-    def conditions(self) -> dict[str, object]:
-        """The `conditions` block of report.json."""
-        return {
-            "latency_ms": 1000.0 * self.latency_s,
-            "jitter_ms": 1000.0 * self.jitter_s,
-            "latency_both_ways": True,
-            "prediction": self.prediction,
-            "noise_mm": 1000.0 * self.noise_m,
-            "wind": {"mean_m_s": self.wind_mean_m_s, "gust_m_s": self.wind_gust_m_s,
-                     "direction_deg": self.wind_direction_deg, "tau_s": self.wind_tau_s,
-                     "shared_gusts": self.shared_gusts, "turbulence": self.turbulence,
-                     **({"dryden": DrydenParameters.low_altitude(LEVELS[self.turbulence] * self.wind_mean_m_s,
-                                                                 2.0).as_dict()}
-                        if self.turbulence != "none" else {})},
-            "drag_kg_s": self.drag_kg_s, "seed": self.seed,
-            "feedforward": self.feedforward, "jacobian": self.jacobian,
-            "vehicle_control_hz": self.vehicle_control_hz, "physics_hz": self.physics_hz,
-            # what it really runs at: every round(physics/control)-th physics step
-            "vehicle_control_hz_actual": round(Rates(self.physics_hz, self.vehicle_control_hz).control_hz_actual, 3),
-            "gains_override": self.gains is not None, "compensation": self.compensation,
-            "vehicle_observer": self.vehicle_observer,
-            "sensors": sensor_preset(self.sensors).numbers(),
-        }
 
 
 def default_pads(mission: Mission, clearance: float) -> np.ndarray:
@@ -197,7 +82,7 @@ class SimFleet:
             SimVehicle(state=State(x=float(p[0]), y=float(p[1])), params=params, rates=rates, gains=gains,
                        wind=vehicle_wind(config.seed, i + 1, config.shared_gusts, mean, config.wind_gust_m_s,
                                          config.wind_tau_s, config.turbulence, rates.physics_dt),
-                       sensors=sensors, sensor_seed=config.seed + i)
+                       sensors=sensors, sensor_seed=config.seed + i, model_error=config.model_error(i))
             for i, p in enumerate(self._pads)]
         n = len(self.vehicles)
         self.sysids = list(range(1, n + 1))
@@ -284,11 +169,15 @@ class SimFleet:
                 v = self.vehicles[i]
                 if self._mode[i] != "land" or not v.armed:
                     continue
-                if v.on_ground and t >= leg.t0:
+                if v.touched_down and t >= leg.t0:
                     v.arm(False)                                    # touched down: motors off
-                else:
+                elif t < leg.t1:
                     p, vel, acc = sps[local]
                     v.setpoint = Setpoint(position=p, velocity=vel, acceleration=acc, yaw=self._yaw[i])
+                else:                   # past the leg and not yet landed: descend as PX4's AUTO.LAND
+                    x, y, _ = sps[local][0]
+                    v.setpoint = Setpoint(position=(x, y, None), velocity=(0.0, 0.0, -self._land_speed),
+                                          yaw=self._yaw[i])
 
     # ----- before take-off --------------------------------------------------------------------------
     def connect(self) -> list[tuple[int, str]]:
@@ -296,11 +185,12 @@ class SimFleet:
         return []
 
     def wait_healthy(self) -> None:
-        """The one pre-arm check a simulated vehicle has: its position estimate has converged
-        (its first fixes arrived); ideal sensors pass at once."""
+        """The pre-arm checks of a simulated vehicle: its position estimate has converged (its
+        first fixes arrived) and its attitude estimate is levelled and headed; ideal sensors pass
+        at once."""
         for _ in range(round(ESTIMATE_WAIT_S / self._tick_dt)):
             acc = self.position_accuracy()
-            if acc is None or acc.max() < ESTIMATE_CONVERGED_M:
+            if (acc is None or acc.max() < ESTIMATE_CONVERGED_M) and all(v.attitude_ready for v in self.vehicles):
                 return
             self._advance()
         raise FleetError(f"position estimates never converged within {ESTIMATE_WAIT_S:g} s "
@@ -384,7 +274,7 @@ class SimFleet:
 
     # ----- faults ----------------------------------------------------------------------------------
     def airborne(self) -> bool:
-        return not all(v.on_ground for v in self.vehicles)
+        return not all(v.touched_down for v in self.vehicles)
 
     def lost(self) -> list[int]:
         now = self.now()
@@ -406,7 +296,7 @@ class SimFleet:
             here = (v.estimate.x, v.estimate.y, v.estimate.z)   # where it believes it is, as PX4's hold
             self._mode[i] = "hold"
             self._commanded[i] = here
-            v.setpoint = None if v.on_ground else Setpoint(position=here, yaw=self._yaw[i])
+            v.setpoint = None if v.touched_down else Setpoint(position=here, yaw=self._yaw[i])
         return []
 
     def land(self, sysids: Sequence[int]) -> list[tuple[int, str]]:

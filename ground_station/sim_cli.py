@@ -26,7 +26,8 @@ from ground_station.report import format_error
 from ground_station.flight_mcap import FlightMcap
 from ground_station.run_folder import write_run
 from ground_station.run_log import make_run_dir
-from ground_station.sim import SENSOR_PRESETS, SimConfig, SimResult, build_simulation, run_simulation
+from ground_station.sim import SimResult, build_simulation, run_simulation
+from ground_station.sim_config import SENSOR_PRESETS, SimConfig
 
 DEFAULT_DRAG_WITH_WIND = 0.17
 """Wind acts through linear drag only; --wind without --drag uses the ArDrone's ≈ 0.17 kg/s."""
@@ -66,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", choices=SENSOR_PRESETS, default="ideal",
                    help="what each vehicle measures its position with; it flies on its estimate and "
                         "telemetry is that estimate (default ideal: the true state); seeded with --seed + vehicle")
+    p.add_argument("--model-error", metavar="PCT", type=float, default=None,
+                   help="each vehicle's mass, thrust and drag differ from the model its autopilot knows by "
+                        "up to ±PCT %% (seeded per vehicle; default 5 with --sensors other than ideal, else 0)")
     p.add_argument("--no-feedforward", action="store_true",
                    help="no acceleration feed-forward (the paper's plain law: ξ_d and ξ̇_r only)")
     p.add_argument("--jacobian", choices=("measured", "desired"), default="measured",
@@ -182,6 +186,7 @@ def _config(args: argparse.Namespace) -> SimConfig:
         vehicle_observer=not args.no_observer,
         seed=args.seed, feedforward=not args.no_feedforward, jacobian=args.jacobian,
         vehicle_control_hz=args.vehicle_rate, land=not args.no_land, sensors=args.sensors,
+        model_error_pct=args.model_error,
     )
 
 
@@ -221,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     progress.done()
-    write_run(folder, mission, result.outcome, config.conditions(), plots=not args.no_plots)
+    write_run(folder, mission, result.outcome, config.conditions(mission.vehicles), plots=not args.no_plots)
     if not args.quiet:
         _summary(folder, result, json.loads((folder / "report.json").read_text(encoding="utf-8")))
     return 0 if result.completed else 1

@@ -14,7 +14,8 @@ from ground_station.assignment import assign
 from ground_station.environment import move_clearance
 from ground_station.planner.assembly import default_clearance
 from ground_station.planner.mission import load_mission
-from ground_station.sim import SimConfig, default_pads, simulate
+from ground_station.sim import default_pads, simulate
+from ground_station.sim_config import SimConfig
 
 
 def test_assign_undoes_a_shuffle_and_minimises_the_squared_travel():

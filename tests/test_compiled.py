@@ -71,7 +71,8 @@ from vehicle_sitl import physics
 from vehicle_sitl.vehicle import warm_up
 from ground_station.formation import kernels
 from ground_station.planner.mission import load_mission
-from ground_station.sim import SimConfig, build_simulation
+from ground_station.sim import build_simulation
+from ground_station.sim_config import SimConfig
 
 def signatures():
     return {f"{m.__name__}.{n}": [str(s) for s in f.signatures] for m in (physics, kernels)

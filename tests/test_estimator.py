@@ -17,13 +17,16 @@ import numpy as np
 import pytest
 
 from ground_station import sim_cli
-from ground_station.sim import SimConfig, SimFleet
+from ground_station.sim import SimFleet
+from ground_station.sim_config import SimConfig
 from vehicle_sitl.commander import Commander, Home
 from vehicle_sitl.controller import Setpoint
 from vehicle_sitl.estimator import PositionEstimator
-from vehicle_sitl.model import State, hover_state
+from vehicle_sitl.model import ModelError, State
 from vehicle_sitl.params import Params
-from vehicle_sitl.sensors import PRESETS, SensorPreset, Sensors
+from vehicle_sitl.runner import VehicleConfig
+from vehicle_sitl.physics import G
+from vehicle_sitl.sensors import PRESETS, SensorPreset, Sensors, specific_force
 from vehicle_sitl.vehicle import SimVehicle
 
 HZ = 200.0
@@ -37,8 +40,9 @@ def _circle(t: float) -> tuple[tuple[float, float, float], tuple[float, float, f
 
 
 def _track(preset: SensorPreset, seed: int, seconds: float, as_current: bool = False) -> np.ndarray:
-    """Rows (t, estimate − truth (3), σ_xy, σ_z) at every physics step of the test motion.
-    `as_current`: every fix is fused as if it had been taken when it arrived."""
+    """Rows (t, estimate − truth (3), σ_xy, σ_z) at every physics step of the test motion, the
+    accelerometer (with its bias) level and the attitude known. `as_current`: every fix is fused
+    as if it had been taken when it arrived."""
     sensors = Sensors(preset, seed, HZ)
     p, v = _circle(0.0)
     est = PositionEstimator(preset, HZ, p, v)
@@ -46,11 +50,12 @@ def _track(preset: SensorPreset, seed: int, seconds: float, as_current: bool = F
     for k in range(1, int(round(seconds * HZ)) + 1):
         t = k * DT
         p, v1 = _circle(t)
-        est.predict(sensors.accelerometer.measure([(b - a) / DT for a, b in zip(v, v1)]))
+        fx, fy, fz = sensors.accelerometer.measure(specific_force([(b - a) / DT for a, b in zip(v, v1)], 0.0, 0.0, 0.0))
+        est.predict((fx, fy, fz - G))                       # level, the attitude known: the world frame
         v = v1
-        for f in sensors.horizontal.step(t, p):
+        for f in sensors.horizontal.step(t, p, v):
             est.fuse_horizontal(f._replace(taken_at=f.arrives_at) if as_current else f)
-        for f in sensors.vertical.step(t, p):
+        for f in sensors.vertical.step(t, p, v):
             est.fuse_vertical(f._replace(taken_at=f.arrives_at) if as_current else f)
         rows.append((t, *np.subtract(est.position, p), *est.sigma))
     return np.array(rows)
@@ -67,9 +72,10 @@ def _rms(rows: np.ndarray, after_s: float) -> np.ndarray:
     return np.sqrt(np.mean(rows[rows[:, 0] >= after_s, 1:4] ** 2, axis=0))
 
 
-@pytest.mark.parametrize("name, ratio", [("mocap", 0.35), ("rtk", 0.5)])
+@pytest.mark.parametrize("name, ratio", [("mocap", 0.35), ("rtk", 0.6)])
 def test_filter_error_is_well_below_the_fix_noise(name, ratio):
-    """Measured over 30 s: mocap 0.27-0.29 of the fixes' 1 mm, rtk 0.44 (x, y) and 0.28 (z)."""
+    """Measured over 30 s: mocap 0.27-0.31 of the fixes' 1 mm, rtk 0.42-0.51 (the filter also
+    learns the accelerometer's bias, which the test's accelerometer has)."""
     preset = _white_only(PRESETS[name])
     rows = _track(preset, seed=1, seconds=30.0)
     noise = np.array([preset.horizontal.noise_m] * 2 + [preset.vertical.noise_m])
@@ -108,31 +114,36 @@ def test_before_its_first_fix_the_estimator_says_it_knows_nothing():
 
 
 def _hover(preset: SensorPreset, seed: int, seconds: float = 40.0) -> tuple[SimVehicle, np.ndarray]:
-    """A vehicle asked to hold (0, 0, 2): rows (truth x, y, z, estimate x, y, z) after 10 s."""
-    v = SimVehicle(state=hover_state(z=2.0), sensors=preset, sensor_seed=seed)
+    """A vehicle 2 s on its pad (its gyroscope calibrates at rest), then asked to hold (0, 0, 2):
+    rows (truth x, y, z, estimate x, y, z) after 15 s."""
+    v = SimVehicle(sensors=preset, sensor_seed=seed)
+    while v.time < 2.0:
+        v.step()
     v.arm(True)
     v.setpoint = Setpoint(position=(0.0, 0.0, 2.0), yaw=0.0)
     rows = []
     while v.time < seconds:
         v.step()
-        if v.time > 10.0:
+        if v.time > 15.0:
             rows.append((*v.state[:3], *v.estimate[:3]))
     return v, np.array(rows)
 
 
 def test_ideal_sensors_fly_the_truth_exactly():
-    v, rows = _hover(PRESETS["ideal"], 0, 12.0)
+    v, rows = _hover(PRESETS["ideal"], 0, 20.0)
     assert v.estimate is v.state and v.estimate_sigma is None
     assert np.array_equal(rows[:, :3], rows[:, 3:])
 
 
 def test_rtk_hover_stays_within_a_few_cm_on_truth():
-    """Measured: within 2.3 cm horizontally and 2.6 cm vertically of the setpoint over 30 s
-    (RTK's fixes: 1.1 cm and 2.2 cm per axis); the truth is not the estimate."""
+    """Measured: within 3.2 cm horizontally and 4.1 cm vertically of the setpoint over 25 s, 2.5
+    cm RMS (RTK's fixes: 1.1 cm and 2.2 cm per axis; attitude estimated from an MPU-6000 class
+    IMU and a compass; 2.3, 2.6 and 2.0 cm with the attitude known); the truth is not the
+    estimate."""
     v, rows = _hover(PRESETS["rtk"], 0)
     off = rows[:, :3] - (0.0, 0.0, 2.0)
-    assert np.hypot(off[:, 0], off[:, 1]).max() < 0.03 and np.abs(off[:, 2]).max() < 0.04
-    assert np.sqrt(np.mean(np.sum(off ** 2, axis=1))) < 0.02
+    assert np.hypot(off[:, 0], off[:, 1]).max() < 0.04 and np.abs(off[:, 2]).max() < 0.05
+    assert np.sqrt(np.mean(np.sum(off ** 2, axis=1))) < 0.03
     gap = np.sqrt(np.mean((rows[:, 3:] - rows[:, :3]) ** 2, axis=0))
     sx, sz = v.estimate_sigma
     assert np.all(gap > 0.3 * np.array([sx, sx, sz])) and np.all(gap < 2.0 * np.array([sx, sx, sz]))
@@ -140,10 +151,11 @@ def test_rtk_hover_stays_within_a_few_cm_on_truth():
 
 def test_the_controller_holds_its_estimate_not_the_truth():
     """With standalone GPS (seed 4: its error is 3 m) the estimate stays within 0.3 m of the
-    setpoint and the truth is off by the estimate's error."""
+    setpoint horizontally and 5 cm vertically (measured 0.26 m, 5.1 cm) and the truth is off by
+    the estimate's error."""
     _, rows = _hover(PRESETS["gps"], 4, 30.0)
     truth, est = rows[:, :3], rows[:, 3:]
-    assert np.hypot(est[:, 0], est[:, 1]).max() < 0.4 and np.abs(est[:, 2] - 2.0).max() < 0.05
+    assert np.hypot(est[:, 0], est[:, 1]).max() < 0.4 and np.abs(est[:, 2] - 2.0).max() < 0.07
     assert np.hypot(*(est - truth)[:, :2].T).mean() > 1.0
     assert np.allclose(truth.mean(axis=0) - (0.0, 0.0, 2.0), -(est - truth).mean(axis=0), atol=0.3)
 
@@ -239,3 +251,24 @@ def test_sensors_are_a_condition_of_the_run():
     assert sim_cli._config(sim_cli._parser().parse_args(["circle-yaw", "--sensors", "mocap"])).sensors == "mocap"
     with pytest.raises(SystemExit):
         sim_cli._parser().parse_args(["circle-yaw", "--sensors", "lidar"])
+
+
+def test_model_errors_are_a_condition_and_the_same_in_mlcs_sim_and_mlcs_sitl():
+    """With sensors every vehicle flies a plant ±5 % off its nominal model unless --model-error
+    says otherwise; vehicle i of `mlcs sim --seed S` flies the plant of `mlcs sitl --seed S`
+    instance i; with ideal sensing the plant is the model."""
+    rtk = SimConfig(sensors="rtk", seed=3).conditions(4)["model_error"]
+    assert rtk["pct"] == 5.0 and sorted(rtk["vehicles"]) == ["1", "2", "3", "4"]
+    assert len({tuple(v.values()) for v in rtk["vehicles"].values()}) == 4
+    assert all(abs(x) <= 5.0 for v in rtk["vehicles"].values() for x in v.values())
+    assert SimConfig().conditions()["model_error"]["vehicles"]["1"] == ModelError().as_dict()
+    assert SimConfig(sensors="mocap", model_error_pct=0.0).model_error(0) == ModelError()
+    with pytest.raises(ValueError, match="model error"):
+        SimConfig(model_error_pct=-1.0)
+    parsed = sim_cli._config(sim_cli._parser().parse_args(["circle-yaw", "--sensors", "rtk", "--model-error", "2"]))
+    assert parsed.model_error_percent == 2.0
+    fleet = SimFleet(PADS, SimConfig(sensors="rtk", seed=3), 50.0, 0.5)
+    for i, v in enumerate(fleet.vehicles):
+        sitl = VehicleConfig(instance=i, home=Home(47.397742, 8.545594, 488.0), seed=3, sensors="rtk")
+        assert v.model_error == sitl.model_error == SimConfig(sensors="rtk", seed=3).model_error(i)
+        assert v.plant == sitl.model_error.plant(v.params) and v.plant != v.params

@@ -9,7 +9,8 @@ import pytest
 from ground_station.assignment import AssignedFleet
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import load_mission
-from ground_station.sim import SimConfig, SimFleet, build_simulation, run_simulation
+from ground_station.sim import SimFleet, build_simulation, run_simulation
+from ground_station.sim_config import SimConfig
 
 PHASES = ["connect", "health", "arm", "takeoff", "assemble", "mission", "return", "land", "landed"]
 

@@ -17,7 +17,8 @@ from ground_station.formation.layer import FormationLayer
 from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.trajectory import variables
 from ground_station.report import error_metrics
-from ground_station.sim import SimConfig, simulate
+from ground_station.sim import simulate
+from ground_station.sim_config import SimConfig
 
 ANGLES = (3, 4, 5)
 

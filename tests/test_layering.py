@@ -65,7 +65,7 @@ def test_lower_layers_never_import_higher_ones(low, high):
 def test_only_the_in_process_fleet_imports_the_vehicle_simulation():
     users = sorted(m for m, deps in GRAPH.items()
                    if m.startswith("ground_station") and any(d.startswith("vehicle_sitl") for d in deps))
-    assert users == ["ground_station.sim"]
+    assert users == ["ground_station.sim", "ground_station.sim_config"]     # the fleet and what it simulates
 
 
 def test_no_import_cycles():

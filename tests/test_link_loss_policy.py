@@ -11,7 +11,8 @@ import pytest
 
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import LinkLossPolicy, load_mission
-from ground_station.sim import SimConfig, build_simulation, run_simulation
+from ground_station.sim import build_simulation, run_simulation
+from ground_station.sim_config import SimConfig
 
 LOST_AT = 40.0         # flight time; circle-yaw's mission starts at 22.5 s
 

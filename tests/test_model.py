@@ -22,11 +22,13 @@ from vehicle_sitl.model import (
     G,
     ArDroneParams,
     Firmware,
+    ModelError,
     State,
     Wind,
     derivative,
     ground_contact,
     hover_state,
+    model_error_percent,
     rk4_step,
     with_drag,
 )
@@ -404,3 +406,41 @@ def test_a_vehicle_at_rest_disarmed_stays_bit_for_bit_and_flies_when_armed():
     falling = SimVehicle(hover_state(z=5.0))
     falling.advance(100)
     assert falling.state.z < 4.9
+
+
+def test_model_errors_are_seeded_per_vehicle_and_bounded():
+    """Each of mass, thrust and drag uniform in ±PCT (1000 vehicles span it and average 0); the
+    same seed draws the same plant; 0 % is the nominal model; a bad percentage is refused."""
+    draws = np.array([dataclasses.astuple(ModelError.drawn(5.0, seed)) for seed in range(1000)])
+    assert np.abs(draws).max() <= 0.05 and np.abs(draws).max() > 0.049
+    assert np.abs(draws.mean(axis=0)).max() < 4 * 0.05 / math.sqrt(3 * 1000)
+    assert ModelError.drawn(5.0, 7) == ModelError.drawn(5.0, 7) != ModelError.drawn(5.0, 8)
+    assert ModelError.drawn(0.0, 7) == ModelError() and ModelError().plant(P) == P
+    for bad in (-1.0, 100.0, math.nan):
+        with pytest.raises(ValueError, match="model error"):
+            ModelError.drawn(bad, 0)
+    assert model_error_percent(None, ideal_sensors=True) == 0.0
+    assert model_error_percent(None, ideal_sensors=False) == 5.0 and model_error_percent(2.0, True) == 2.0
+
+
+def test_the_physics_flies_the_erred_plant_and_the_autopilot_keeps_the_nominal_model():
+    """+5 % mass, −5 % thrust coefficient: the firmware's hover voltage is the nominal one, so
+    the vehicle sinks until its loops make up the 10 % of thrust it lacks; the disturbance
+    observer finds it as a downward disturbance of 1.05/0.95 − 1 of g; it still holds its
+    altitude."""
+    err = ModelError(mass=0.05, thrust=-0.05, drag=0.1)
+    plant = err.plant(with_drag(P, 0.17))
+    assert (plant.m, plant.cf, plant.drag) == pytest.approx((P.m * 1.05, P.cf * 0.95, 0.17 * 1.1))
+    v = SimVehicle(hover_state(z=1.0), params=with_drag(P, 0.17), model_error=err)
+    nominal = SimVehicle(hover_state(z=1.0), params=with_drag(P, 0.17))
+    assert v.params == nominal.params and v._firmware.constants == nominal._firmware.constants
+    for u in (v, nominal):
+        u.arm(True)
+        u.setpoint = Setpoint(position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0), yaw=0.0)
+    v.advance(200)
+    nominal.advance(200)
+    assert v.state.z < nominal.state.z - 0.005                     # it sank first
+    v.advance(4000)
+    lacking = 1.05 / 0.95 - 1.0          # what the nominal model's thrust misses of the weight it lifts
+    assert v.observer.value[2] == pytest.approx(-lacking * G, rel=0.02)
+    assert v.state.z == pytest.approx(1.0, abs=0.005)

@@ -13,7 +13,8 @@ from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_spare
 from ground_station.formation.layer import FormationLayer
 from ground_station.report import build_report, error_metrics
-from ground_station.sim import SimConfig, simulate
+from ground_station.sim import simulate
+from ground_station.sim_config import SimConfig
 
 MISSIONS = Path(__file__).resolve().parents[1] / "ground_station" / "missions"
 LOSS_AT_S = 45.0          # flight time: mission time 17.5 s (take-off, 20 s assembly and settling first)

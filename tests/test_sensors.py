@@ -14,13 +14,16 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from vehicle_sitl.sensors import (PRESETS, Accelerometer, FixSensor, FixSource, GaussMarkov, Sensors,
-                                  normal_stream, sensor_preset)
+from vehicle_sitl.physics import G
+from vehicle_sitl.sensors import (PRESETS, Accelerometer, FixSensor, FixSource, GaussMarkov, Gyroscope, Sensors,
+                                  normal_stream, sensor_preset, specific_force)
 
 SOURCES = {"mocap": PRESETS["mocap"].horizontal,
            "rtk-horizontal": PRESETS["rtk"].horizontal, "rtk-vertical": PRESETS["rtk"].vertical,
-           "gps-horizontal": PRESETS["gps"].horizontal, "gps-barometer": PRESETS["gps"].vertical}
+           "gps-horizontal": PRESETS["gps"].horizontal, "gps-barometer": PRESETS["gps"].vertical,
+           "compass": PRESETS["gps"].heading}
 
 
 def _ramp(t: float) -> tuple[float, float, float]:
@@ -47,6 +50,10 @@ def test_presets_are_within_the_published_ranges():
     assert gps.horizontal.bias_m > 3 * gps.horizontal.noise_m      # mostly a slow wander
     assert gps.vertical.device.startswith("barometer")
     assert rtk.numbers()["horizontal"]["noise_m"] == 0.010
+    assert mocap.heading.rate_hz == mocap.horizontal.rate_hz and mocap.heading.bias_m == 0.0     # the rigid body
+    assert rtk.heading is gps.heading and rtk.heading.device.startswith("magnetometer")
+    assert rtk.numbers()["heading"]["noise_deg"] == 0.9 and rtk.numbers()["imu"]["accel_bias_mg"] == 3.0
+    assert all(PRESETS[n].imu.gyro_noise_density == math.radians(0.005) for n in ("mocap", "rtk", "gps"))
     with pytest.raises(ValueError, match="ideal, mocap, rtk, gps"):
         sensor_preset("lidar")
 
@@ -115,14 +122,59 @@ def test_gauss_markov_is_stationary_and_exact_for_any_step():
         assert np.corrcoef(pairs.T)[0, 1] == pytest.approx(math.exp(-1.0), abs=0.045)  # ± 0.012
 
 
-def test_accelerometer_adds_white_noise_of_its_density():
-    """σ = N·√f per sample for the MPU-6000's 400 µg/√Hz at 200 Hz (0.055 m/s²); uncorrelated."""
-    acc = Accelerometer(PRESETS["rtk"].accel_noise_density, 200.0, normal_stream(3, 0))
-    samples = np.array([acc.measure((1.0, -2.0, 0.5)) for _ in range(20_000)]) - (1.0, -2.0, 0.5)
+def test_accelerometer_adds_a_flight_bias_and_white_noise_of_its_density():
+    """σ = N·√f per sample for the MPU-6000's 400 µg/√Hz at 200 Hz (0.055 m/s²), uncorrelated,
+    around a bias that stays for the flight; the biases of 2000 accelerometers have the preset's
+    σ (3 mg ± 3 %)."""
+    imu = PRESETS["rtk"].imu
+    acc = Accelerometer(imu.accel_noise_density, imu.accel_bias, 200.0, normal_stream(3, 0))
+    samples = np.array([acc.measure((1.0, -2.0, 0.5)) for _ in range(20_000)]) - (1.0, -2.0, 0.5) - acc.bias
     assert acc.sigma == pytest.approx(400e-6 * 9.80665 * math.sqrt(200.0))
     assert np.std(samples) == pytest.approx(acc.sigma, rel=0.015)
     assert np.abs(np.mean(samples, axis=0)).max() < 4 * acc.sigma / math.sqrt(20_000)
     assert abs(np.corrcoef(samples[:-1, 0], samples[1:, 0])[0, 1]) < 0.03
+    biases = np.array([Accelerometer(0.0, imu.accel_bias, 200.0, normal_stream(s, 0)).bias for s in range(2000)])
+    assert np.std(biases) == pytest.approx(3e-3 * 9.80665, rel=0.03)
+
+
+def test_gyroscope_bias_wanders_and_its_noise_has_the_preset_density():
+    """White noise σ = 0.005 °/s/√Hz·√200 per sample; the bias is a Gauss–Markov process of σ
+    0.02 °/s and τ 300 s: over 1000 gyroscopes it has that σ (± 7 %: 3 standard errors), and
+    after 60 s it has moved by σ·√(2(1 − e^(−60/300))) = 0.6 σ RMS."""
+    imu = PRESETS["mocap"].imu
+    g = Gyroscope(imu, 200.0, normal_stream(5, 3))
+    b0 = g.bias
+    samples = np.array([g.measure((0.1, 0.2, -0.3)) for _ in range(20_000)]) - (0.1, 0.2, -0.3)
+    assert g.sigma == pytest.approx(math.radians(0.005) * math.sqrt(200.0))
+    assert np.std(np.diff(samples, axis=0)) / math.sqrt(2.0) == pytest.approx(g.sigma, rel=0.02)
+    assert np.abs(np.mean(samples[:2000], axis=0) - b0).max() < 0.3 * imu.gyro_bias   # in 10 s it barely moved
+    starts, moves = [], []
+    for seed in range(1000):
+        gyro = Gyroscope(dataclasses.replace(imu, gyro_noise_density=0.0), 10.0, normal_stream(seed, 3))
+        start = gyro.bias[0]
+        for _ in range(600):
+            gyro.measure((0.0, 0.0, 0.0))
+        starts.append(start)
+        moves.append(gyro.bias[0] - start)
+    assert imu.gyro_bias == pytest.approx(math.radians(0.02)) and imu.gyro_bias_tau_s == 300.0
+    assert np.std(starts) == pytest.approx(imu.gyro_bias, rel=0.07)
+    assert np.sqrt(np.mean(np.square(moves))) == pytest.approx(
+        imu.gyro_bias * math.sqrt(2.0 * (1.0 - math.exp(-60.0 / 300.0))), rel=0.07)
+
+
+@pytest.mark.parametrize("angles", [(0.0, 0.0, 0.0), (0.2, -0.1, 1.0), (-0.25, 0.25, -2.5)])
+def test_specific_force_is_the_body_frame_thrust_and_drag(angles):
+    """At rest the accelerometer reads g upwards in the body; flying, the world acceleration
+    a = R f − g ẑ of the force it reads."""
+    phi, theta, psi = angles
+    rest = specific_force((0.0, 0.0, 0.0), phi, theta, psi)
+    assert math.hypot(*rest) == pytest.approx(G)
+    assert rest == pytest.approx((-G * math.sin(theta), G * math.cos(theta) * math.sin(phi),
+                                  G * math.cos(theta) * math.cos(phi)))
+    a = np.array([0.7, -1.2, 0.4])
+    f = specific_force(a, phi, theta, psi)
+    r = Rotation.from_euler("ZYX", [psi, theta, phi]).as_matrix()
+    assert r @ np.array(f) - (0.0, 0.0, G) == pytest.approx(a)
 
 
 def test_the_same_seed_draws_the_same_errors():

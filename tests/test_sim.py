@@ -28,7 +28,8 @@ from ground_station.planner.mission import load_mission
 from ground_station.planner.trajectory import VARIABLES
 from ground_station.report import build_report, error_metrics
 from ground_station.run_log import FormationSeries, read_timeseries
-from ground_station.sim import SimConfig, simulate
+from ground_station.sim import simulate
+from ground_station.sim_config import SimConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 GOAL_M = 0.010          # 5× better than the paper's 50 mm

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ground_station.fleet import Target
-from ground_station.sim import SimConfig, SimFleet
+from ground_station.sim import SimFleet
+from ground_station.sim_config import SimConfig
 from ground_station.sim_radio import Telemetry
 from vehicle_sitl.model import State
 

@@ -14,6 +14,9 @@ from bridge.frames import enu_to_ned
 from sitl_fleet import mav, streaming_client
 from sitl_wire import collect
 from vehicle_sitl.cli import _config, add_arguments, main
+from vehicle_sitl.commander import Home
+from vehicle_sitl.model import ModelError, State
+from vehicle_sitl.runner import VehicleConfig
 from vehicle_sitl.sensors import PRESETS
 from vehicle_sitl.vehicle import SimVehicle
 
@@ -22,8 +25,11 @@ STEP_MS = 5        # the 200 Hz physics step
 
 
 def _twin_estimates(seed: int, steps: list[int]) -> dict[int, tuple[tuple[float, float, float], tuple[float, float]]]:
-    """(estimate, σ) of an in-process RTK vehicle idle at home after each number of steps."""
-    v, out = SimVehicle(sensors=PRESETS["rtk"], sensor_seed=seed), {}
+    """(estimate, σ) of an in-process RTK vehicle idle at home, facing north as `mlcs sitl`'s
+    instance 0 (the accelerometer's bias turns with the body), after each number of steps."""
+    v = SimVehicle(state=State(psi=VehicleConfig(0, Home(0.0, 0.0, 0.0)).yaw_enu), sensors=PRESETS["rtk"],
+                   sensor_seed=seed, model_error=ModelError.drawn(5.0, seed))
+    out = {}
     for k in range(1, max(steps) + 1):
         v.step()
         if k in steps:

@@ -79,6 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", choices=list(PRESETS), default="ideal",
                    help="what the vehicle measures its position with; PX4 flies and reports its estimate "
                         "(default ideal: the true state)")
+    p.add_argument("--model-error", metavar="PCT", type=float, default=None,
+                   help="the vehicle's mass, thrust and drag differ from the model its autopilot knows by up "
+                        "to ±PCT %% (seeded per vehicle, as in mlcs sim; default 5 with --sensors other than "
+                        "ideal, else 0)")
     p.add_argument("--params", type=Path, default=None, help="parameter file (NAME VALUE or QGC .params)")
     p.add_argument("--host", default="127.0.0.1", help="address the links bind to (and send to, without --partner)")
     p.add_argument("--partner", default=None, metavar="HOST",
@@ -120,7 +124,7 @@ def _config(a: argparse.Namespace, instance: int) -> VehicleConfig:
         gcs_remote_port=a.gcs_remote_port,
         wind_mean=ned_to_enu(mean * math.cos(heading), mean * math.sin(heading), 0.0), gust_sigma=gust,
         seed=a.seed, shared_gusts=a.shared_gusts, turbulence=a.turbulence, drag=a.drag, params_file=a.params,
-        signing_key=key, link=_impairment(a), sensors=a.sensors,
+        signing_key=key, link=_impairment(a), sensors=a.sensors, model_error_pct=a.model_error,
         observer=not a.no_observer, truth=not a.no_truth, zenoh_endpoint=a.zenoh)
 
 

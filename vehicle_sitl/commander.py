@@ -115,12 +115,14 @@ class Commander:
 
     @property
     def healthy(self) -> bool:
-        """Pre-arm checks pass: sensors calibrated, position estimate converged, GPS not failed."""
-        return self.now >= HEALTH_WARMUP_S and not self.gps_failed
+        """Pre-arm checks pass: sensors calibrated, position estimate converged, attitude
+        levelled and headed, GPS not failed."""
+        return self.now >= HEALTH_WARMUP_S and self.vehicle.attitude_ready and not self.gps_failed
 
     @property
     def landed(self) -> bool:
-        """On the ground for at least LANDED_DWELL_S (a bounce is not a landing)."""
+        """Touched down (the vehicle's land detector, or its contact with ideal sensing) for at
+        least LANDED_DWELL_S (a bounce is not a landing)."""
         return self._ground_since is not None and self.now - self._ground_since >= LANDED_DWELL_S
 
     def landed_state(self) -> int:
@@ -165,7 +167,7 @@ class Commander:
         if not self.healthy:
             self.announce(mav.MAV_SEVERITY_CRITICAL, "Arming denied: preflight checks not passed")
             return TEMPORARILY_REJECTED
-        if not self.vehicle.on_ground:
+        if not self.vehicle.touched_down:
             return TEMPORARILY_REJECTED
         self.vehicle.arm(True)
         self._armed_at = self.now
@@ -305,7 +307,7 @@ class Commander:
         if self.mode is Mode.OFFBOARD and self._updated_at is not None:
             self.offboard_s += self.now - self._updated_at
         self._updated_at = self.now
-        if v.on_ground:
+        if v.touched_down:
             if self._ground_since is None:
                 self._ground_since = self.now
         elif v.estimate.z > AIRBORNE_ALT_M:
@@ -461,7 +463,7 @@ class Commander:
     def _disarm(self, reason: str, force: bool = False) -> int:
         if not self.armed:
             return ACCEPTED
-        if not (self.landed or self.vehicle.on_ground or force):
+        if not (self.landed or self.vehicle.touched_down or force):
             self.announce(mav.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
             return TEMPORARILY_REJECTED
         self.vehicle.arm(False)

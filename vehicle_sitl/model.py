@@ -225,3 +225,45 @@ def vehicle_wind(seed: int, sysid: int, shared: bool, mean: tuple[float, float, 
 def with_drag(params: ArDroneParams, drag: float) -> ArDroneParams:
     """Copy of params with another linear drag coefficient."""
     return replace(params, drag=drag)
+
+
+DEFAULT_MODEL_ERROR_PCT = 5.0   # ± mass, thrust and drag error of a vehicle flying on sensors
+
+
+def model_error_percent(percent: float | None, ideal_sensors: bool) -> float:
+    """The ±% of a vehicle's model errors: `percent` if given, else 5 for a vehicle with sensors
+    and 0 for one with ideal sensing (which knows everything exactly, its plant included)."""
+    if percent is not None:
+        return percent
+    return 0.0 if ideal_sensors else DEFAULT_MODEL_ERROR_PCT
+
+
+@dataclass(frozen=True)
+class ModelError:
+    """How one vehicle differs from the model its autopilot knows (fractions: 0.03 is 3 % more):
+    its mass, its rotors' thrust coefficient and its drag. The physics flies the erred plant;
+    the firmware's hover voltage, the controller and the disturbance observer keep the nominal
+    model, so nothing on board knows the plant exactly (docs/design.md §6)."""
+
+    mass: float = 0.0
+    thrust: float = 0.0
+    drag: float = 0.0
+
+    @classmethod
+    def drawn(cls, percent: float, seed: int) -> "ModelError":
+        """Each error uniform in ±percent, from vehicle `seed`'s own stream (the same vehicle of
+        `mlcs sim --seed S` and `mlcs sitl --seed S` draws the same plant)."""
+        if not (math.isfinite(percent) and 0.0 <= percent < 100.0):
+            raise ValueError(f"model error must be a percentage in [0, 100), got {percent}")
+        rng = random.Random(f"model-error/{seed}")
+        return cls(*(percent / 100.0 * rng.uniform(-1.0, 1.0) for _ in range(3)))
+
+    def plant(self, params: ArDroneParams) -> ArDroneParams:
+        """The vehicle as the physics flies it."""
+        return replace(params, m=params.m * (1.0 + self.mass), cf=params.cf * (1.0 + self.thrust),
+                       drag=params.drag * (1.0 + self.drag))
+
+    def as_dict(self) -> dict[str, float]:
+        """For report.json's conditions: each error in percent."""
+        return {"mass_pct": round(100.0 * self.mass, 4), "thrust_pct": round(100.0 * self.thrust, 4),
+                "drag_pct": round(100.0 * self.drag, 4)}

@@ -21,7 +21,7 @@ from .commander import Commander, Home
 from .controller import DEFAULT_GAINS
 from .link import UdpLink
 from .mavlink_server import MavlinkServer
-from .model import ArDroneParams, State, vehicle_wind, with_drag
+from .model import ArDroneParams, ModelError, State, model_error_percent, vehicle_wind, with_drag
 from .params import Params
 from .sensors import sensor_preset
 from .streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetry
@@ -63,6 +63,7 @@ class VehicleConfig:
     params_file: Path | None = None
     signing_key: bytes | None = None
     sensors: str = "ideal"          # sensor preset (vehicle_sitl.sensors), seeded with `seed`
+    model_error_pct: float | None = None   # ± of the plant's errors (vehicle_sitl.model.model_error_percent)
     truth: bool = False                   # publish mlcs/sim/<id>/truth (mlcs sitl: on unless --no-truth)
     zenoh_endpoint: str | None = None     # its router (None: MLCS_ZENOH_ENDPOINT or the default)
 
@@ -74,6 +75,12 @@ class VehicleConfig:
     def sensor_seed(self) -> int:
         """Vehicle i's sensor errors: the fleet's seed + i, as vehicle i + 1 in `mlcs sim`."""
         return self.seed + self.instance
+
+    @property
+    def model_error(self) -> ModelError:
+        """The plant this vehicle flies, drawn as vehicle i + 1 of `mlcs sim` draws it."""
+        percent = model_error_percent(self.model_error_pct, sensor_preset(self.sensors).ideal)
+        return ModelError.drawn(percent, self.sensor_seed)
 
 
 class VehicleProcess:
@@ -91,7 +98,8 @@ class VehicleProcess:
                             cfg.turbulence, rates.physics_dt)
         gains = DEFAULT_GAINS if cfg.observer else replace(DEFAULT_GAINS, disturbance_tau_s=0.0)
         self.vehicle = SimVehicle(state=State(psi=cfg.yaw_enu), params=model, rates=rates, wind=wind, gains=gains,
-                                  sensors=sensor_preset(cfg.sensors), sensor_seed=cfg.sensor_seed)
+                                  sensors=sensor_preset(cfg.sensors), sensor_seed=cfg.sensor_seed,
+                                  model_error=cfg.model_error)
         self.commander = Commander(self.vehicle, params, cfg.home)
         self.telemetry = Telemetry(self.commander, cfg.sysid)
         self.server = MavlinkServer(self.commander, self.telemetry, cfg.sysid)
@@ -116,7 +124,7 @@ class VehicleProcess:
         return tm.SimConditions(sysid=c.sysid, speed_factor=c.speed_factor, sensors=c.sensors,
                                 wind_mean=tuple(c.wind_mean), gust_sigma=c.gust_sigma, turbulence=c.turbulence,
                                 shared_gusts=c.shared_gusts, drag_kg_s=c.drag, observer=c.observer, seed=c.seed,
-                                link=c.link.as_dict())
+                                link=c.link.as_dict(), model_error=self.vehicle.model_error.as_dict())
 
     def _delay_line(self, name: str) -> ImpairedLine | None:
         """The `--link-*` impairment of one direction, in vehicle time, or None without one."""

@@ -14,17 +14,33 @@ Published figures behind the presets (σ per axis; a circular-Gaussian CEP is 1.
 - rtk: u-blox ZED-F9P data sheet (UBX-17051259): RTK 0.01 m + 1 ppm CEP horizontal, 0.01 m +
   1 ppm R50 vertical; PX4's u-blox driver runs the F9P at 10 Hz; latency PX4's default
   EKF2_GPS_DELAY, 110 ms. In flight (multipath, short baselines) we take 1 cm white + 5 mm bias
-  horizontal, 2 cm + 1 cm vertical (1.1 cm and 2.2 cm in all), bias τ 60 s (assumed).
+  horizontal, 2 cm + 1 cm vertical (1.1 cm and 2.2 cm in all), bias τ 60 s (assumed). With each
+  fix the receiver's Doppler velocity, 0.05 m/s (the data sheet's velocity accuracy) horizontal
+  and 0.1 m/s vertical (assumed), which EKF2 fuses by default (EKF2_GPS_CTRL).
 - gps: u-blox NEO-M8N data sheet (UBX-15031086): 2.5 m CEP horizontal; PX4's u-blox driver runs
   the M8 at 5 Hz (CFG-RATE 200 ms); delay EKF2_GPS_DELAY 110 ms. Most of a standalone fix's
   error is slow (ionosphere, ephemeris, multipath): 2.0 m bias wandering with τ 300 s (assumed;
-  it moves ≈ 0.5 m in 10 s) + 0.3 m white noise, 2.0 m per axis in all (CEP 2.4 m). Altitude from the barometer, as PX4's
+  it moves ≈ 0.5 m in 10 s) + 0.3 m white noise, 2.0 m per axis in all (CEP 2.4 m); its Doppler
+  velocity 0.05 m/s (the data sheet's velocity accuracy). Altitude from the barometer, as PX4's
   EKF2_HGT_REF default: MS5611 data sheet, 10 cm altitude resolution; fused at PX4's
   EKF2_BARO_RATE 20 Hz with EKF2_BARO_DELAY 0 ms; its drift (weather and temperature move the
   pressure by ~1 hPa ≈ 8 m over hours) as a 0.5 m bias with τ 300 s (assumed).
-- IMU: MPU-6000 product specification (PS-MPU-6000A-00): accelerometer noise 400 µg/√Hz (the
-  ICM-20602 of newer boards: 100 µg/√Hz). Sampled at the physics rate, σ = N·√f per sample.
-  No accelerometer bias is modelled (EKF2 estimates it; see vehicle_sitl.estimator).
+- IMU (every preset but `ideal`): MPU-6000 product specification (PS-MPU-6000A-00): gyroscope
+  rate noise spectral density 0.005 °/s/√Hz, accelerometer noise 400 µg/√Hz (the ICM-42688-P of
+  newer boards, DS-000347: 2.8 m°/s/√Hz and 70 µg/√Hz: we keep the noisier part). Both sampled at
+  the physics rate, σ = N·√f per sample. Biases: the MPU-6000's zero-rate output drifts ±20 °/s
+  over its −40…85 °C range (≈ 0.16 °/s/°C; the ICM-42688-P's ±0.005 °/s/°C) and its zero-g level
+  ±35 mg (≈ 0.3 mg/°C). PX4 calibrates the gyroscope at rest before arming (gyro_calibration)
+  and the accelerometer once on the bench, and holds a Pixhawk's IMU warm, so what is left in
+  flight: a gyro bias wandering as Gauss–Markov σ 0.02 °/s (72 °/h, several times the 5-20 °/h
+  bias instability of consumer MEMS gyroscopes, for the temperature drift), τ 300 s, and an
+  accelerometer bias constant over a flight, σ 3 mg per axis (both assumed, within those data
+  sheets' drifts). EKF2 estimates both; so do ours (vehicle_sitl.attitude, vehicle_sitl.estimator).
+- Heading (yaw) of the attitude estimator: mocap gives the rigid body's orientation (1 mm
+  marker noise over a 0.2 m marker base, four markers: 0.15°, assumed, 100 Hz, 5 ms); rtk and
+  gps a magnetometer (IST8310 class, PX4's usual external compass: 0.3 µT RMS noise in the
+  ≈ 20 µT horizontal field of mid-latitudes, 0.9° per sample; what calibration leaves of the
+  motors' and frame's field as a 2° bias wandering with τ 300 s: assumed), at 50 Hz.
 """
 
 from __future__ import annotations
@@ -35,6 +51,8 @@ from dataclasses import asdict, dataclass
 from typing import Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
+
+from .physics import G
 
 G0 = 9.80665          # m/s² per g (the unit of accelerometer data sheets)
 TIME_EPS_S = 1e-9     # sample times are compared with this slack (they are sums of steps)
@@ -57,7 +75,8 @@ def normal_stream(seed: int, stream: int) -> Normal:
 
 @dataclass(frozen=True)
 class FixSource:
-    """One source of position fixes: rate, latency, white noise and wandering bias, per axis."""
+    """One source of fixes: rate, latency, white noise and wandering bias, per axis (metres for
+    a position source, radians for a heading source)."""
 
     device: str
     rate_hz: float
@@ -65,6 +84,7 @@ class FixSource:
     noise_m: float          # white noise σ
     bias_m: float           # σ of the Gauss–Markov bias
     bias_tau_s: float       # its correlation time
+    velocity_noise_m_s: float | None = None   # a GNSS receiver's (Doppler) velocity with each fix: white σ
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "bias_tau_s"):
@@ -73,6 +93,8 @@ class FixSource:
         for name in ("delay_s", "noise_m", "bias_m"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{self.device}: {name} must be >= 0")
+        if self.velocity_noise_m_s is not None and not self.velocity_noise_m_s >= 0.0:
+            raise ValueError(f"{self.device}: velocity_noise_m_s must be >= 0")
 
     @property
     def sigma_m(self) -> float:
@@ -81,17 +103,43 @@ class FixSource:
 
 
 @dataclass(frozen=True)
+class Imu:
+    """The inertial sensors of a preset: white noise densities and what is left of their biases
+    in flight (the module doc names the data sheets)."""
+
+    device: str
+    gyro_noise_density: float       # rad/s/√Hz
+    gyro_bias: float                # rad/s, σ of the Gauss–Markov bias per axis
+    gyro_bias_tau_s: float
+    accel_noise_density: float      # m/s²/√Hz
+    accel_bias: float               # m/s², σ of the bias per axis, constant over a flight
+
+    def numbers(self) -> dict[str, object]:
+        return {"device": self.device,
+                "gyro_noise_deg_s_per_rt_hz": round(math.degrees(self.gyro_noise_density), 6),
+                "gyro_bias_deg_s": round(math.degrees(self.gyro_bias), 6), "gyro_bias_tau_s": self.gyro_bias_tau_s,
+                "accel_bias_mg": round(self.accel_bias / G0 * 1e3, 6)}
+
+
+@dataclass(frozen=True)
 class SensorPreset:
-    """What a vehicle measures its position with; `ideal` has no sensors (the truth is flown)."""
+    """What a vehicle measures its position, attitude and heading with; `ideal` has no sensors
+    (the truth is flown)."""
 
     name: str
     horizontal: FixSource | None = None
     vertical: FixSource | None = None
-    accel_noise_density: float = 0.0    # m/s²/√Hz
+    imu: Imu | None = None
+    heading: FixSource | None = None     # yaw fixes (rad): motion capture or a magnetometer
 
     @property
     def ideal(self) -> bool:
         return self.horizontal is None
+
+    @property
+    def accel_noise_density(self) -> float:
+        """m/s²/√Hz (0 without sensors)."""
+        return self.imu.accel_noise_density if self.imu is not None else 0.0
 
     def numbers(self) -> dict[str, object]:
         """The preset and its figures, for report.json's conditions."""
@@ -99,26 +147,33 @@ class SensorPreset:
             return {"preset": self.name}
         return {"preset": self.name,
                 "horizontal": asdict(self.horizontal), "vertical": asdict(self.vertical),
-                "accel_noise_ug_per_rt_hz": round(self.accel_noise_density / G0 * 1e6, 3)}
+                "accel_noise_ug_per_rt_hz": round(self.accel_noise_density / G0 * 1e6, 3),
+                "imu": self.imu.numbers(),
+                "heading": {"device": self.heading.device, "rate_hz": self.heading.rate_hz,
+                            "delay_s": self.heading.delay_s, "noise_deg": round(math.degrees(self.heading.noise_m), 6),
+                            "bias_deg": round(math.degrees(self.heading.bias_m), 6),
+                            "bias_tau_s": self.heading.bias_tau_s}}
 
 
-_MPU6000_ACCEL_NOISE = 400e-6 * G0          # m/s²/√Hz
+_IMU = Imu("MPU-6000 class", math.radians(0.005), math.radians(0.02), 300.0, 400e-6 * G0, 3e-3 * G0)
 _MOCAP = FixSource("motion capture (Vicon class)", 100.0, 0.005, 0.001, 0.0002, 30.0)
+_MOCAP_HEADING = FixSource("motion capture rigid body (Vicon class)", 100.0, 0.005, math.radians(0.15), 0.0, 30.0)
+_COMPASS = FixSource("magnetometer (IST8310 class)", 50.0, 0.0, math.radians(0.9), math.radians(2.0), 300.0)
 _GPS_DELAY_S = 0.110                        # PX4 EKF2_GPS_DELAY default
 
 PRESETS: dict[str, SensorPreset] = {
     "ideal": SensorPreset("ideal"),
-    "mocap": SensorPreset("mocap", _MOCAP, _MOCAP, _MPU6000_ACCEL_NOISE),
+    "mocap": SensorPreset("mocap", _MOCAP, _MOCAP, _IMU, _MOCAP_HEADING),
     "rtk": SensorPreset(
         "rtk",
-        FixSource("RTK GNSS (u-blox ZED-F9P class)", 10.0, _GPS_DELAY_S, 0.010, 0.005, 60.0),
-        FixSource("RTK GNSS (u-blox ZED-F9P class)", 10.0, _GPS_DELAY_S, 0.020, 0.010, 60.0),
-        _MPU6000_ACCEL_NOISE),
+        FixSource("RTK GNSS (u-blox ZED-F9P class)", 10.0, _GPS_DELAY_S, 0.010, 0.005, 60.0, 0.05),
+        FixSource("RTK GNSS (u-blox ZED-F9P class)", 10.0, _GPS_DELAY_S, 0.020, 0.010, 60.0, 0.10),
+        _IMU, _COMPASS),
     "gps": SensorPreset(
         "gps",
-        FixSource("GNSS (u-blox NEO-M8N class)", 5.0, _GPS_DELAY_S, 0.3, 2.0, 300.0),
+        FixSource("GNSS (u-blox NEO-M8N class)", 5.0, _GPS_DELAY_S, 0.3, 2.0, 300.0, 0.05),
         FixSource("barometer (MS5611 class)", 20.0, 0.0, 0.1, 0.5, 300.0),
-        _MPU6000_ACCEL_NOISE),
+        _IMU, _COMPASS),
 }
 
 
@@ -148,11 +203,13 @@ class GaussMarkov:
 
 
 class Fix(NamedTuple):
-    """One position measurement on its source's axes, and when it was taken and delivered."""
+    """One measurement on its source's axes (and the velocity along them, from a source that
+    has one), and when it was taken and delivered."""
 
     taken_at: float
     arrives_at: float
     position: tuple[float, ...]
+    velocity: tuple[float, ...] | None = None
 
 
 class FixSensor:
@@ -170,45 +227,86 @@ class FixSensor:
         self._bias = [GaussMarkov(source.bias_m, source.bias_tau_s, normal) for _ in self.axes]
         self._in_flight: deque[Fix] = deque()
 
-    def step(self, t: float, position: Sequence[float]) -> list[Fix]:
-        """Take a fix of `position` (the truth at time t) if one is due; the fixes delivered by t."""
+    def step(self, t: float, position: Sequence[float], velocity: Sequence[float] | None = None) -> list[Fix]:
+        """Take a fix of `position` (the truth at time t, and its `velocity` for a source that
+        measures one) if one is due; the fixes delivered by t."""
         if t + TIME_EPS_S >= self._due:
-            self._take(t, position)
+            self._take(t, position, velocity)
         out: list[Fix] = []
         flight = self._in_flight
         while flight and flight[0].arrives_at <= t + TIME_EPS_S:
             out.append(flight.popleft())
         return out
 
-    def _take(self, t: float, position: Sequence[float]) -> None:
+    def _take(self, t: float, position: Sequence[float], velocity: Sequence[float] | None) -> None:
         dt = t - self._last_fix_t
         noise, normal = self.source.noise_m, self._normal
         measured = tuple(position[a] + b.advance(dt) + noise * normal() for a, b in zip(self.axes, self._bias))
-        self._in_flight.append(Fix(t, t + self.source.delay_s, measured))
+        v_noise = self.source.velocity_noise_m_s
+        speed = (None if v_noise is None or velocity is None
+                 else tuple(velocity[a] + v_noise * normal() for a in self.axes))
+        self._in_flight.append(Fix(t, t + self.source.delay_s, measured, speed))
         self._last_fix_t = t
         self._taken += 1
         self._due = self._t0 + self._taken / self.source.rate_hz
 
 
 class Accelerometer:
-    """The model's mean acceleration over each physics step (its velocity change over the step,
-    as the delta-velocity an IMU delivers to EKF2) plus white noise of the preset's density.
+    """Specific force in the body frame (the thrust and drag per kilogram an IMU measures, its
+    delta-velocity over each physics step as EKF2 receives it) plus a bias constant over the
+    flight and white noise of the preset's density."""
 
-    World frame: the attitude is known exactly (it is not estimated here), so rotating body-frame
-    specific force into the world and adding gravity gives the same as this.
-    """
-
-    def __init__(self, noise_density: float, rate_hz: float, normal: Normal) -> None:
+    def __init__(self, noise_density: float, bias_sigma: float, rate_hz: float, normal: Normal) -> None:
         self.sigma = noise_density * math.sqrt(rate_hz)    # m/s² per sample
+        self.bias = (bias_sigma * normal(), bias_sigma * normal(), bias_sigma * normal())
         self._normal = normal
 
-    def measure(self, accel: Sequence[float]) -> tuple[float, float, float]:
-        n, s = self._normal, self.sigma
-        return accel[0] + s * n(), accel[1] + s * n(), accel[2] + s * n()
+    def measure(self, force: Sequence[float]) -> tuple[float, float, float]:
+        n, s, b = self._normal, self.sigma, self.bias
+        return force[0] + b[0] + s * n(), force[1] + b[1] + s * n(), force[2] + b[2] + s * n()
+
+
+class Gyroscope:
+    """Body rates plus a wandering (Gauss–Markov) bias and white noise of the preset's density."""
+
+    def __init__(self, imu: Imu, rate_hz: float, normal: Normal) -> None:
+        self.sigma = imu.gyro_noise_density * math.sqrt(rate_hz)   # rad/s per sample
+        self._dt = 1.0 / rate_hz
+        self._bias = [GaussMarkov(imu.gyro_bias, imu.gyro_bias_tau_s, normal) for _ in range(3)]
+        self._normal = normal
+
+    @property
+    def bias(self) -> tuple[float, float, float]:
+        b = self._bias
+        return b[0].value, b[1].value, b[2].value
+
+    def measure(self, rates: Sequence[float]) -> tuple[float, float, float]:
+        """One sample of the true body rates (p, q, r), one physics step after the last."""
+        n, s, dt = self._normal, self.sigma, self._dt
+        bx, by, bz = (b.advance(dt) for b in self._bias)
+        return rates[0] + bx + s * n(), rates[1] + by + s * n(), rates[2] + bz + s * n()
+
+
+def specific_force(accel: Sequence[float], phi: float, theta: float, psi: float) -> tuple[float, float, float]:
+    """What an accelerometer measures, body frame: R^T (a + g·ẑ) for the world (ENU)
+    acceleration a of a body at Euler angles (ZYX, rad)."""
+    return body_from_world((accel[0], accel[1], accel[2] + G), phi, theta, psi)
+
+
+def body_from_world(v: Sequence[float], phi: float, theta: float, psi: float) -> tuple[float, float, float]:
+    """R^T v, R = Rz(ψ)·Ry(θ)·Rx(φ) (the model's rotation, body → world)."""
+    sf, cf, st, ct, sp, cp = (math.sin(phi), math.cos(phi), math.sin(theta), math.cos(theta),
+                              math.sin(psi), math.cos(psi))
+    x = cp * v[0] + sp * v[1]              # Rz(ψ)^T v
+    y = -sp * v[0] + cp * v[1]
+    z = v[2]
+    x, z = ct * x - st * z, st * x + ct * z   # Ry(θ)^T
+    return x, cf * y + sf * z, -sf * y + cf * z   # Rx(φ)^T
 
 
 class Sensors:
-    """One vehicle's seeded sensors: accelerometer, horizontal and vertical position sources.
+    """One vehicle's seeded sensors: IMU (accelerometer, gyroscope), horizontal and vertical
+    position sources, and the heading source.
 
     Each has its own random stream of `seed`, apart from the gusts', so `mlcs sim` and
     `mlcs sitl` with the same seed and instance draw the same sensor errors.
@@ -218,6 +316,9 @@ class Sensors:
         if preset.ideal:
             raise ValueError("the ideal preset has no sensors")
         self.preset = preset
-        self.accelerometer = Accelerometer(preset.accel_noise_density, physics_hz, normal_stream(seed, 0))
+        imu = preset.imu
+        self.accelerometer = Accelerometer(imu.accel_noise_density, imu.accel_bias, physics_hz, normal_stream(seed, 0))
         self.horizontal = FixSensor(preset.horizontal, (0, 1), normal_stream(seed, 1), t0)
         self.vertical = FixSensor(preset.vertical, (2,), normal_stream(seed, 2), t0)
+        self.gyroscope = Gyroscope(imu, physics_hz, normal_stream(seed, 3))
+        self.heading = FixSensor(preset.heading, (0,), normal_stream(seed, 4), t0)

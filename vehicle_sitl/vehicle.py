@@ -5,12 +5,16 @@ Rates follow the real system: physics and firmware at 200 Hz, the ArDrone's 30 H
 rate for the position controller (docs/design.md §6).
 
 With a sensor preset other than `ideal` the autopilot flies on what it measures: the sensors
-(vehicle_sitl.sensors) feed the estimator (vehicle_sitl.estimator) at every physics step, and
-controller and firmware get `estimate`, the true state with position and velocity replaced by
-the estimate (attitude and rates stay true: they are not estimated). The truth stays in
-`state`. With `ideal` there is no estimator at all and `estimate` is `state` itself. A
-disturbance observer (vehicle_sitl.disturbance) tells the controller what drag and wind do,
-from the measured acceleration.
+(vehicle_sitl.sensors) feed the attitude estimator (vehicle_sitl.attitude) and the position
+estimator (vehicle_sitl.estimator) at every physics step, controller and firmware get
+`estimate` (estimated position, velocity, attitude and body rates; the rotor speeds it
+commands), and the land detector (vehicle_sitl.land_detector) decides what the autopilot
+believes about touching the ground. The truth stays in `state`, the physics' contact flag in
+`on_ground`. With `ideal` there are no sensors and no estimators: `estimate` is `state` itself
+and ground contact is the physics' (`touched_down`). A disturbance observer
+(vehicle_sitl.disturbance) tells the controller what drag and wind do, from the measured
+acceleration. `model_error` makes the physics fly another plant than the nominal model the
+firmware, controller and observer know.
 """
 
 from __future__ import annotations
@@ -19,14 +23,20 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .attitude import AttitudeEstimator
 from .controller import DEFAULT_GAINS, AttitudeSetpoint, Gains, Setpoint, attitude_control, control, integral_rates
 from .disturbance import DisturbanceObserver
 from .estimator import PositionEstimator
-from .model import ArDroneParams, Firmware, State, Wind
-from .physics import DISARMED, FLYING, IDLE, physics_step, run_steps
-from .sensors import PRESETS, SensorPreset, Sensors
+from .land_detector import Z_VEL_MAX_M_S, LandDetector, LandInputs
+from .model import ArDroneParams, Firmware, ModelError, State, Wind
+from .physics import DISARMED, FLYING, G, IDLE, physics_step, run_steps
+from .sensors import PRESETS, SensorPreset, Sensors, specific_force
 
 IDLE_FRACTION = 0.3  # armed on the ground, rotors spin at this fraction of the hover voltage
+# Ground contact in a descent: level, the firmware's vertical-speed loop asked for its fastest
+# descent, so the thrust falls to its least and the land detector's maybe-landed can follow (PX4's
+# position control likewise stops pushing into the ground once its land detector says contact).
+THROTTLED_DOWN = (0.0, 0.0, -1.0, 0.0)
 _NO_OBSERVER = ((1.0, 1.0), 0.0, 0.0)   # run_steps' observer constants when there is none (unused)
 
 
@@ -56,8 +66,10 @@ class SimVehicle:
     def __init__(self, state: State | None = None, params: ArDroneParams | None = None,
                  rates: Rates | None = None, gains: Gains = DEFAULT_GAINS,
                  wind: Wind | None = None, sensors: SensorPreset = PRESETS["ideal"],
-                 sensor_seed: int = 0) -> None:
-        self.params = params or ArDroneParams()
+                 sensor_seed: int = 0, model_error: ModelError = ModelError()) -> None:
+        self.params = params or ArDroneParams()       # the model the autopilot knows
+        self.model_error = model_error
+        self.plant = model_error.plant(self.params)   # the vehicle the physics flies
         self.rates = rates or Rates()
         self.gains = gains
         self.wind = wind or Wind()
@@ -73,7 +85,7 @@ class SimVehicle:
         self.on_ground = self.state.z <= 0.0
         self.wind_now: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._firmware = Firmware(self.params, rate_hz=self.rates.physics_hz)
-        self._rates = self.params.rates                 # what the compiled physics takes, computed once
+        self._rates = self.plant.rates                  # what the compiled physics takes, computed once
         self._dt, self._control_every = self.rates.physics_dt, self.rates.control_every
         self._control_dt = self._control_every * self._dt
         v = IDLE_FRACTION * self.params.v0
@@ -86,25 +98,42 @@ class SimVehicle:
         self.sensors = sensors
         self._sensors: Sensors | None = None
         self._estimator: PositionEstimator | None = None
+        self._attitude: AttitudeEstimator | None = None
+        self.land_detector: LandDetector | None = None
         self._estimate: State | None = None
         self.observer = DisturbanceObserver(self.params, gains.disturbance_tau_s) if gains.disturbance_tau_s > 0 else None
         self._observer = self.observer.constants(self._dt) if self.observer is not None else None
+        fw = self._firmware.constants
+        self._least_volts = fw[9] - 0.4 * (fw[10] - fw[9])    # the firmware's least collective (c_z = -0.4)
         if not sensors.ideal:
             s, hz = self.state, self.rates.physics_hz
             self._sensors = Sensors(sensors, sensor_seed, hz, self.time)
             self._estimator = PositionEstimator(sensors, hz, (s.x, s.y, s.z), (s.vx, s.vy, s.vz), self.time)
+            self._attitude = AttitudeEstimator(self._dt)
+            self.land_detector = LandDetector()
 
     @property
     def estimate(self) -> State:
-        """What the autopilot believes: the true state with the estimated position and velocity."""
+        """What the autopilot believes: estimated position, velocity, attitude and body rates,
+        and the rotor speeds it drives (the truth itself with ideal sensors)."""
         est = self._estimator
         if est is None:
             return self.state
         if self._estimate is None:
-            s = self.state
-            self._estimate = State(*est.position, *est.velocity, s.phi, s.theta, s.psi, s.p, s.q, s.r,
-                                   s.w1, s.w2, s.w3, s.w4)
+            s, att = self.state, self._attitude
+            self._estimate = State(*est.position, *est.velocity, *att.euler(), *att.rates, s.w1, s.w2, s.w3, s.w4)
         return self._estimate
+
+    @property
+    def touched_down(self) -> bool:
+        """What the autopilot believes about ground contact: the land detector's `landed`, or
+        with ideal sensing the physics' contact (the truth, as everything else it flies on)."""
+        return self.on_ground if self.land_detector is None else self.land_detector.landed
+
+    @property
+    def attitude_ready(self) -> bool:
+        """The attitude estimate has its tilt and heading (always, with ideal sensors)."""
+        return self._attitude is None or self._attitude.ready
 
     @property
     def estimate_sigma(self) -> tuple[float, float] | None:
@@ -137,7 +166,7 @@ class SimVehicle:
 
     def _integrate(self, dt: float) -> None:
         """Advance the controller's integral term; frozen on the ground so it cannot wind up."""
-        if self.on_ground:
+        if self.touched_down:
             return
         lim = self.gains.integral_limit
         (r0, r1, r2), (i0, i1, i2) = integral_rates(self.estimate, self.setpoint, self.gains), self.integral
@@ -145,8 +174,10 @@ class SimVehicle:
                          min(lim, max(-lim, i2 + r2 * dt)))
 
     def _command(self) -> None:
-        """The position (or attitude) controller's update, every control_every physics steps."""
+        """The position (or attitude) controller's update, every control_every physics steps
+        (the land detector first: what it decides gates the integral term)."""
         dt = self._control_dt
+        descending = self.land_detector is not None and self._detect_landing()
         if self.armed and isinstance(self.setpoint, AttitudeSetpoint):
             self.commands = attitude_control(self.estimate, self.setpoint, self._tilt(dt),
                                              self.hover_thrust, self.gains, self.params)
@@ -158,6 +189,8 @@ class SimVehicle:
                 (i0, i1, i2), (d0, d1, d2) = added, self.observer.value
                 added = (i0 - d0, i1 - d1, i2 - d2)
             self.commands = control(self.estimate, self.setpoint, self.gains, self.params, added)
+            if descending and self.land_detector.ground_contact:
+                self.commands = THROTTLED_DOWN    # as PX4's position control on ground contact in a descent
         else:
             self.commands = (0.0, 0.0, 0.0, 0.0)
 
@@ -216,9 +249,23 @@ class SimVehicle:
             self.time += self._dt
         self._steps += steps
 
+    def _detect_landing(self) -> bool:
+        """One land-detector update from what the autopilot knows: the thrust it commands (as a
+        fraction of the firmware's least-to-hover collective), its estimates, its setpoint.
+        Returns whether the setpoint asks to descend."""
+        e, sp = self.estimate, self.setpoint
+        least, hover = self._least_volts, self._firmware.constants[9]
+        thrust = (sum(self.volts) / 4.0 - least) / (hover - least)
+        descent = isinstance(sp, Setpoint) and sp.velocity[2] is not None and sp.velocity[2] < -Z_VEL_MAX_M_S
+        asked = descent or not isinstance(sp, Setpoint)     # no climb-rate control: not required
+        self.land_detector.update(self.time, LandInputs(self.armed, thrust, (e.vx, e.vy, e.vz), (e.p, e.q, e.r),
+                                                        asked))
+        return descent
+
     def _sensed_step(self) -> None:
-        """One physics step through the sensors: the estimator sees it, and the observer gets the
-        accelerometer's (noisy) acceleration."""
+        """One physics step through the sensors: the estimators see it, and the observer gets the
+        acceleration the autopilot measures (its accelerometer in its estimated attitude, less
+        the estimated bias)."""
         dt, drive = self._dt, self._drive()
         if drive == FLYING:
             self.volts = self._firmware.voltages(self.estimate, self.commands)
@@ -230,25 +277,40 @@ class SimVehicle:
         self.state = s = State._make(nxt)
         self.time += dt
         self._steps += 1
-        accel = self._sensors.accelerometer.measure(((s.vx - before.vx) / dt, (s.vy - before.vy) / dt,
-                                                     (s.vz - before.vz) / dt))
-        self._sense(accel)
+        accel = self._sense(((s.vx - before.vx) / dt, (s.vy - before.vy) / dt, (s.vz - before.vz) / dt))
         if self.observer is not None:
-            if self.on_ground or not self.armed:
+            if self.touched_down or not self.armed:
                 self.observer.reset()
             else:
-                self.observer.update(accel, s, dt)
+                self.observer.update(accel, self.estimate, dt)
 
-    def _sense(self, accel: tuple[float, float, float]) -> None:
-        """The sensors see the step just taken; the estimator predicts and fuses what arrived."""
-        s, sensors, est = self.state, self._sensors, self._estimator
-        est.predict(accel)
-        truth = (s.x, s.y, s.z)
-        for fix in sensors.horizontal.step(self.time, truth):
+    def _sense(self, true_accel: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The sensors see the step just taken (its mean acceleration `true_accel`, ENU): the
+        attitude estimator turns and corrects, the position estimator predicts with the measured
+        acceleration and fuses the fixes that arrived. Returns that acceleration (ENU, m/s²)
+        less the position estimator's error of it."""
+        s, sensors, est, att = self.state, self._sensors, self._estimator, self._attitude
+        force = sensors.accelerometer.measure(specific_force(true_accel, s.phi, s.theta, s.psi))
+        rates = sensors.gyroscope.measure((s.p, s.q, s.r))
+        turn = att.update(rates, force, est.acceleration_error, at_rest=not self.armed)
+        fx, fy, fz = att.to_world(force)
+        if turn != (0.0, 0.0, 0.0):
+            est.took_out(_cross(turn, (fx, fy, fz)))
+        est.predict((fx, fy, fz - G))
+        truth, speed = (s.x, s.y, s.z), (s.vx, s.vy, s.vz)
+        for fix in sensors.horizontal.step(self.time, truth, speed):
             est.fuse_horizontal(fix)
-        for fix in sensors.vertical.step(self.time, truth):
+        for fix in sensors.vertical.step(self.time, truth, speed):
             est.fuse_vertical(fix)
+        for fix in sensors.heading.step(self.time, (s.psi,)):
+            att.heading_fix(fix.position[0])
         self._estimate = None
+        ex, ey, ez = est.acceleration_error
+        return fx - ex, fy - ey, fz - G - ez
+
+
+def _cross(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def warm_up() -> None:
