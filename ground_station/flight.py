@@ -354,13 +354,13 @@ class Flight(LossRecovery):
 
     def _notify_mission_tick(self, j: int, q: np.ndarray, xi: np.ndarray, cmd: FormationCommand) -> None:
         truth, virtual = self.fleet.truth(), self._virtual()
-        if truth is not None and virtual:                  # judged as the layer measured: a virtual slot on ξ_d
+        if truth is not None and virtual:                  # live views: the truth as the layer measured it
             truth = truth.copy()
             truth[virtual] = self.layer.xi_d[j].reshape(-1, 3)[virtual]
         tick = MissionTick.judged(self.layer, j, q, xi, cmd, truth)
-        # The run folder leaves a virtual slot out; live views show where the vehicles are seen.
-        recorded, live = (tick.without(virtual), dataclasses.replace(tick, xi=self._xi.reshape(-1).copy())) \
-            if virtual else (tick, tick)
+        # The run folder judges the robots that fly alone; live views show where the vehicles are seen.
+        recorded, live = (tick, tick) if not virtual else \
+            (tick.without(virtual, self.layer), dataclasses.replace(tick, xi=self._xi.reshape(-1).copy()))
         for o in self._observers:
             o.on_mission_tick(recorded if o is self.recorder else live)
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from ground_station.fleet import Target
 from ground_station.formation.controller import FormationCommand
+from ground_station.formation.flown import flown_formation
 from ground_station.formation.layer import FormationLayer
 
 
@@ -71,24 +72,29 @@ class MissionTick:
                    truth=truth, q_true=q_true)
 
 
-    def without(self, slots: Sequence[int]) -> "MissionTick":
-        """This tick with robots `slots` (0-based) nobody flies any more marked NaN: their
-        positions, setpoints and place in the formation (docs/design.md §10, on_loss)."""
-        rows = np.zeros(len(self.xi), dtype=bool)
-        for k in slots:
-            rows[3 * k:3 * k + 3] = True
+    def without(self, slots: Sequence[int], layer: FormationLayer) -> "MissionTick":
+        """This tick with robots `slots` (0-based) nobody flies marked NaN (their positions,
+        setpoints and place in the formation), and q, q_true measured from the robots that fly
+        alone (formation.flown): what is judged never holds a robot placed on its desired
+        position, as the layer's own q does (docs/design.md §10, on_loss)."""
+        flown = np.ones(len(self.xi) // 3, dtype=bool)
+        flown[list(slots)] = False
+        rows = np.repeat(~flown, 3)
         cols = rows.copy()
-        cols[:9] = False                                   # robots 1-3 are never dropped
+        cols[:9] = False                                   # robots 1-3's columns are the pose and shape
 
         def nan(a: np.ndarray | None, mask: np.ndarray) -> np.ndarray | None:
             return None if a is None else np.where(mask, np.nan, a)
+
+        def judged(xi: np.ndarray | None) -> np.ndarray | None:
+            return None if xi is None else flown_formation(xi, flown, layer.q_d[self.j], layer.xi_d[self.j])
 
         c = self.command
         command = dataclasses.replace(c, xi_d=nan(c.xi_d, rows), xi_dot_r=nan(c.xi_dot_r, rows),
                                       xi_ddot_ff=nan(c.xi_ddot_ff, rows), q_dot_r=nan(c.q_dot_r, cols),
                                       q_tilde=nan(c.q_tilde, cols))
-        return dataclasses.replace(self, q_d=nan(self.q_d, cols), q=nan(self.q, cols), xi=nan(self.xi, rows),
-                                   command=command, truth=nan(self.truth, rows), q_true=nan(self.q_true, cols))
+        return dataclasses.replace(self, q_d=nan(self.q_d, cols), q=judged(self.xi), xi=nan(self.xi, rows),
+                                   command=command, truth=nan(self.truth, rows), q_true=judged(self.truth))
 
 
 class FlightObserver:

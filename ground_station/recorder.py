@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ground_station.formation.flown import flown_formation
 from ground_station.formation.layer import FormationLayer
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
 from ground_station.run_log import FormationSeries
@@ -123,22 +124,21 @@ def with_truth(outcome: FlightOutcome, truth: np.ndarray | None, performance: di
     """The outcome judged on truth that came in beside the flight (`mlcs fly` with SITL
     vehicles): truth (N, n, 3) at each mission tick, NaN where unknown, becomes the series' ξ
     and its formation q, what the layer saw is kept as q_meas, ξ_meas — as the recorder does with
-    truth known at the tick. `performance` (how the truth was found) joins the outcome's; the
-    series stays as it is without truth, or when it has truth already."""
+    truth known at the tick, and as there a slot nobody flew at a tick (NaN ξ_d, on_loss) is left
+    out of ξ and of q, which the robots that flew alone define (formation.flown). `performance`
+    (how the truth was found) joins the outcome's; the series stays as it is without truth, or
+    when it has truth already."""
     series = outcome.series
     outcome = dataclasses.replace(outcome, performance={**outcome.performance, **performance})
     if truth is None or series.q_meas is not None or not len(series) or not np.isfinite(truth).any():
         return outcome
-    dropped = ~np.isfinite(series.xi_d)             # robots nobody flew at that tick (on_loss)
-    xi = np.where(dropped, np.nan, np.asarray(truth, dtype=float).reshape(len(series), series.q_d.shape[1]))
+    n = series.robots
+    flown = np.isfinite(series.xi_d).reshape(len(series), n, 3).all(axis=2)
+    xi = np.where(np.repeat(flown, 3, axis=1), np.asarray(truth, dtype=float).reshape(len(series), 3 * n), np.nan)
     q = np.full_like(xi, np.nan)
-    for k in np.flatnonzero((np.isfinite(xi) | dropped).all(axis=1)):
+    for k in range(len(series)):          # NaN where truth is missing or its triangle is degenerate
         j = int(round(series.t[k] / layer.dt))
-        try:
-            q[k] = layer.formation(j, np.where(dropped[k], layer.xi_d[j], xi[k]))
-        except ValueError:
-            pass                          # a degenerate triangle: that tick has no true formation
-    q[dropped] = np.nan                   # past robot 3 a robot's columns in q are its own
+        q[k] = flown_formation(xi[k], flown[k], layer.q_d[j], layer.xi_d[j])
     judged = FormationSeries(t=series.t, q_d=series.q_d, q=q, xi_d=series.xi_d, xi=xi, q_meas=series.q,
                              xi_meas=series.xi, sp_vel=series.sp_vel, sp_acc=series.sp_acc)
     return dataclasses.replace(outcome, series=judged)

@@ -29,6 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ground_station.formation.flown import defined_variables
 from ground_station.planner.mission import MIN_SAMPLES_AFTER_TRANSIENT, Mission
 from ground_station.planner.trajectory import VARIABLES, variables
 from ground_station.run_log import FormationSeries, write_json
@@ -90,22 +91,29 @@ def estimated_series(series: FormationSeries) -> FormationSeries:
     return FormationSeries(t=series.t, q_d=series.q_d, q=series.q_meas, xi_d=series.xi_d, xi=series.xi_meas)
 
 
+def _flown(series: FormationSeries, mask: np.ndarray) -> np.ndarray:
+    """(T, N) of the ticks in `mask`: whether each slot was flown (a robot nobody flies has no ξ_d)."""
+    return np.isfinite(series.xi_d[mask]).reshape(int(mask.sum()), series.robots, 3).all(axis=2)
+
+
 def invalid_samples(series: FormationSeries, transient_s: float) -> int:
-    """Samples after T0 whose formation error or positions are not finite (a failed fk, a tick
-    without truth): counted in the report, never silently left out of it."""
+    """Samples after T0 whose formation error or positions are not finite where the flown slots
+    define them (a failed fk, a tick without truth): counted in the report, never silently left
+    out of it."""
     mask = after_transient(series, transient_s)
-    flown = np.isfinite(series.xi_d[mask])                  # a robot nobody flies (on_loss) has no ξ_d
-    ok = (np.all(np.isfinite(series.q_tilde[mask]) | ~flown, axis=1)
-          & np.all(np.isfinite(series.xi[mask]) | ~flown, axis=1))
+    flown = _flown(series, mask)
+    ok = (np.all(np.isfinite(series.q_tilde[mask]) | ~defined_variables(flown), axis=1)
+          & np.all(np.isfinite(series.xi[mask]) | ~np.repeat(flown, 3, axis=1), axis=1))
     return int((~ok).sum())
 
 
 def truth_samples(series: FormationSeries, transient_s: float) -> int:
-    """Samples after T0 with the true positions of every vehicle (0 without truth)."""
+    """Samples after T0 with the true positions of every flown vehicle (0 without truth)."""
     if series.xi_meas is None:
         return 0
     mask = after_transient(series, transient_s)
-    return int(np.all(np.isfinite(series.xi[mask]) | ~np.isfinite(series.xi_d[mask]), axis=1).sum())
+    flown = np.repeat(_flown(series, mask), 3, axis=1)
+    return int(np.all(np.isfinite(series.xi[mask]) | ~flown, axis=1).sum())
 
 
 def paper_bounds(peak_errors: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:

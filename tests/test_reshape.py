@@ -8,11 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ground_station.formation.controller import measure
+from ground_station.formation.flown import flown_formation
 from ground_station.observer import FlightObserver
 from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_spare
 from ground_station.formation.layer import FormationLayer
+from ground_station.recorder import with_truth
 from ground_station.report import build_report, error_metrics
+from ground_station.run_log import FormationSeries
 from ground_station.sim import SimConfig, simulate
 
 MISSIONS = Path(__file__).resolve().parents[1] / "ground_station" / "missions"
@@ -69,6 +73,40 @@ class _LiveTicks(FlightObserver):
         self.ticks.append((tick.t, tick.xi.copy(), tick.command.xi_d.copy()))
 
 
+def test_after_a_corner_is_lost_the_errors_are_those_of_the_robots_that_fly():
+    """Robot 2 (a corner of the triangle) lost: from the loss on, its columns are NaN, the pose
+    is fitted to the five robots that fly (moving one moves it) and p_F, β_F are undefined;
+    `mlcs fly`'s truth path (recorder.with_truth) judges the same, whatever the truth says of
+    the lost vehicle."""
+    m = dataclasses.replace(load_mission("hexagon"), on_loss="reshape")
+    r = simulate(m, SimConfig(duration_s=50.0, link_losses=((2, LOSS_AT_S),)))
+    s, layer = r.series, FormationLayer(m, duration_s=50.0)
+    t_loss = r.outcome.reshapes[0]["mission_time_s"]
+    after = s.t >= t_loss - 1e-9
+    for a in (s.xi, s.xi_d, s.xi_meas):
+        assert np.isnan(a[after, 3:6]).all() and np.isfinite(a[~after, 3:6]).all()
+    for q in (s.q, s.q_meas):
+        assert np.isnan(q[after][:, [6, 8]]).all() and np.isfinite(q[after][:, [0, 1, 2, 3, 4, 5, 7, 9]]).all()
+    flown = np.array([True, False, True, True, True, True])
+    moved_by, old_way = [], []
+    for k in np.flatnonzero(after)[::25]:
+        j = int(round(s.t[k] / layer.dt))
+        np.testing.assert_allclose(s.q[k], flown_formation(s.xi[k], flown, layer.q_d[j], layer.xi_d[j]), atol=1e-12)
+        moved = s.xi[k].copy()
+        moved[9] += 0.05                                                   # robot 4, no corner
+        moved_by.append(flown_formation(moved, flown, layer.q_d[j], layer.xi_d[j])[0] - s.q[k, 0])
+        old_way.append(measure(np.where(np.isfinite(s.xi[k]), s.xi[k], layer.xi_d[j]), layer.q_d[j])[0] - s.q[k, 0])
+    assert min(moved_by) > 0.005                                           # the pose is the flown robots'
+    assert max(np.abs(old_way)) > 1e-5                                     # not the triangle with robot 2 on ξ_d
+    rep = build_report(m.name, s, m.transient_s)
+    assert rep["invalid_samples"] == 0 and rep["ok"]                       # undefined is not invalid
+    seen = FormationSeries(t=s.t, q_d=s.q_d, q=s.q_meas, xi_d=s.xi_d, xi=s.xi_meas, sp_vel=s.sp_vel, sp_acc=s.sp_acc)
+    truth = np.where(np.isfinite(s.xi), s.xi, 1e3).reshape(len(s), 6, 3)   # the lost vehicle's truth: anything
+    flown_truth = with_truth(dataclasses.replace(r.outcome, series=seen), truth, {}, layer).series
+    np.testing.assert_allclose(flown_truth.q, s.q, atol=1e-12)
+    np.testing.assert_array_equal(np.isnan(flown_truth.xi), np.isnan(s.xi))
+
+
 def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
     m = load_mission("hexagon-spare")
     assert m.vehicles == 7 and m.spares == 1 and m.on_loss == "spare"
@@ -84,6 +122,12 @@ def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
     assert not np.isfinite(r.series.xi_d[during, 3:6]).any()                          # robot 2 not judged meanwhile
     assert any(e["kind"] == "spare_in_place" and e["sysid"] == 7 for e in r.events)
     _assert_within_goal(m, r.series)
+    # judged on the robots that fly: robot 2's side of the triangle is undefined until the spare is in it
+    whole = r.series.t >= spare["until_mission_time_s"] + 0.1
+    assert np.isnan(r.series.xi[during, 3:6]).all() and np.isnan(r.series.xi_meas[during, 3:6]).all()
+    assert np.isnan(r.series.q[during][:, [6, 8]]).all() and np.isfinite(r.series.q[whole][:, 6:9]).all()
+    moving = r.series.t >= spare["from_mission_time_s"]
+    assert np.isnan(r.series.xi_d[moving, 18:21]).all()                              # its own place left behind
 
 
 def test_a_path_through_the_lost_vehicle_is_refused_and_everyone_lands(tmp_path):
