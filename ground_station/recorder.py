@@ -83,15 +83,15 @@ class FlightRecorder(FlightObserver):
 
     def on_mission_tick(self, tick: MissionTick) -> None:
         """With truth, the series' q and ξ are the true ones and what the layer saw is kept
-        beside (q_meas, xi_meas); without, q and ξ are what the layer saw."""
-        cmd = tick.command
+        beside (q_meas, xi_meas); a tick without truth in a flight that has it elsewhere is NaN
+        in q and ξ (never what the layer saw in truth's place); without any, q and ξ are what the
+        layer saw."""
+        cmd, none = tick.command, self._no_values
         if tick.truth is not None:
             self._has_truth = True
-            q = tick.q_true if tick.q_true is not None else self._no_values
-            blocks = (tick.q_d, q, cmd.xi_d, tick.truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
-        else:
-            blocks = (tick.q_d, tick.q, cmd.xi_d, tick.xi, self._no_values, self._no_values, cmd.xi_dot_r,
-                      cmd.xi_ddot_ff)
+        truth = tick.truth if tick.truth is not None else none
+        q_true = tick.q_true if tick.q_true is not None else none
+        blocks = (tick.q_d, q_true, cmd.xi_d, truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
         row = np.concatenate(([tick.t], *(np.asarray(b, dtype=float).reshape(self._width) for b in blocks)))
         self._file.write(row.tobytes())
         self._ticks += 1
@@ -104,7 +104,7 @@ class FlightRecorder(FlightObserver):
         self._file.seek(0, 2)
         cols = {name: data[:, 1 + w * k:1 + w * (k + 1)].copy() for k, name in enumerate(_BLOCKS)}
         if not self._has_truth:
-            cols["q_meas"] = cols["xi_meas"] = None
+            cols["q"], cols["xi"] = cols.pop("q_meas"), cols.pop("xi_meas")
         return FormationSeries(t=data[:, 0].copy(), **cols)
 
     def outcome(self, ended: str, landed: bool, t_end: float, **extra: object) -> FlightOutcome:

@@ -4,9 +4,13 @@ Shared by `mlcs sim` and `mlcs fly`: everything takes a `FormationSeries` (plain
 plain dicts. Errors are measured after the transient T0 (`transient_s`): RMS and peak of |q̃| per
 formation variable (metres or radians), of the rotation error angle `rot`, and of each robot's
 position error |ξ_i − ξ_d,i|. A flight is judged on the vehicles' true positions wherever the
-fleet knows them (always in `mlcs sim`; `mlcs fly` when SITL vehicles publish their truth):
-`errors` then come from truth and `errors_estimated` from what the ground station saw; without
-truth both come from what it saw (`errors_source` says which).
+fleet knows them for at least 95 % of the mission ticks after T0 (always in `mlcs sim`; `mlcs
+fly` when SITL vehicles publish their truth): `errors` then come from truth and
+`errors_estimated` from what the ground station saw; otherwise both come from what it saw
+(`errors_source` says which) and truth over fewer ticks is kept apart (`errors_truth_partial`).
+Every figure's coverage of its ticks is reported and a judgement (`passed`, `ok`) needs 95 %
+(ground_station.coverage). After a loss (on_loss) the errors are those of the robots that fly
+(formation.flown).
 
 report.json (tools read it; fields may be added, never renamed):
     {"mission": NAME, "duration_s": T, "transient_s": T0,
@@ -14,6 +18,9 @@ report.json (tools read it; fields may be added, never renamed):
      "vehicles": {"1": {"position": {"rms": E, "peak": E}}, "2": …, "3": …},
      "errors_source": "truth" | "telemetry", "errors_estimated": {like errors},
      "vehicles_estimated": {like vehicles}, "truth_samples": N (of "samples", those with truth),
+     "errors_truth_partial", "vehicles_truth_partial": {like errors, vehicles} or null,
+     "coverage": {"ticks": N, "truth": F or null, "errors": {"x_F": F, …}, "vehicles": {"1": F, …}},
+     "under_covered": ["x_F", "vehicle 2", …],
      "paper": {"y_F": {"peak": 0.05}, …} or {},
      "passed": {"y_F.peak": true, …}, "ended": "completed" | reason, "ok": bool,
      "conditions": {…}, "samples": N, …}
@@ -29,7 +36,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ground_station.formation.flown import defined_variables
+from ground_station.coverage import COVERAGE_MIN, field_coverage, invalid_ticks, short_of_minimum, truth_ticks
 from ground_station.planner.mission import MIN_SAMPLES_AFTER_TRANSIENT, Mission
 from ground_station.planner.trajectory import VARIABLES, variables
 from ground_station.run_log import FormationSeries, write_json
@@ -72,9 +79,10 @@ def after_transient(series: FormationSeries, transient_s: float) -> np.ndarray:
     return series.t >= transient_s - 1e-9
 
 
-def error_metrics(series: FormationSeries, transient_s: float) -> dict[str, Any]:
-    """{"errors": {key: {"rms", "peak"}}, "vehicles": {"1": {"position": {...}}, …}} after T0."""
-    mask = after_transient(series, transient_s)
+def error_metrics(series: FormationSeries, transient_s: float, ticks: np.ndarray | None = None) -> dict[str, Any]:
+    """{"errors": {key: {"rms", "peak"}}, "vehicles": {"1": {"position": {...}}, …}} after T0, or
+    over the boolean mask `ticks` when given."""
+    mask = after_transient(series, transient_s) if ticks is None else ticks
     errors = {v: _stats(series.q_tilde[mask, k]) for k, v in enumerate(variables(series.robots))}
     errors["rot"] = _stats(series.rot[mask])
     d = (series.xi - series.xi_d)[mask].reshape(-1, series.robots, 3)
@@ -91,29 +99,15 @@ def estimated_series(series: FormationSeries) -> FormationSeries:
     return FormationSeries(t=series.t, q_d=series.q_d, q=series.q_meas, xi_d=series.xi_d, xi=series.xi_meas)
 
 
-def _flown(series: FormationSeries, mask: np.ndarray) -> np.ndarray:
-    """(T, N) of the ticks in `mask`: whether each slot was flown (a robot nobody flies has no ξ_d)."""
-    return np.isfinite(series.xi_d[mask]).reshape(int(mask.sum()), series.robots, 3).all(axis=2)
-
-
 def invalid_samples(series: FormationSeries, transient_s: float) -> int:
     """Samples after T0 whose formation error or positions are not finite where the flown slots
-    define them (a failed fk, a tick without truth): counted in the report, never silently left
-    out of it."""
-    mask = after_transient(series, transient_s)
-    flown = _flown(series, mask)
-    ok = (np.all(np.isfinite(series.q_tilde[mask]) | ~defined_variables(flown), axis=1)
-          & np.all(np.isfinite(series.xi[mask]) | ~np.repeat(flown, 3, axis=1), axis=1))
-    return int((~ok).sum())
+    define them (coverage.invalid_ticks)."""
+    return invalid_ticks(series, after_transient(series, transient_s))
 
 
 def truth_samples(series: FormationSeries, transient_s: float) -> int:
     """Samples after T0 with the true positions of every flown vehicle (0 without truth)."""
-    if series.xi_meas is None:
-        return 0
-    mask = after_transient(series, transient_s)
-    flown = np.repeat(_flown(series, mask), 3, axis=1)
-    return int(np.all(np.isfinite(series.xi[mask]) | ~flown, axis=1).sum())
+    return truth_ticks(series, after_transient(series, transient_s))
 
 
 def paper_bounds(peak_errors: Mapping[str, Any] | None) -> dict[str, dict[str, float]]:
@@ -136,19 +130,34 @@ def check_bounds(errors: Mapping[str, Mapping[str, float]],
     return passed
 
 
+def _coverage(judged: FormationSeries, series: FormationSeries, ticks: np.ndarray) -> dict[str, Any]:
+    """{"ticks": n, "truth": fraction or None (no truth), "errors": {…}, "vehicles": {…}} over
+    `ticks`: the truth's of `series`, the errors' and vehicles' of the `judged` one."""
+    n = int(ticks.sum())
+    truth = truth_ticks(series, ticks) / n if series.xi_meas is not None and n else None
+    return {"ticks": n, "truth": truth, **field_coverage(judged, ticks)}
+
+
 def build_report(mission: str, series: FormationSeries, transient_s: float, *,
                  duration_s: float | None = None, paper: Mapping[str, Any] | None = None,
                  conditions: Mapping[str, Any] | None = None, ended: str = "completed",
                  extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The report.json dict (shape in the module doc). duration_s defaults to the last sample."""
+    """The report.json dict (shape in the module doc). duration_s defaults to the last sample.
+
+    The errors come from truth only where it covers COVERAGE_MIN of the ticks after T0 (what it
+    gives over fewer is kept as errors_truth_partial); `passed` and `ok` need the errors' source
+    to cover as much (ground_station.coverage)."""
     seen = estimated_series(series)
-    n_truth = truth_samples(series, transient_s)
-    estimated = error_metrics(seen, transient_s)
-    metrics = error_metrics(series, transient_s) if n_truth else estimated
+    after = after_transient(series, transient_s)
+    samples, n_truth = int(after.sum()), truth_samples(series, transient_s)
+    by_truth = series.xi_meas is not None and samples > 0 and n_truth >= COVERAGE_MIN * samples
+    judged = series if by_truth else seen
+    metrics, estimated = error_metrics(judged, transient_s), error_metrics(seen, transient_s)
+    partial = error_metrics(series, transient_s) if n_truth and not by_truth else {"errors": None, "vehicles": None}
+    coverage = _coverage(judged, series, after)
     bounds = paper_bounds(paper)
-    passed = check_bounds(metrics["errors"], bounds)
-    judged = series if n_truth else seen
-    samples = int(after_transient(series, transient_s).sum())
+    passed = {key: ok and (coverage["errors"].get(key.split(".")[0]) or 0.0) >= COVERAGE_MIN
+              for key, ok in check_bounds(metrics["errors"], bounds).items()}
     invalid = invalid_samples(judged, transient_s)
     if duration_s is None:
         duration_s = float(series.t[-1]) if len(series) else 0.0
@@ -158,18 +167,24 @@ def build_report(mission: str, series: FormationSeries, transient_s: float, *,
         "transient_s": float(transient_s),
         "errors": metrics["errors"],
         "vehicles": metrics["vehicles"],
-        "errors_source": "truth" if n_truth else "telemetry",
+        "errors_source": "truth" if by_truth else "telemetry",
         "errors_estimated": estimated["errors"],
         "vehicles_estimated": estimated["vehicles"],
+        "errors_truth_partial": partial["errors"],
+        "vehicles_truth_partial": partial["vehicles"],
         "paper": bounds,
         "passed": passed,
         "ended": ended,
-        "ok": ended == "completed" and all(passed.values()) and samples - invalid >= MIN_SAMPLES_AFTER_TRANSIENT,
+        "ok": False,                                       # below, once every coverage is known
         "conditions": dict(conditions or {}),
         "samples": samples,
         "invalid_samples": invalid,
         "truth_samples": n_truth,
+        "coverage": coverage,
+        "under_covered": short_of_minimum(coverage),
     }
+    report["ok"] = (ended == "completed" and all(passed.values()) and not report["under_covered"]
+                    and samples - invalid >= MIN_SAMPLES_AFTER_TRANSIENT)
     report.update(extra or {})
     return report
 
@@ -195,14 +210,39 @@ def _fmt_conditions(cond: Mapping[str, Any]) -> list[str]:
     return rows
 
 
+def _percent(fraction: float | None) -> str:
+    return "—" if fraction is None else f"{100.0 * fraction:.1f} %"
+
+
+def _coverage_line(report: Mapping[str, Any]) -> list[str]:
+    """The status block's coverage: of truth, the lowest of the errors' fields, what falls short."""
+    cov = report.get("coverage")
+    if not cov:
+        return []
+    fields = [f for group in ("errors", "vehicles") for f in cov[group].values() if f is not None]
+    line = (f"- **Coverage** of the {cov['ticks']} mission ticks after T0: truth {_percent(cov['truth'])}"
+            f"; every error at least {_percent(min(fields) if fields else None)}")
+    under = report.get("under_covered")
+    if under:
+        line += f" — below {COVERAGE_MIN:.0%}, so not judged OK: {', '.join(under)}"
+    return [line]
+
+
 def _source_note(report: Mapping[str, Any]) -> list[str]:
-    """Where the errors come from (nothing for a report older than errors_source)."""
+    """Where the errors come from, and why (nothing for a report older than errors_source)."""
     source = report.get("errors_source")
     if source is None:
         return []
+    n, samples = report.get("truth_samples", "?"), report.get("samples", "?")
+    truth = (report.get("coverage") or {}).get("truth")
     if source == "truth":
-        return [f"Measured on the vehicles' true positions ({report.get('truth_samples', '?')} of "
-                f"{report.get('samples', '?')} samples); the ground station's own view follows below.", ""]
+        return [f"Measured on the vehicles' true positions (truth at {n} of {samples} ticks, {_percent(truth)}); "
+                "the ground station's own view follows below.", ""]
+    if report.get("errors_truth_partial"):
+        return [f"Measured on what the ground station saw (telemetry): the truth covered only {_percent(truth)} "
+                f"of the mission ticks after T0 ({n} of {samples}), below the {COVERAGE_MIN:.0%} it needs to "
+                "judge the flight; its figures over those ticks alone (report.json's `errors_truth_partial`) "
+                "follow below.", ""]
     return ["Measured on what the ground station saw (telemetry): no ground truth was available.", ""]
 
 
@@ -219,19 +259,43 @@ def _error_table(errors: Mapping[str, Any], paper: Mapping[str, Any], passed: Ma
     return lines
 
 
-def _robot_table(report: Mapping[str, Any], truth: bool) -> list[str]:
-    seen = report.get("vehicles_estimated") or {}
-    if not truth:
+def _robot_table(vehicles: Mapping[str, Any], estimated: Mapping[str, Any] | None = None) -> list[str]:
+    """|ξ_i − ξ_d,i| per robot; beside it what the ground station saw, when `estimated` is given."""
+    if estimated is None:
         lines = ["| robot | RMS | peak |", "|---|---|---|"]
     else:
         lines = ["| robot | RMS | peak | RMS (estimated) | peak (estimated) |", "|---|---|---|---|---|"]
-    for rid, v in report.get("vehicles", {}).items():
+    for rid, v in vehicles.items():
         p = v.get("position", {})
         row = f"| {rid} | {format_error('x_F', p.get('rms'))} | {format_error('x_F', p.get('peak'))} |"
-        if truth:
-            e = seen.get(rid, {}).get("position", {})
+        if estimated is not None:
+            e = estimated.get(rid, {}).get("position", {})
             row += f" {format_error('x_F', e.get('rms'))} | {format_error('x_F', e.get('peak'))} |"
         lines.append(row)
+    return lines
+
+
+def _error_sections(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
+    """The formation and robot errors: the judged ones, what the ground station saw beside truth,
+    and partial truth apart."""
+    truth = report.get("errors_source") == "truth"
+    estimated = report.get("errors_estimated")
+    lines = ["## Formation errors after T0" + (" (ground truth)" if truth else ""), "",
+             *_source_note(report), *_error_table(report["errors"], paper, report.get("passed", {}))]
+    lines += ["", "Positions and shape lengths in mm, angles in degrees (report.json: metres and "
+              "radians). `rot` is the angle of R_dᵀR; near θ_F = ±90° the split of a rotation "
+              "between φ_F and ψ_F is unobservable, so judge orientation by `rot` there.", ""]
+    if truth and estimated:
+        lines += ["## Formation errors after T0 as the ground station saw them (estimated)", "",
+                  *_error_table(estimated, paper, check_bounds(estimated, paper)), ""]
+    partial = report.get("errors_truth_partial")
+    if partial:
+        lines += [f"## Formation errors on the partial truth ({report.get('truth_samples')} of "
+                  f"{report.get('samples')} ticks after T0; not a judgement of the flight)", "",
+                  *_error_table(partial, paper, {}), "",
+                  *_robot_table(report.get("vehicles_truth_partial") or {}), ""]
+    lines += ["## Robot position errors |ξ_i − ξ_d,i| after T0", "",
+              *_robot_table(report.get("vehicles", {}), report.get("vehicles_estimated") or {} if truth else None)]
     return lines
 
 
@@ -239,7 +303,6 @@ def render_markdown(report: Mapping[str, Any], figures: list[str] | tuple[str, .
                     transient_note: str = DEFAULT_TRANSIENT_NOTE, description: str = "") -> str:
     """Human-readable report: status, conditions, error table with the paper's bounds, figures."""
     paper = report.get("paper", {})
-    passed = report.get("passed", {})
     lines = [f"# Formation flight report: {report['mission']}", ""]
     if description:
         lines += [description, ""]
@@ -248,22 +311,12 @@ def render_markdown(report: Mapping[str, Any], figures: list[str] | tuple[str, .
               f"- **Mission time flown:** {report['duration_s']:.2f} s; metrics over t ≥ T0 = "
               f"{report['transient_s']:.2f} s ({report.get('samples', '?')} samples"
               + (f", {report['invalid_samples']} of them invalid: no finite error or position"
-                 if report.get("invalid_samples") else "") + ")", ""]
+                 if report.get("invalid_samples") else "") + ")", *_coverage_line(report), ""]
     lines += ["## How T0 is chosen", "", transient_note, ""]
     cond = report.get("conditions") or {}
     if cond:
         lines += ["## Conditions", "", "| condition | value |", "|---|---|", *_fmt_conditions(cond), ""]
-    truth = report.get("errors_source") == "truth"
-    estimated = report.get("errors_estimated")
-    lines += ["## Formation errors after T0" + (" (ground truth)" if truth else ""), "",
-              *_source_note(report), *_error_table(report["errors"], paper, passed)]
-    lines += ["", "Positions and shape lengths in mm, angles in degrees (report.json: metres and "
-              "radians). `rot` is the angle of R_dᵀR; near θ_F = ±90° the split of a rotation "
-              "between φ_F and ψ_F is unobservable, so judge orientation by `rot` there.", ""]
-    if truth and estimated:
-        lines += ["## Formation errors after T0 as the ground station saw them (estimated)", "",
-                  *_error_table(estimated, paper, check_bounds(estimated, paper)), ""]
-    lines += ["## Robot position errors |ξ_i − ξ_d,i| after T0", "", *_robot_table(report, truth)]
+    lines += _error_sections(report, paper)
     sep = report.get("min_separation")
     if sep:
         lines += ["", "## Separation", "",

@@ -368,19 +368,23 @@ def test_each_condition_moves_the_truth_error_the_way_it_should():
     assert worst(adapted) < 0.5 * worst(bare)      # (the observer's own gain: tests/test_disturbance.py)
 
 
-def test_invalid_samples_are_counted_and_too_few_valid_ones_fail_the_report():
+def test_invalid_samples_are_counted_and_too_few_or_too_sparse_valid_ones_fail_the_report():
+    """T0 = 1 s at 50 Hz: k ticks leave k − 50 after T0. An OK report needs 100 valid ones and
+    every error covering 95 % of its ticks (ground_station.coverage)."""
     m = load_mission("circle-yaw")
     n = 300
     q_d = np.tile(m.desired(0.0)[0], (n, 1))
-    q = q_d.copy()
-    q[250:, 0] += 0.01
-    q[100:140] = np.nan                                                 # e.g. ticks without a usable fk
 
-    def report(k: int) -> dict:
-        series = FormationSeries(t=np.arange(k) * 0.02, q_d=q_d[:k], q=q[:k], xi_d=np.zeros((k, 9)), xi=np.zeros((k, 9)))
+    def report(k: int, gap: int) -> dict:
+        q = q_d[:k].copy()
+        q[250:, 0] += 0.01
+        q[100:100 + gap] = np.nan                                       # e.g. ticks without a usable fk
+        series = FormationSeries(t=np.arange(k) * 0.02, q_d=q_d[:k], q=q, xi_d=np.zeros((k, 9)), xi=np.zeros((k, 9)))
         return build_report(m.name, series, 1.0, paper=m.paper_peak_error_m)
-    rep = report(n)
+    rep = report(n, 40)
     assert rep["samples"] == 250 and rep["invalid_samples"] == 40
-    assert rep["errors"]["x_F"]["peak"] == pytest.approx(0.01) and rep["ok"]
-    assert report(200)["samples"] - report(200)["invalid_samples"] == 110 and report(200)["ok"]
-    assert report(180)["samples"] - report(180)["invalid_samples"] == 90 and not report(180)["ok"]  # < 100 valid
+    assert rep["errors"]["x_F"]["peak"] == pytest.approx(0.01)
+    assert rep["coverage"]["errors"]["x_F"] == pytest.approx(210 / 250) and not rep["ok"]   # 84 % < 95 %
+    assert report(n, 12)["ok"] and not report(n, 13)["ok"]              # 238 / 250 = 95.2 %, 237 / 250 = 94.8 %
+    assert report(150, 0)["samples"] == 100 and report(150, 0)["ok"]
+    assert report(149, 0)["samples"] == 99 and not report(149, 0)["ok"]  # < 100 valid
