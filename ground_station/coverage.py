@@ -31,6 +31,12 @@ def flown_slots(series: FormationSeries) -> BoolArray:
     return np.isfinite(series.xi_d).reshape(len(series), series.robots, 3).all(axis=2)
 
 
+def loss_time(series: FormationSeries) -> float | None:
+    """Mission time of the first tick with a slot not flown (the first on_loss reshape), or None."""
+    lost = ~flown_slots(series).all(axis=1)
+    return float(series.t[np.argmax(lost)]) if lost.any() else None
+
+
 def truth_ticks(series: FormationSeries, ticks: BoolArray) -> int:
     """How many of `ticks` have the true position of every flown robot (0 without truth)."""
     if series.xi_meas is None:

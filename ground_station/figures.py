@@ -2,7 +2,8 @@
 
 matplotlib with the Agg backend (no screen needed): path3d.png, position_errors.png,
 angle_errors.png, shape_errors.png (docs/design.md §9). They show the truth where the run has it,
-and what the ground station saw as a second, thinner line wherever that differs.
+and what the ground station saw as a second, thinner line wherever that differs; after a loss
+(on_loss) the error plots shade the rest of the mission from the first loss on.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ground_station.coverage import loss_time  # noqa: E402
 from ground_station.planner.trajectory import VARIABLES  # noqa: E402
 from ground_station.report import ANGLE_KEYS, LABELS, after_transient, estimated_series  # noqa: E402
 from ground_station.run_log import FormationSeries  # noqa: E402
@@ -38,6 +40,22 @@ SAME_ATOL = 1e-9     # m or rad: an estimate this close to the truth is the trut
 
 def _mark_transient(ax: plt.Axes, transient_s: float) -> None:
     ax.axvline(transient_s, color="0.5", linestyle=":", linewidth=1.0)
+
+
+LOSS_STYLE = {"color": "tab:red", "alpha": 0.08}
+
+
+def _mark_loss(ax: plt.Axes, series: FormationSeries, label: bool) -> None:
+    """The first loss (on_loss) as a line, and the mission after it shaded: report.json's
+    errors_after_loss are taken there, on the robots that fly."""
+    t_loss = loss_time(series)
+    if t_loss is None:
+        return
+    ax.axvspan(t_loss, float(series.t[-1]), **LOSS_STYLE)
+    ax.axvline(t_loss, color="tab:red", linestyle="-.", linewidth=1.0)
+    if label:
+        ax.text(t_loss, 0.97, " first loss: after it, the robots that fly", transform=ax.get_xaxis_transform(),
+                ha="left", va="top", fontsize=7, color="tab:red")
 
 
 def _differs(a: np.ndarray, b: np.ndarray) -> bool:
@@ -122,6 +140,7 @@ def _plot_errors(series: FormationSeries, path: str | Path, keys: tuple[str, ...
                 ax.legend(loc="best", fontsize=7)
                 legend = True
         _mark_transient(ax, transient_s)
+        _mark_loss(ax, series, label=ax is np.atleast_1d(axes)[0])
         peak = bounds.get(key, {}).get("peak")
         if peak is not None:
             after = np.abs(y[after_transient(series, transient_s) & np.isfinite(y)])

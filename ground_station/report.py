@@ -10,17 +10,19 @@ fly` when SITL vehicles publish their truth): `errors` then come from truth and
 (`errors_source` says which) and truth over fewer ticks is kept apart (`errors_truth_partial`).
 Every figure's coverage of its ticks is reported and a judgement (`passed`, `ok`) needs 95 %
 (ground_station.coverage). After a loss (on_loss) the errors are those of the robots that fly
-(formation.flown).
+(formation.flown), and are also given before and after the first loss.
 
 report.json (tools read it; fields may be added, never renamed):
     {"mission": NAME, "duration_s": T, "transient_s": T0,
-     "errors": {"x_F": {"rms": E, "peak": E}, … "beta_F": …, "rot": …},
+     "errors": {"x_F": {"rms": E, "peak": E}, … "beta_F": …, "rot": …},   (the whole mission after T0)
      "vehicles": {"1": {"position": {"rms": E, "peak": E}}, "2": …, "3": …},
      "errors_source": "truth" | "telemetry", "errors_estimated": {like errors},
      "vehicles_estimated": {like vehicles}, "truth_samples": N (of "samples", those with truth),
      "errors_truth_partial", "vehicles_truth_partial": {like errors, vehicles} or null,
      "coverage": {"ticks": N, "truth": F or null, "errors": {"x_F": F, …}, "vehicles": {"1": F, …}},
-     "under_covered": ["x_F", "vehicle 2", …],
+     "under_covered": ["x_F", "vehicle 2 after loss", …],
+     "loss_mission_time_s": t or null, "errors_before_loss", "errors_after_loss": {like errors} or null,
+     "vehicles_before_loss", "vehicles_after_loss", "coverage_before_loss", "coverage_after_loss",
      "paper": {"y_F": {"peak": 0.05}, …} or {},
      "passed": {"y_F.peak": true, …}, "ended": "completed" | reason, "ok": bool,
      "conditions": {…}, "samples": N, …}
@@ -36,7 +38,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ground_station.coverage import COVERAGE_MIN, field_coverage, invalid_ticks, short_of_minimum, truth_ticks
+from ground_station.coverage import COVERAGE_MIN, field_coverage, invalid_ticks, loss_time, short_of_minimum, truth_ticks
 from ground_station.planner.mission import MIN_SAMPLES_AFTER_TRANSIENT, Mission
 from ground_station.planner.trajectory import VARIABLES, variables
 from ground_station.run_log import FormationSeries, write_json
@@ -138,6 +140,28 @@ def _coverage(judged: FormationSeries, series: FormationSeries, ticks: np.ndarra
     return {"ticks": n, "truth": truth, **field_coverage(judged, ticks)}
 
 
+def _loss_split(judged: FormationSeries, series: FormationSeries, after: np.ndarray) -> dict[str, Any]:
+    """errors, vehicles and coverage before and after the first loss (on_loss: a slot no longer
+    flown); None without a loss, when `errors` is all of it."""
+    t_loss = loss_time(series)
+    before = None if t_loss is None else after & (series.t < t_loss)
+    out: dict[str, Any] = {"loss_mission_time_s": t_loss}
+    for part, ticks in (("before_loss", before), ("after_loss", None if before is None else after & ~before)):
+        metrics = {"errors": None, "vehicles": None} if ticks is None else error_metrics(judged, 0.0, ticks)
+        out[f"errors_{part}"], out[f"vehicles_{part}"] = metrics["errors"], metrics["vehicles"]
+        out[f"coverage_{part}"] = None if ticks is None else _coverage(judged, series, ticks)
+    return out
+
+
+def _under_covered(report: Mapping[str, Any]) -> list[str]:
+    """Every figure of the judged source below COVERAGE_MIN, in the whole flight or either part."""
+    out = short_of_minimum(report["coverage"])
+    for part in ("before_loss", "after_loss"):
+        if report[f"coverage_{part}"] is not None:
+            out += [f"{f} {part.replace('_', ' ')}" for f in short_of_minimum(report[f"coverage_{part}"])]
+    return out
+
+
 def build_report(mission: str, series: FormationSeries, transient_s: float, *,
                  duration_s: float | None = None, paper: Mapping[str, Any] | None = None,
                  conditions: Mapping[str, Any] | None = None, ended: str = "completed",
@@ -146,7 +170,7 @@ def build_report(mission: str, series: FormationSeries, transient_s: float, *,
 
     The errors come from truth only where it covers COVERAGE_MIN of the ticks after T0 (what it
     gives over fewer is kept as errors_truth_partial); `passed` and `ok` need the errors' source
-    to cover as much (ground_station.coverage)."""
+    to cover as much, before and after a loss too (ground_station.coverage)."""
     seen = estimated_series(series)
     after = after_transient(series, transient_s)
     samples, n_truth = int(after.sum()), truth_samples(series, transient_s)
@@ -181,8 +205,9 @@ def build_report(mission: str, series: FormationSeries, transient_s: float, *,
         "invalid_samples": invalid,
         "truth_samples": n_truth,
         "coverage": coverage,
-        "under_covered": short_of_minimum(coverage),
+        **_loss_split(judged, series, after),
     }
+    report["under_covered"] = _under_covered(report)
     report["ok"] = (ended == "completed" and all(passed.values()) and not report["under_covered"]
                     and samples - invalid >= MIN_SAMPLES_AFTER_TRANSIENT)
     report.update(extra or {})
@@ -275,9 +300,34 @@ def _robot_table(vehicles: Mapping[str, Any], estimated: Mapping[str, Any] | Non
     return lines
 
 
+LOSS_NOTE = (
+    "After a loss (`on_loss`) the errors are those of the robots that fly: a slot dropped, or still "
+    "being taken by a spare, is left out (NaN), never placed on its desired position; the pose is the "
+    "triangle's while robots 1–3 fly, otherwise fitted to every flown robot, and p_F, q_F only where "
+    "both robots of that side fly. `errors` above is the whole mission after T0; here it is split at "
+    "the first loss.")
+
+
+def _loss_sections(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
+    """The errors before and after the first loss, each with its ticks and coverage."""
+    t_loss = report.get("loss_mission_time_s")
+    if t_loss is None:
+        return []
+    lines = ["", f"## Before and after the first loss (mission time {t_loss:.2f} s)", "", LOSS_NOTE]
+    for part, title in (("before_loss", "Before the loss"), ("after_loss", "After the loss")):
+        cov = report.get(f"coverage_{part}") or {}
+        fields = [f for group in ("errors", "vehicles") for f in (cov.get(group) or {}).values() if f is not None]
+        errors = report.get(f"errors_{part}") or {}
+        lines += ["", f"### {title}: {cov.get('ticks', 0)} ticks after T0, every error covering at least "
+                  f"{_percent(min(fields) if fields else None)}", "",
+                  *_error_table(errors, paper, check_bounds(errors, paper)), "",
+                  *_robot_table(report.get(f"vehicles_{part}") or {})]
+    return lines
+
+
 def _error_sections(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
     """The formation and robot errors: the judged ones, what the ground station saw beside truth,
-    and partial truth apart."""
+    partial truth apart, and the split at a loss."""
     truth = report.get("errors_source") == "truth"
     estimated = report.get("errors_estimated")
     lines = ["## Formation errors after T0" + (" (ground truth)" if truth else ""), "",
@@ -296,7 +346,7 @@ def _error_sections(report: Mapping[str, Any], paper: Mapping[str, Any]) -> list
                   *_robot_table(report.get("vehicles_truth_partial") or {}), ""]
     lines += ["## Robot position errors |ξ_i − ξ_d,i| after T0", "",
               *_robot_table(report.get("vehicles", {}), report.get("vehicles_estimated") or {} if truth else None)]
-    return lines
+    return lines + _loss_sections(report, paper)
 
 
 def render_markdown(report: Mapping[str, Any], figures: list[str] | tuple[str, ...] = (),

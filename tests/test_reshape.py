@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_
 from ground_station.formation.layer import FormationLayer
 from ground_station.recorder import with_truth
 from ground_station.report import build_report, error_metrics
+from ground_station.run_folder import write_run
 from ground_station.run_log import FormationSeries
 from ground_station.sim import SimConfig, simulate
 
@@ -73,11 +75,11 @@ class _LiveTicks(FlightObserver):
         self.ticks.append((tick.t, tick.xi.copy(), tick.command.xi_d.copy()))
 
 
-def test_after_a_corner_is_lost_the_errors_are_those_of_the_robots_that_fly():
+def test_after_a_corner_is_lost_the_errors_are_those_of_the_robots_that_fly(tmp_path):
     """Robot 2 (a corner of the triangle) lost: from the loss on, its columns are NaN, the pose
-    is fitted to the five robots that fly (moving one moves it) and p_F, β_F are undefined;
-    `mlcs fly`'s truth path (recorder.with_truth) judges the same, whatever the truth says of
-    the lost vehicle."""
+    is fitted to the five robots that fly (moving one moves it), p_F and β_F are undefined, and
+    the report keeps the errors before and after the loss apart; `mlcs fly`'s truth path
+    (recorder.with_truth) judges the same, whatever the truth says of the lost vehicle."""
     m = dataclasses.replace(load_mission("hexagon"), on_loss="reshape")
     r = simulate(m, SimConfig(duration_s=50.0, link_losses=((2, LOSS_AT_S),)))
     s, layer = r.series, FormationLayer(m, duration_s=50.0)
@@ -98,8 +100,18 @@ def test_after_a_corner_is_lost_the_errors_are_those_of_the_robots_that_fly():
         old_way.append(measure(np.where(np.isfinite(s.xi[k]), s.xi[k], layer.xi_d[j]), layer.q_d[j])[0] - s.q[k, 0])
     assert min(moved_by) > 0.005                                           # the pose is the flown robots'
     assert max(np.abs(old_way)) > 1e-5                                     # not the triangle with robot 2 on ξ_d
-    rep = build_report(m.name, s, m.transient_s)
-    assert rep["invalid_samples"] == 0 and rep["ok"]                       # undefined is not invalid
+    files = write_run(tmp_path, m, r.outcome, r.config.conditions())
+    rep = json.loads(files["report.json"].read_text())
+    assert rep["loss_mission_time_s"] == pytest.approx(t_loss) and rep["ok"] and rep["under_covered"] == []
+    assert rep["errors_after_loss"]["p_F"]["peak"] is None and rep["coverage_after_loss"]["errors"]["p_F"] is None
+    assert rep["vehicles_after_loss"]["2"]["position"]["peak"] is None
+    split = [error_metrics(s, 0.0, (s.t >= m.transient_s) & (s.t < t_loss - 1e-9 if before else after))["errors"]
+             for before in (True, False)]
+    assert rep["errors_before_loss"]["x_F"]["peak"] == pytest.approx(split[0]["x_F"]["peak"])
+    assert rep["errors_after_loss"]["x_F"]["peak"] == pytest.approx(split[1]["x_F"]["peak"])
+    assert rep["errors"]["x_F"]["peak"] == pytest.approx(max(split[0]["x_F"]["peak"], split[1]["x_F"]["peak"]))
+    assert "## Before and after the first loss (mission time 17.50 s)" in files["report.md"].read_text()
+    assert {"position_errors.png", "shape_errors.png"} <= set(files)
     seen = FormationSeries(t=s.t, q_d=s.q_d, q=s.q_meas, xi_d=s.xi_d, xi=s.xi_meas, sp_vel=s.sp_vel, sp_acc=s.sp_acc)
     truth = np.where(np.isfinite(s.xi), s.xi, 1e3).reshape(len(s), 6, 3)   # the lost vehicle's truth: anything
     flown_truth = with_truth(dataclasses.replace(r.outcome, series=seen), truth, {}, layer).series
@@ -128,6 +140,10 @@ def test_spare_takes_the_lost_vertex_once_its_way_is_clear():
     assert np.isnan(r.series.q[during][:, [6, 8]]).all() and np.isfinite(r.series.q[whole][:, 6:9]).all()
     moving = r.series.t >= spare["from_mission_time_s"]
     assert np.isnan(r.series.xi_d[moving, 18:21]).all()                              # its own place left behind
+    rep = build_report(m.name, r.series, m.transient_s)
+    assert rep["loss_mission_time_s"] == pytest.approx(reshape["mission_time_s"]) and rep["ok"]
+    assert rep["coverage_after_loss"]["errors"]["p_F"] == 1.0 and rep["coverage_after_loss"]["vehicles"]["2"] == 1.0
+    assert rep["errors_after_loss"]["p_F"]["peak"] < GOAL_M
 
 
 def test_a_path_through_the_lost_vehicle_is_refused_and_everyone_lands(tmp_path):

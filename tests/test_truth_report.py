@@ -47,7 +47,8 @@ def test_errors_from_truth_and_estimated_from_what_the_ground_station_saw(tmp_pa
     assert rep["vehicles_estimated"]["2"]["position"]["rms"] == pytest.approx(0.02, abs=1e-9)
     assert set(rep["errors_estimated"]) == set(rep["errors"])
     assert rep["coverage"]["truth"] == 1.0 and set(rep["coverage"]["errors"].values()) == {1.0}
-    assert rep["errors_truth_partial"] is None and rep["under_covered"] == [] and rep["ok"]
+    assert rep["errors_truth_partial"] is None and rep["loss_mission_time_s"] is None
+    assert rep["errors_after_loss"] is None and rep["under_covered"] == [] and rep["ok"]
     md = render_markdown(rep)
     assert "## Formation errors after T0 (ground truth)" in md and "as the ground station saw them" in md
     assert "20.00 mm" in md and "RMS (estimated)" in md
