@@ -39,6 +39,7 @@ bench: .venv/stamp
 	$(PY) -m benchmarks.sitl_speed
 	$(PY) -m benchmarks.sim_speed
 	$(PY) -m benchmarks.sim_scaling
+	$(PY) -m benchmarks.loss_errors
 	$(PY) -m benchmarks.fly_latency
 	$(PY) -m benchmarks.fly_scaling
 	$(PY) -m benchmarks.fly_receive
