@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ground_station.formation.flown import flown_formation
 from ground_station.formation.layer import FormationLayer
 from ground_station.observer import FlightEvent, FlightObserver, MissionTick
 from ground_station.run_log import FormationSeries
@@ -82,15 +83,15 @@ class FlightRecorder(FlightObserver):
 
     def on_mission_tick(self, tick: MissionTick) -> None:
         """With truth, the series' q and ξ are the true ones and what the layer saw is kept
-        beside (q_meas, xi_meas); without, q and ξ are what the layer saw."""
-        cmd = tick.command
+        beside (q_meas, xi_meas); a tick without truth in a flight that has it elsewhere is NaN
+        in q and ξ (never what the layer saw in truth's place); without any, q and ξ are what the
+        layer saw."""
+        cmd, none = tick.command, self._no_values
         if tick.truth is not None:
             self._has_truth = True
-            q = tick.q_true if tick.q_true is not None else self._no_values
-            blocks = (tick.q_d, q, cmd.xi_d, tick.truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
-        else:
-            blocks = (tick.q_d, tick.q, cmd.xi_d, tick.xi, self._no_values, self._no_values, cmd.xi_dot_r,
-                      cmd.xi_ddot_ff)
+        truth = tick.truth if tick.truth is not None else none
+        q_true = tick.q_true if tick.q_true is not None else none
+        blocks = (tick.q_d, q_true, cmd.xi_d, truth, tick.q, tick.xi, cmd.xi_dot_r, cmd.xi_ddot_ff)
         row = np.concatenate(([tick.t], *(np.asarray(b, dtype=float).reshape(self._width) for b in blocks)))
         self._file.write(row.tobytes())
         self._ticks += 1
@@ -103,7 +104,7 @@ class FlightRecorder(FlightObserver):
         self._file.seek(0, 2)
         cols = {name: data[:, 1 + w * k:1 + w * (k + 1)].copy() for k, name in enumerate(_BLOCKS)}
         if not self._has_truth:
-            cols["q_meas"] = cols["xi_meas"] = None
+            cols["q"], cols["xi"] = cols.pop("q_meas"), cols.pop("xi_meas")
         return FormationSeries(t=data[:, 0].copy(), **cols)
 
     def outcome(self, ended: str, landed: bool, t_end: float, **extra: object) -> FlightOutcome:
@@ -123,22 +124,21 @@ def with_truth(outcome: FlightOutcome, truth: np.ndarray | None, performance: di
     """The outcome judged on truth that came in beside the flight (`mlcs fly` with SITL
     vehicles): truth (N, n, 3) at each mission tick, NaN where unknown, becomes the series' ξ
     and its formation q, what the layer saw is kept as q_meas, ξ_meas — as the recorder does with
-    truth known at the tick. `performance` (how the truth was found) joins the outcome's; the
-    series stays as it is without truth, or when it has truth already."""
+    truth known at the tick, and as there a slot nobody flew at a tick (NaN ξ_d, on_loss) is left
+    out of ξ and of q, which the robots that flew alone define (formation.flown). `performance`
+    (how the truth was found) joins the outcome's; the series stays as it is without truth, or
+    when it has truth already."""
     series = outcome.series
     outcome = dataclasses.replace(outcome, performance={**outcome.performance, **performance})
     if truth is None or series.q_meas is not None or not len(series) or not np.isfinite(truth).any():
         return outcome
-    dropped = ~np.isfinite(series.xi_d)             # robots nobody flew at that tick (on_loss)
-    xi = np.where(dropped, np.nan, np.asarray(truth, dtype=float).reshape(len(series), series.q_d.shape[1]))
+    n = series.robots
+    flown = np.isfinite(series.xi_d).reshape(len(series), n, 3).all(axis=2)
+    xi = np.where(np.repeat(flown, 3, axis=1), np.asarray(truth, dtype=float).reshape(len(series), 3 * n), np.nan)
     q = np.full_like(xi, np.nan)
-    for k in np.flatnonzero((np.isfinite(xi) | dropped).all(axis=1)):
+    for k in range(len(series)):          # NaN where truth is missing or its triangle is degenerate
         j = int(round(series.t[k] / layer.dt))
-        try:
-            q[k] = layer.formation(j, np.where(dropped[k], layer.xi_d[j], xi[k]))
-        except ValueError:
-            pass                          # a degenerate triangle: that tick has no true formation
-    q[dropped] = np.nan                   # past robot 3 a robot's columns in q are its own
+        q[k] = flown_formation(xi[k], flown[k], layer.q_d[j], layer.xi_d[j])
     judged = FormationSeries(t=series.t, q_d=series.q_d, q=q, xi_d=series.xi_d, xi=xi, q_meas=series.q,
                              xi_meas=series.xi, sp_vel=series.sp_vel, sp_acc=series.sp_acc)
     return dataclasses.replace(outcome, series=judged)

@@ -36,6 +36,7 @@ import numpy as np
 from ground_station.formation.batch import feedforward_many, inverse_many, jacobian_inverse_many
 from ground_station.formation.controller import FormationCommand, Gains, measure
 from ground_station.formation import kernels
+from ground_station.formation.flown import flown_formation
 from ground_station.formation.kinematics import DEGENERATE_TOLERANCE, LOCK_TOLERANCE, jacobian_inverse
 
 
@@ -127,3 +128,6 @@ class FormationLayer:
         self.step(0, self.xi_d[0])
         measure(self.xi_d[0], self.q_d[0])
         jacobian_inverse(self.q_d[0])
+        robots = len(self.xi_d[0]) // 3
+        if robots > 3:                      # a corner lost, the rest flying on: the report's fit
+            flown_formation(self.xi_d[0], np.arange(robots) > 0, self.q_d[0], self.xi_d[0])
