@@ -59,13 +59,15 @@ def test_without_any_one_condition_there_is_no_ground_contact(change):
     assert not any(r[1] or r[3] for r in rows)
 
 
-def test_maybe_landed_needs_minimal_thrust_and_no_rotation_and_a_failed_condition_leaves_at_once():
+def test_maybe_landed_needs_minimal_thrust_no_rotation_no_fall_and_a_failed_condition_leaves_at_once():
     det = LandDetector()
     _run(det, FLYING, 0.0, 1.0)
     rows = _run(det, LandInputs(**{**ON_GROUND.__dict__, "thrust": 0.2}), 1.0, 3.0)      # low, not minimal
     assert rows[-1][1] and not any(r[2] for r in rows)
     rows = _run(det, LandInputs(**{**ON_GROUND.__dict__, "rates": (0.4, 0.0, 0.0)}), 4.0, 3.0)  # 23 °/s
     assert not any(r[2] for r in rows)
+    rows = _run(det, LandInputs(**{**ON_GROUND.__dict__, "felt": 1.0}), 4.0, 3.0)                # falling
+    assert rows[-1][1] and not any(r[2] for r in rows)
     _run(det, ON_GROUND, 7.0, 2.0)
     assert det.landed
     _run(det, FLYING, 9.0, STEP)                                    # the thrust rises: taking off

@@ -6,8 +6,9 @@ when one fails (PX4's hysteresis):
 - ground contact: low thrust (below 30 % of the range from minimum to hover thrust), a descent
   asked for (until landed), no vertical movement (|v_z| ≤ LNDMC_Z_VEL_MAX, 2.5× that once maybe
   landed) and no horizontal movement (|v_xy| ≤ LNDMC_XY_VEL_MAX);
-- maybe landed: ground contact, minimal thrust (below 10 % of that range) and no rotation
-  (|ω_xy| ≤ LNDMC_ROT_MAX, 2.5× once maybe landed);
+- maybe landed: ground contact, minimal thrust (below 10 % of that range), no rotation
+  (|ω_xy| ≤ LNDMC_ROT_MAX, 2.5× once maybe landed) and not falling (the accelerometer feels
+  more than 2 m/s² of specific force: PX4's free-fall check);
 - landed: maybe landed.
 Disarmed, every stage holds. Everything here is the autopilot's knowledge — the estimated
 velocity, the gyroscope's rates, the thrust it commands — never the physics' contact flag.
@@ -25,6 +26,7 @@ ROT_MAX_RAD_S = math.radians(20.0)   # LNDMC_ROT_MAX
 LOW_THRUST = 0.3             # of the minimum-to-hover thrust range: ground contact
 MINIMAL_THRUST = 0.1         # ... maybe landed
 WIDEN = 2.5                  # thresholds once maybe landed (propellers throttling up and down)
+FREEFALL_M_S2 = 2.0          # a specific force below this is falling, not resting
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,7 @@ class LandInputs:
     velocity: tuple[float, float, float]   # estimated, ENU, m/s
     rates: tuple[float, float, float]      # the gyroscope's body rates, bias removed, rad/s
     descent_asked: bool                    # the setpoint asks to go down faster than Z_VEL_MAX
+    felt: float = 9.8                      # |specific force| the accelerometer measures, m/s²
 
 
 class _Stage:
@@ -85,5 +88,5 @@ class LandDetector:
         self._contact.update(now, not u.armed or (u.thrust <= LOW_THRUST and descending and still))
         not_rotating = math.hypot(u.rates[0], u.rates[1]) <= ROT_MAX_RAD_S * widen
         self._maybe.update(now, not u.armed or (self.ground_contact and u.thrust <= MINIMAL_THRUST
-                                                and not_rotating))
+                                                and not_rotating and u.felt >= FREEFALL_M_S2))
         self._landed.update(now, not u.armed or self.maybe_landed)

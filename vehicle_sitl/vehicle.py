@@ -19,6 +19,7 @@ firmware, controller and observer know.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -111,6 +112,7 @@ class SimVehicle:
             self._estimator = PositionEstimator(sensors, hz, (s.x, s.y, s.z), (s.vx, s.vy, s.vz), self.time)
             self._attitude = AttitudeEstimator(self._dt)
             self.land_detector = LandDetector()
+            self._felt = G                      # |specific force| of the last accelerometer sample
 
     @property
     def estimate(self) -> State:
@@ -259,7 +261,7 @@ class SimVehicle:
         descent = isinstance(sp, Setpoint) and sp.velocity[2] is not None and sp.velocity[2] < -Z_VEL_MAX_M_S
         asked = descent or not isinstance(sp, Setpoint)     # no climb-rate control: not required
         self.land_detector.update(self.time, LandInputs(self.armed, thrust, (e.vx, e.vy, e.vz), (e.p, e.q, e.r),
-                                                        asked))
+                                                        asked, self._felt))
         return descent
 
     def _sensed_step(self) -> None:
@@ -291,6 +293,7 @@ class SimVehicle:
         less the position estimator's error of it."""
         s, sensors, est, att = self.state, self._sensors, self._estimator, self._attitude
         force = sensors.accelerometer.measure(specific_force(true_accel, s.phi, s.theta, s.psi))
+        self._felt = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
         rates = sensors.gyroscope.measure((s.p, s.q, s.r))
         turn = att.update(rates, force, est.acceleration_error, at_rest=not self.armed)
         fx, fy, fz = att.to_world(force)
