@@ -15,11 +15,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from test_estimator import hold
 from vehicle_sitl.attitude import W_ACC, W_HEADING, AttitudeEstimator, quaternion_from_euler
-from vehicle_sitl.controller import Setpoint
 from vehicle_sitl.physics import G
 from vehicle_sitl.sensors import PRESETS, specific_force
-from vehicle_sitl.vehicle import SimVehicle
 
 DT = 0.005
 LEVEL = specific_force((0.0, 0.0, 0.0), 0.0, 0.0, 0.0)      # at rest or hovering level: g along body z
@@ -101,21 +100,11 @@ def test_the_heading_fix_turns_only_the_yaw():
     assert (phi, theta) == pytest.approx((0.1, -0.05), abs=2e-3)
 
 
-def _fly(preset: str, seed: int, seconds: float = 30.0) -> np.ndarray:
-    """A vehicle 2 s on its pad, then holding (0, 0, 1) at yaw 0: rows (true φ, θ, ψ,
-    estimated φ, θ, ψ) after 10 s."""
-    v = SimVehicle(sensors=PRESETS[preset], sensor_seed=seed)
-    while v.time < 2.0:
-        v.step()
-    v.arm(True)
-    v.setpoint = Setpoint(position=(0.0, 0.0, 1.0), yaw=0.0)
-    rows = []
-    while v.time < seconds:
-        v.step()
-        if v.time > 10.0:
-            s, e = v.state, v.estimate
-            rows.append((s.phi, s.theta, s.psi, e.phi, e.theta, e.psi))
-    return np.array(rows)
+def _fly(preset: str, seed: int) -> np.ndarray:
+    """test_estimator.hold at 1 m for 30 s: rows (true φ, θ, ψ, estimated φ, θ, ψ) after 10 s."""
+    return hold(PRESETS[preset], seed, 30.0, z=1.0, after_s=10.0,
+                row=lambda v: (v.state.phi, v.state.theta, v.state.psi, v.estimate.phi, v.estimate.theta,
+                               v.estimate.psi))[1]
 
 
 def test_vehicles_fly_on_an_estimated_attitude_with_the_sensors_errors():

@@ -113,24 +113,26 @@ def test_before_its_first_fix_the_estimator_says_it_knows_nothing():
     assert est.axes[0].fuse(1.0, 0.0) is False and est.axes[0].dropped == 1   # a fix from the future
 
 
-def _hover(preset: SensorPreset, seed: int, seconds: float = 40.0) -> tuple[SimVehicle, np.ndarray]:
-    """A vehicle 2 s on its pad (its gyroscope calibrates at rest), then asked to hold (0, 0, 2):
-    rows (truth x, y, z, estimate x, y, z) after 15 s."""
+def hold(preset: SensorPreset, seed: int, seconds: float = 40.0, z: float = 2.0, after_s: float = 15.0,
+         row=lambda v: (*v.state[:3], *v.estimate[:3])) -> tuple[SimVehicle, np.ndarray]:
+    """A vehicle 2 s on its pad (its gyroscope calibrates at rest), then asked to hold (0, 0, z)
+    at yaw 0: `row(vehicle)` at every step after `after_s` (default: truth x, y, z, estimate
+    x, y, z)."""
     v = SimVehicle(sensors=preset, sensor_seed=seed)
     while v.time < 2.0:
         v.step()
     v.arm(True)
-    v.setpoint = Setpoint(position=(0.0, 0.0, 2.0), yaw=0.0)
+    v.setpoint = Setpoint(position=(0.0, 0.0, z), yaw=0.0)
     rows = []
     while v.time < seconds:
         v.step()
-        if v.time > 15.0:
-            rows.append((*v.state[:3], *v.estimate[:3]))
+        if v.time > after_s:
+            rows.append(row(v))
     return v, np.array(rows)
 
 
 def test_ideal_sensors_fly_the_truth_exactly():
-    v, rows = _hover(PRESETS["ideal"], 0, 20.0)
+    v, rows = hold(PRESETS["ideal"], 0, 20.0)
     assert v.estimate is v.state and v.estimate_sigma is None
     assert np.array_equal(rows[:, :3], rows[:, 3:])
 
@@ -140,7 +142,7 @@ def test_rtk_hover_stays_within_a_few_cm_on_truth():
     cm RMS (RTK's fixes: 1.1 cm and 2.2 cm per axis; attitude estimated from an MPU-6000 class
     IMU and a compass; 2.3, 2.6 and 2.0 cm with the attitude known); the truth is not the
     estimate."""
-    v, rows = _hover(PRESETS["rtk"], 0)
+    v, rows = hold(PRESETS["rtk"], 0)
     off = rows[:, :3] - (0.0, 0.0, 2.0)
     assert np.hypot(off[:, 0], off[:, 1]).max() < 0.04 and np.abs(off[:, 2]).max() < 0.05
     assert np.sqrt(np.mean(np.sum(off ** 2, axis=1))) < 0.03
@@ -153,7 +155,7 @@ def test_the_controller_holds_its_estimate_not_the_truth():
     """With standalone GPS (seed 4: its error is 3 m) the estimate stays within 0.3 m of the
     setpoint horizontally and 5 cm vertically (measured 0.26 m, 5.1 cm) and the truth is off by
     the estimate's error."""
-    _, rows = _hover(PRESETS["gps"], 4, 30.0)
+    _, rows = hold(PRESETS["gps"], 4, 30.0)
     truth, est = rows[:, :3], rows[:, 3:]
     assert np.hypot(est[:, 0], est[:, 1]).max() < 0.4 and np.abs(est[:, 2] - 2.0).max() < 0.07
     assert np.hypot(*(est - truth)[:, :2].T).mean() > 1.0
