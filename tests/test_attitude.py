@@ -69,18 +69,18 @@ def test_at_rest_the_gyro_bias_is_the_mean_rate_and_the_tilt_is_levelled():
 
 def test_in_flight_a_tilt_error_is_taken_out_and_the_position_estimate_told_what_was_taken():
     """Hovering level with the estimate 1° off in roll: the acceleration error the position
-    estimate sees is δ × F; each step's turn removes W_ACC·dt of it, and the change it makes to
-    the measured acceleration is turn × F (what the position estimate stops counting) plus
-    what the gyro-bias integral, learning from the same correction, turns."""
+    estimate sees is δ × F; each step's turn removes W_ACC·dt of it, and the change in the
+    measured acceleration is what update says it took out (the position estimate stops counting
+    it) plus what the gyro-bias integral, learning from the same correction, turns."""
     att = _estimator(phi=math.radians(1.0))
     errors = []
     for _ in range(int(5.0 / DT)):
         force_world = att.to_world(LEVEL)
         error = (force_world[0], force_world[1], force_world[2] - G)        # R̂f − Rf, the truth level
-        turn = att.update(STILL, LEVEL, error, at_rest=False)
-        by_bias = np.multiply(att.to_world(att.rates), DT)           # the rates less the learnt bias
+        taken = att.update(STILL, LEVEL, error, at_rest=False)
+        by_bias = np.cross(np.multiply(att.to_world(att.rates), DT), force_world)   # the learnt bias's turn
         change = np.subtract(att.to_world(LEVEL), force_world)
-        expected = np.cross(np.add(turn, by_bias), force_world)        # to first order in the turn
+        expected = np.add(taken, by_bias)                                # to first order in the turn
         assert np.abs(change - expected).max() < 1e-4 * np.linalg.norm(expected)
         errors.append(math.degrees(att.euler()[0]))
     assert errors[0] == pytest.approx(1.0 * (1 - W_ACC * DT), rel=1e-3)

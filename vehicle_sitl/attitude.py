@@ -9,8 +9,8 @@ corrections pull it back, each a body rate weighted as PX4's attitude_estimator_
   is along body z), but a tilt error δ turns its specific force F into the world wrong by δ × F,
   which the position estimate sees as an acceleration error against its fixes
   (vehicle_sitl.estimator: `acceleration_error`). The tilt is turned to take it out, at the
-  same rate; `update` returns the turn so that the position estimate stops counting what it
-  took out (error-state feedback, as an aided INS and EKF2 do it, with the tilt-bias
+  same rate; `update` returns what the turn changes in the measured acceleration so that the
+  position estimate stops counting what it took out (error-state feedback, as an aided INS and EKF2 do it, with the tilt-bias
   ambiguity resolved into the tilt: an accelerometer bias becomes a tilt offset of bias/g that
   the fixes agree with);
 - heading (ATT_W_EXT_HDG 0.1 for motion capture, ATT_W_MAG 0.1 for a magnetometer): the last
@@ -117,16 +117,17 @@ class AttitudeEstimator:
                at_rest: bool) -> Vec3:
         """One step: `gyro` the measured rates (rad/s), `accel` the measured specific force
         (m/s², body), `accel_error` the position estimate's acceleration error (m/s², ENU),
-        `at_rest` disarmed (the at-rest calibration and levelling run). Returns the tilt turn it
-        made for that error this step, a rotation vector in the world (rad)."""
+        `at_rest` disarmed (the at-rest calibration and levelling run). Returns how much the turn
+        it made for that error changes the measured acceleration in the world (m/s², ENU):
+        (rotation this step) × F."""
         if not self.tilt_known:
             self._level(accel)
         if at_rest:
             self._calibrate_at_rest(gyro, accel)
-            corr, turn = self._level_at_rest(accel), (0.0, 0.0, 0.0)
+            corr, taken = self._level_at_rest(accel), (0.0, 0.0, 0.0)
         else:
             self._rest_n = 0
-            corr, turn = self._aided_tilt(accel, accel_error)
+            corr, taken = self._aided_tilt(accel, accel_error)
         if self.heading_known:
             hx, hy, hz = self._to_body((0.0, 0.0, W_HEADING * self._heading_error))
             corr = (corr[0] + hx, corr[1] + hy, corr[2] + hz)
@@ -138,7 +139,7 @@ class AttitudeEstimator:
             self.bias = b
         self.rates = (gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2])
         self._turn(self.rates[0] + corr[0], self.rates[1] + corr[1], self.rates[2] + corr[2])
-        return turn
+        return taken
 
     def _level_at_rest(self, accel: Sequence[float]) -> Vec3:
         """The accelerometer's up against the estimated up, body rates (rad/s)."""
@@ -151,7 +152,8 @@ class AttitudeEstimator:
 
     def _aided_tilt(self, accel: Sequence[float], error: Sequence[float]) -> tuple[Vec3, Vec3]:
         """The turn that takes the acceleration error out: δ ≈ F × e / |F|² of the specific
-        force F in the world, turned back at W_ACC; (body rates, world rotation this step)."""
+        force F in the world, turned back at W_ACC; (body rates, what this step's turn changes
+        in the measured acceleration)."""
         f = self.to_world(accel)
         f2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
         if f2 < (0.1 * G) ** 2:                   # falling: nothing to lean on
@@ -159,7 +161,7 @@ class AttitudeEstimator:
         k = W_ACC / f2
         ex, ey, ez = _cross(error, f)             # = −(F × e): turn against the error
         w = (k * ex, k * ey, k * ez)
-        return self._to_body(w), (w[0] * self.dt, w[1] * self.dt, w[2] * self.dt)
+        return self._to_body(w), _cross((w[0] * self.dt, w[1] * self.dt, w[2] * self.dt), f)
 
     def _turn(self, p: float, q: float, r: float) -> None:
         """q ← q ⊗ (1, ω·dt/2), normalised."""

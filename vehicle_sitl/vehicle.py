@@ -104,8 +104,8 @@ class SimVehicle:
         self._estimate: State | None = None
         self.observer = DisturbanceObserver(self.params, gains.disturbance_tau_s) if gains.disturbance_tau_s > 0 else None
         self._observer = self.observer.constants(self._dt) if self.observer is not None else None
-        fw = self._firmware.constants
-        self._least_volts = fw[9] - 0.4 * (fw[10] - fw[9])    # the firmware's least collective (c_z = -0.4)
+        pp = self.params
+        self._least_volts = pp.v0 - 0.4 * (pp.v_bat - pp.v0)    # the firmware's least collective (c_z = -0.4)
         if not sensors.ideal:
             s, hz = self.state, self.rates.physics_hz
             self._sensors = Sensors(sensors, sensor_seed, hz, self.time)
@@ -256,7 +256,7 @@ class SimVehicle:
         fraction of the firmware's least-to-hover collective), its estimates, its setpoint.
         Returns whether the setpoint asks to descend."""
         e, sp = self.estimate, self.setpoint
-        least, hover = self._least_volts, self._firmware.constants[9]
+        least, hover = self._least_volts, self.params.v0
         thrust = (sum(self.volts) / 4.0 - least) / (hover - least)
         descent = isinstance(sp, Setpoint) and sp.velocity[2] is not None and sp.velocity[2] < -Z_VEL_MAX_M_S
         asked = descent or not isinstance(sp, Setpoint)     # no climb-rate control: not required
@@ -295,10 +295,10 @@ class SimVehicle:
         force = sensors.accelerometer.measure(specific_force(true_accel, s.phi, s.theta, s.psi))
         self._felt = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
         rates = sensors.gyroscope.measure((s.p, s.q, s.r))
-        turn = att.update(rates, force, est.acceleration_error, at_rest=not self.armed)
+        taken = att.update(rates, force, est.acceleration_error, at_rest=not self.armed)
+        if taken != (0.0, 0.0, 0.0):
+            est.took_out(taken)
         fx, fy, fz = att.to_world(force)
-        if turn != (0.0, 0.0, 0.0):
-            est.took_out(_cross(turn, (fx, fy, fz)))
         est.predict((fx, fy, fz - G))
         truth, speed = (s.x, s.y, s.z), (s.vx, s.vy, s.vz)
         for fix in sensors.horizontal.step(self.time, truth, speed):
@@ -310,10 +310,6 @@ class SimVehicle:
         self._estimate = None
         ex, ey, ez = est.acceleration_error
         return fx - ex, fy - ey, fz - G - ez
-
-
-def _cross(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def warm_up() -> None:
