@@ -19,7 +19,7 @@ from bridge import telemetry as tm
 from bridge.frames import FleetFrame
 from bridge.link import VehicleLink
 from bridge.link_errors import LinkError
-from bridge.mav2zenoh import TelemetryBridge
+from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBridge
 from bridge.mavlink2 import mavlink
 from bridge.mavlink_url import parse_url, url_sysid, with_sysid
 from bridge.systems_heard import SystemsHeard
@@ -33,6 +33,16 @@ def _origin(text: str) -> FleetFrame:
     except ValueError:
         raise argparse.ArgumentTypeError("expected LAT,LON,ALT (deg, deg, m AMSL)") from None
     return FleetFrame(lat, lon, alt)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,8 +62,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="fleet frame origin (default: the home of the vehicle on the first URL)")
     p.add_argument("--origin-sysid", type=int, default=None, metavar="ID",
                    help="fleet frame origin at this vehicle's home")
-    p.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                   help="drop a vehicle's liveliness token after S s of silence (default 1.0)")
+    p.add_argument("--timeout", type=_positive, default=ALIVE_TIMEOUT_S, metavar="S",
+                   help="drop a vehicle's liveliness token after S s of vehicle time in which nothing at all "
+                        f"was heard from it (default {ALIVE_TIMEOUT_S:g}; also after "
+                        f"{HEARTBEAT_TIMEOUT_S:g} s without its autopilot's heartbeat)")
+    p.add_argument("--speed-factor", type=_positive, default=1.0, metavar="K",
+                   help="the vehicles' speed factor (a SITL's; 1 for real drones), the vehicle time the "
+                        "timeouts are counted in until each link's TIMESYNC measures its vehicle's clock")
     p.add_argument("--wait", type=float, default=15.0, metavar="S",
                    help="give each vehicle S seconds to send its first heartbeat (default 15)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
@@ -101,8 +116,8 @@ class _Links:
         return None
 
     def _open(self, url: str) -> str | None:
-        link = VehicleLink(url)
-        link.add_listener(self._bridge.listener(None))     # the link passes only its vehicle's messages
+        link = VehicleLink(url)          # the URL names its sysid: the link passes only that vehicle's messages
+        self._bridge.attach(link.sysid, link.add_listener, link.round_trip)   # TIMESYNC: its vehicle's clock
         try:
             link.open(timeout=self._a.wait)
         except (OSError, LinkError, ValueError) as exc:
@@ -151,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
 
     first_url = a.origin is None and a.origin_sysid is None
     bridge = TelemetryBridge(session, fleet=a.origin, request_home=request_home, alive_timeout=a.timeout,
+                             speed_factor=a.speed_factor,
                              origin_sysid=a.origin_sysid, defer_origin=first_url)
     links = _Links(a, bridge, first_url)
     try:

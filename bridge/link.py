@@ -82,6 +82,7 @@ class VehicleLink:
         self._state = threading.Condition()     # the vehicle's heartbeat
         self._heartbeat: MAVLinkMessage | None = None
         self._heartbeat_at: float | None = None  # monotonic
+        self._heard_at: float | None = None      # monotonic, any message from the vehicle
         self._mode: Mode | None = None          # of that heartbeat: asked for at every tick
         self._latest: dict[str, MAVLinkMessage] = {}
         self._inbox = Inbox(self.stats, self._not_on_reader)
@@ -127,6 +128,12 @@ class VehicleLink:
     def alive(self, timeout: float = 1.5) -> bool:
         """A vehicle heartbeat arrived within `timeout` wall seconds."""
         return self.heartbeat_age() < timeout
+
+    def heard_age(self) -> float:
+        """Wall seconds since the last message of any kind from the vehicle (inf if none yet): a
+        lossy radio eats a few 1 Hz heartbeats in a row far more often than a whole 50 Hz stream."""
+        at = self._heard_at
+        return math.inf if at is None else time.monotonic() - at
 
     def latest(self, kind: str) -> MAVLinkMessage | None:
         """The newest message of this type from the vehicle (e.g. 'LOCAL_POSITION_NED')."""
@@ -234,6 +241,7 @@ class VehicleLink:
             self.stats.rx_other += 1
             return
         self.stats.rx_messages += 1
+        self._heard_at = time.monotonic()
         self._wire.log_received(m)
         self._latest[kind] = m
         if kind == "PARAM_VALUE":

@@ -13,11 +13,15 @@
 - publishes `Health` on mlcs/uav/<id>/health at ~2 Hz and at once when mode, armed state,
   landed state or pre-arm health change;
 - holds the liveliness token mlcs/uav/<id>/alive while the vehicle is alive: declared on the
-  first HEARTBEAT, undeclared (subscribers get a DELETE) when nothing was heard from it for
-  `alive_timeout` (1.0 s; every message counts, so a 1 Hz heartbeat's jitter cannot make the
-  token flap) or no HEARTBEAT came for `heartbeat_timeout` (3.0 s), re-declared on the next
-  HEARTBEAT. A watchdog thread checks at 10 Hz. Loss and return also go out as `Event`s
-  ("link_lost" / "link_restored") on mlcs/events.
+  first HEARTBEAT, undeclared (subscribers get a DELETE) when nothing at all was heard from it
+  for `alive_timeout` (1.0 s; every message of any of its components counts, as in
+  QGroundControl, so a lossy radio that eats a few 1 Hz heartbeats in a row cannot drop a
+  vehicle whose 50 Hz states still arrive) or no HEARTBEAT came from its autopilot for
+  `heartbeat_timeout` (30 s: an autopilot that died while a companion computer still talks),
+  re-declared on the next HEARTBEAT. Both are vehicle seconds, as PX4's own link timers are:
+  the silence (wall) times the vehicle clock's rate, which the link's TIMESYNC measures
+  (`bridge.round_trip`), or `speed_factor` until it has. A watchdog thread checks at 10 Hz.
+  Loss and return also go out as `Event`s ("link_lost" / "link_restored") on mlcs/events.
 
 HOME_POSITION: PX4 streams it slowly or only on request. Until it is known `needs_home(sysid)`
 is True and the `request_home(sysid)` callback (if given) is called about once a second; the
@@ -51,6 +55,11 @@ from bridge.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: E402
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 
 
+# The liveliness rules (vehicle seconds, docs/design.md §8). Any message: a 50 Hz stream through
+# 50 % loss goes silent for 1 s with probability 0.5^50 per second. Heartbeat alone: 29 lost in a
+# row at 1 Hz through 50 % loss happen in a 300 s flight with probability 2.5e-7.
+ALIVE_TIMEOUT_S = 1.0
+HEARTBEAT_TIMEOUT_S = 30.0
 LATENCY_WINDOW = 50   # states whose age on arrival Health.latency_ms and state_latency_s are taken over
 SEQ_REORDER = 128     # a sequence number this far "ahead" is an old message arriving late
 
@@ -118,16 +127,22 @@ class TelemetryBridge:
     origin_sysid: without `fleet`, the vehicle whose home is the fleet origin (None: the first
     home received). defer_origin: take no origin until set_origin_sysid() is called.
     compid: only this component's messages describe the vehicle (None = any component).
+    alive_timeout, heartbeat_timeout: the liveliness rules, vehicle seconds; speed_factor: the
+    vehicles' clock rate (vehicle s per wall s) assumed until a link's TIMESYNC measures it.
     Thread-safe: on_message may be called from one reader thread per vehicle.
     """
 
     def __init__(self, session, fleet: FleetFrame | None = None,
                  request_home: Callable[[int], None] | None = None, *,
                  origin_sysid: int | None = None, defer_origin: bool = False,
-                 alive_timeout: float = 1.0, heartbeat_timeout: float = 3.0,
-                 health_period: float = 0.5, home_request_period: float = 1.0,
+                 alive_timeout: float = ALIVE_TIMEOUT_S, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
+                 speed_factor: float = 1.0, health_period: float = 0.5, home_request_period: float = 1.0,
                  compid: int | None = AUTOPILOT_COMPID, publish_events: bool = True,
                  publishers: tm.Publishers | None = None) -> None:
+        for name, value in (("alive_timeout", alive_timeout), ("heartbeat_timeout", heartbeat_timeout),
+                            ("speed_factor", speed_factor)):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
         self.session = session
         self.publishers = publishers or tm.Publishers(session)
         self._own_publishers = publishers is None
@@ -137,6 +152,7 @@ class TelemetryBridge:
         self.request_home = request_home
         self.alive_timeout = alive_timeout
         self.heartbeat_timeout = heartbeat_timeout
+        self.speed_factor = speed_factor
         self.health_period = health_period
         self.home_request_period = home_request_period
         self.compid = compid
@@ -385,13 +401,15 @@ class TelemetryBridge:
         with self._lock:
             for v in self._vehicles.values():
                 if v.alive:
-                    silent = now - v.last_rx
-                    no_hb = now - v.last_hb if v.last_hb is not None else silent
+                    rate = self._clock_rate(v)
+                    silent = rate * (now - v.last_rx)
+                    no_hb = rate * (now - v.last_hb) if v.last_hb is not None else silent
                     if silent > self.alive_timeout or no_hb > self.heartbeat_timeout:
                         self._undeclare(v)
                         if self.publish_events:
-                            why = (f"nothing heard for {silent:.1f} s" if silent > self.alive_timeout
-                                   else f"no heartbeat for {no_hb:.1f} s")
+                            why = (f"nothing heard for {silent:.1f} s of vehicle time" if silent > self.alive_timeout
+                                   else f"no heartbeat from its autopilot for {no_hb:.1f} s of vehicle time "
+                                        "(other messages still arrive)")
                             out.append((tm.EVENTS, tm.Event(t=v.t, wall=time.time(), kind="link_lost",
                                                             sysid=v.sysid, message=f"vehicle {v.sysid}: {why}")))
                         self._health(v, now, out)
@@ -405,6 +423,11 @@ class TelemetryBridge:
         if self.request_home is not None:
             for sysid in ask:
                 self._ask_home(sysid)
+
+    def _clock_rate(self, v: _Vehicle) -> float:
+        """Vehicle seconds per wall second on this vehicle's link: its TIMESYNC clock's rate once
+        measured (refreshed with each Health), else the speed factor given."""
+        return v.clock.rate if v.clock is not None else self.speed_factor
 
     def _ask_home(self, sysid: int) -> None:
         """request_home(sysid) on a short-lived thread (it may block, e.g. waiting for an ACK:

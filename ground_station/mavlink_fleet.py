@@ -36,7 +36,8 @@ from ground_station.truth_view import TruthView
 
 HEALTH_TIMEOUT_S = 20.0       # vehicle time allowed to pass pre-arm checks
 STATE_TIMEOUT_WALL_S = 10.0   # wall time for every vehicle's state to reach zenoh after connecting
-OFFBOARD_CONFIRM_WALL_S = 3.0  # wall time for every vehicle to report OFFBOARD once asked
+OFFBOARD_CONFIRM_S = 6.0      # vehicle time for every vehicle's heartbeat to say OFFBOARD once asked (3 s missed
+OFFBOARD_CONFIRM_WALL_S = 3.0  # all three at x1 through 20 % loss 0.8 % of the time), and at least this wall time
 STREAM_BEFORE_OFFBOARD_S = 0.5  # vehicle time of setpoints before asking for OFFBOARD (PX4 needs a stream)
 KEEPALIVE_RATE_HZ = 10.0      # vehicle-time rate of keep-alive re-sends (PX4 needs > 2 Hz)
 KEEPALIVE_STALE_S = 1.0       # vehicle seconds a setpoint may be re-sent without a new one
@@ -47,7 +48,7 @@ WAIT_SLICE_WALL_S = 0.05      # wait_until returns after this much wall time wit
 # in a SITL at speed factor K), no faster than MIN_COMMAND_TIMEOUT_WALL_S, for at least
 # COMMAND_BUDGET_WALL_S of wall time (a loaded machine can hold a reader up for most of a second).
 MIN_COMMAND_TIMEOUT_WALL_S = 0.1
-REACHABLE_WALL_S = 3.0        # a vehicle heard within this is commanded (the bridge's heartbeat rule)
+REACHABLE_WALL_S = 3.0        # a vehicle that sent anything within this is commanded and waited for
 COMMAND_BUDGET_WALL_S = 5.0
 ROUND_TRIP_WAIT_WALL_S = 2.0  # wall time for TIMESYNC answers before the clock is set (else no delay known)
 ROUND_TRIPS_NEEDED = 3
@@ -148,7 +149,7 @@ class MavlinkFleet:
         # Fleet origin: the mission's, else the FIRST vehicle's home (not whichever arrives first).
         self.bridge = TelemetryBridge(self.session, fleet=frame, request_home=self._request_home,
                                       publishers=tm.Publishers(self.session, self._tap),
-                                      defer_origin=frame is None)
+                                      defer_origin=frame is None, speed_factor=self.speed_factor)
         reached = []
         for k, url in enumerate(self.urls):
             resend = max(MIN_COMMAND_TIMEOUT_WALL_S, COMMAND_TIMEOUT_S / self.speed_factor)
@@ -285,17 +286,16 @@ class MavlinkFleet:
             if time.monotonic() >= t_end:
                 break
             time.sleep(POLL_WALL_S)
-        # While the switch is asked for and confirmed (commands re-sent over a lossy link take
-        # seconds) nothing fresh is sent: the keep-alive re-sends the first setpoints throughout,
-        # or a vehicle that already switched would lose its stream, fail safe to hold and refuse
-        # the retried command. Then it covers a stalled tick; a control loop hung for longer than
-        # KEEPALIVE_STALE_S of vehicle time stops it, so the vehicles' own offboard-loss failsafe
-        # takes over.
+        # While the switch is asked for and confirmed (commands re-sent over a lossy link take seconds)
+        # nothing fresh is sent: the keep-alive re-sends the first setpoints throughout, or a vehicle that
+        # already switched would lose its stream, fail safe to hold and refuse the retried command. Then it
+        # covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S of vehicle time
+        # stops it, so the vehicles' own offboard-loss failsafe takes over.
         for link in self._flying:
             link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor, max_stale_s=None)
         self._all(VehicleLink.start_offboard, "entering offboard", self._flying)
-        self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self._flying), OFFBOARD_CONFIRM_WALL_S,
-                        "every vehicle to report OFFBOARD")
+        self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self._flying), max(
+            OFFBOARD_CONFIRM_S / self.speed_factor, OFFBOARD_CONFIRM_WALL_S), "every vehicle to report OFFBOARD")
         for link in self._flying:
             link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor,
                                 max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
@@ -453,9 +453,9 @@ class MavlinkFleet:
 
     # ----- ending -------------------------------------------------------------------------------
     def _reachable(self, sysids: Sequence[int]) -> list[VehicleLink]:
-        """Links whose vehicle was heard within REACHABLE_WALL_S (a 1 Hz heartbeat through 30 %
-        loss misses 1.5 s now and then: a vehicle skipped then was never told to land)."""
-        return [lk for lk in self.links if lk.sysid in sysids and lk.alive(REACHABLE_WALL_S)]
+        """Links whose vehicle sent anything within REACHABLE_WALL_S. Not its 1 Hz heartbeat: through 20 %
+        loss it misses 3 s 0.8 % of the time, and a vehicle skipped then was never landed, or counted as landed."""
+        return [lk for lk in self.links if lk.sysid in sysids and lk.heard_age() < REACHABLE_WALL_S]
 
     def _each_armed(self, sysids: Sequence[int], command: Callable[[VehicleLink], object]) -> list[tuple[int, str]]:
         """In parallel: a vehicle that died a moment ago must not hold up the others' landing."""

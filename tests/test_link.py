@@ -256,6 +256,7 @@ def test_open_udpin_and_udpout_discover_sysid(fleet_factory):
             assert link.mode is Mode.LOITER and link.armed is False
             assert link.heartbeat_age() < 1.5 and link.alive()
             assert link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 2.0) is not None
+            assert link.heard_age() < 0.1          # any message counts: the 50 Hz state just arrived
         time.sleep(0.3)
         assert seen and all(m.get_srcSystem() == 2 for m in seen)
         assert outbound.stats.listener_errors >= len(seen)
@@ -265,7 +266,7 @@ def test_open_udpin_and_udpout_discover_sysid(fleet_factory):
     finally:
         inbound.close()
         outbound.close()
-    assert math.isinf(VehicleLink("udpin://:1").heartbeat_age())
+    assert math.isinf(VehicleLink("udpin://:1").heartbeat_age()) and math.isinf(VehicleLink("udpin://:1").heard_age())
 
 
 @pytest.mark.timeout(40)
