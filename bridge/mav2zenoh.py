@@ -50,6 +50,7 @@ from bridge import telemetry as tm  # noqa: E402
 from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
 from bridge.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: E402
+from bridge.sequence_loss import SequenceLoss  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -61,22 +62,6 @@ _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDIN
 ALIVE_TIMEOUT_S = 1.0
 HEARTBEAT_TIMEOUT_S = 30.0
 LATENCY_WINDOW = 50   # states whose age on arrival Health.latency_ms and state_latency_s are taken over
-SEQ_REORDER = 128     # a sequence number this far "ahead" is an old message arriving late
-
-
-def _count_sequence(v: _Vehicle, msg: Any) -> None:
-    """Count the messages a gap in this component's MAVLink sequence numbers says were lost
-    (8-bit, wrapping; a late or repeated one is neither lost nor a new gap)."""
-    comp, seq = msg.get_srcComponent(), msg.get_seq()
-    last = v.seq.get(comp)
-    v.seq_received += 1
-    if last is None:
-        v.seq[comp] = seq
-        return
-    gap = (seq - last - 1) & 0xFF
-    if gap < SEQ_REORDER:
-        v.seq_missed += gap
-        v.seq[comp] = seq
 
 
 def _finite(*vals: float) -> bool:
@@ -91,9 +76,7 @@ class _Vehicle:
     rx_count: int = 0
     rx_mark: tuple[float, int] = (0.0, 0)
     rx_rate: float = 0.0
-    seq: dict[int, int] = field(default_factory=dict)   # component -> last MAVLink sequence number
-    seq_received: int = 0
-    seq_missed: int = 0                  # messages the sequence numbers say never arrived
+    seq: SequenceLoss = field(default_factory=SequenceLoss)   # what the sequence numbers say never arrived
     loss_mark: tuple[int, int] = (0, 0)
     loss: float | None = None
     round_trip: RoundTrip | None = None  # the link's TIMESYNC: round trip and the vehicle's clock
@@ -190,7 +173,7 @@ class TelemetryBridge:
         """(received, missed) of the vehicle's messages over the whole link, by sequence number."""
         with self._lock:
             v = self._vehicles.get(sysid)
-            return (0, 0) if v is None else (v.seq_received, v.seq_missed)
+            return (0, 0) if v is None else (v.seq.received, v.seq.missed)
 
     def listener(self, sysid: int | None = None) -> Callable[[Any], None]:
         """A callback msg -> on_message(sysid, msg) (sysid None: the message's source system)."""
@@ -263,7 +246,7 @@ class TelemetryBridge:
                                                      round_trip=self._round_trips.get(sysid))
             v.last_rx = now
             v.rx_count += 1
-            _count_sequence(v, msg)
+            v.seq.note(msg.get_srcComponent(), msg.get_seq())
             if self.compid is not None and msg.get_srcComponent() != self.compid:
                 return
             handler = _HANDLERS.get(kind)
@@ -363,10 +346,10 @@ class TelemetryBridge:
             v.rx_rate = (v.rx_count - n0) / (now - t0)
             v.rx_mark = (now, v.rx_count)
             r0, m0 = v.loss_mark
-            got, missed = v.seq_received - r0, v.seq_missed - m0
+            got, missed = v.seq.received - r0, v.seq.missed - m0
             if got + missed > 0:
                 v.loss = missed / (got + missed)
-            v.loss_mark = (v.seq_received, v.seq_missed)
+            v.loss_mark = (v.seq.received, v.seq.missed)
         v.health_key = (v.mode, v.armed, v.landed, v.prearm_ok)
         v.next_health = now + self.health_period
         link_age = now - v.last_hb if v.last_hb is not None else now - v.last_rx

@@ -4,8 +4,12 @@ vehicles, a real VehicleLink and a real zenoh router."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import random
 import time
+
+import pytest
 
 import zenoh
 from pymavlink.dialects.v20 import common as mav
@@ -13,6 +17,7 @@ from pymavlink.dialects.v20 import common as mav
 from bridge import telemetry as tm
 from bridge.link import VehicleLink
 from bridge.mav2zenoh import TelemetryBridge
+from bridge.sequence_loss import SequenceLoss
 from zenoh_helpers import Collector, open_router
 
 
@@ -26,15 +31,30 @@ def _numbered(seq: int, sysid: int = 1, compid: int = 1):
 def test_sequence_gaps_count_as_losses_across_the_wrap_and_late_ones_do_not(clients):
     b = TelemetryBridge(clients())
     try:
-        seqs = [250, 251, 252, 254, 255, 0, 3, 2, 4, 5]       # lost: 253, 1 and 2 (2 comes late: not again)
-        for s in seqs:
+        seqs = [250, 251, 252, 254, 255, 0, 3, 2, 4, 5, 5, 250]   # lost: 253 and 1; 2 came late, 5 twice,
+        for s in seqs:                                             # 250 is the old one again
             b.on_message(1, _numbered(s))
         b.on_message(1, _numbered(17, compid=2))                # another component keeps its own count
         b.on_message(1, _numbered(18, compid=2))
-        assert b.link_loss(1) == (len(seqs) + 2, 3)
+        assert b.link_loss(1) == (len(seqs) + 2, 2)
         assert b.link_loss(9) == (0, 0)
     finally:
         b.close()
+
+
+def test_a_jittered_stream_shows_its_loss_not_its_reordering():
+    """20 % lost and each message delayed 100 ± 20 ms, 13.7 ms apart (73 a second, mlcs fly's API
+    link): arrival order is not sending order, and the loss counted is the loss."""
+    rng = random.Random(4)
+    arrived = [k for _, k in sorted((k * 0.0137 + 0.1 + rng.uniform(-0.02, 0.02), k)
+                                    for k in range(20000) if rng.random() >= 0.2)]
+    counter = SequenceLoss()
+    for k in arrived:
+        counter.note(1, k & 0xFF)
+    newest = itertools.accumulate(arrived, max)
+    assert sum(k < top for k, top in zip(arrived[1:], newest)) > 0.1 * len(arrived)   # one in five overtaken...
+    assert counter.received == len(arrived)
+    assert counter.missed / (counter.received + counter.missed) == pytest.approx(0.2, abs=0.01)   # ...loss exact
 
 
 def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
