@@ -15,10 +15,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
-from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+from sitl_fleet import Fleet, free_tcp_port, offboard_received  # noqa: E402
 
 RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
-OFFBOARD_RE = re.compile(r"vehicle (\d+): .*offboard \d+ setpoints in [\d.]+ s \(([\d.]+) Hz\)")
 
 
 def fly_args(mission: str, fleet: Fleet, endpoint: str, runs: Path | str, k: float = 1.0,
@@ -58,15 +57,14 @@ def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: 
                 os.killpg(proc.pid, signal.SIGKILL)
                 out, _ = proc.communicate()
     wall = time.monotonic() - t0
-    fleet.stop()
-    time.sleep(0.2)                                      # let the drain thread read the reports
-    (runs / "sitl.stderr").write_text("".join(fleet.lines))
+    lines = fleet.stopped_lines()                        # their stop reports included
+    (runs / "sitl.stderr").write_text("".join(lines))
     run_dir = (runs / "latest").resolve()
     report = json.loads((run_dir / "report.json").read_text())
     report["_wall_s"] = wall
     report["_exit"] = proc.returncode
     report["_run_dir"] = str(run_dir)
-    report["_sitl_rtf"] = {m[1]: float(m[3]) for m in map(RTF_RE.search, fleet.lines) if m}
-    report["_offboard_hz"] = {m[1]: float(m[2]) for m in map(OFFBOARD_RE.search, fleet.lines) if m}
+    report["_sitl_rtf"] = {m[1]: float(m[3]) for m in map(RTF_RE.search, lines) if m}
+    report["_offboard_hz"] = {str(sysid): hz for sysid, hz in offboard_received(lines).items()}
     report["_last_line"] = (out or "").strip().splitlines()[-1:] or [""]
     return report

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -52,6 +53,7 @@ class Fleet:
     base: int = 0
     proc: subprocess.Popen | None = None
     lines: list[str] = field(default_factory=list)
+    drainer: threading.Thread | None = field(default=None, repr=False)
 
     def api_port(self, i: int) -> int:          # the vehicle binds this
         return self.base + i
@@ -94,7 +96,8 @@ class Fleet:
             args.append("--no-truth")   # hermetic: no truth into whatever router listens on the default port
         self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, start_new_session=True,
                                      preexec_fn=die_with_tests)
-        threading.Thread(target=self._drain, daemon=True).start()
+        self.drainer = threading.Thread(target=self._drain, daemon=True)
+        self.drainer.start()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if sum("API udp" in ln for ln in self.lines) >= self.count:
@@ -122,9 +125,27 @@ class Fleet:
                 self.proc.wait()
         return self.proc.returncode
 
+    def stopped_lines(self, timeout: float = 10.0) -> list[str]:
+        """Stop the vehicles and return every line they printed, their stop reports included
+        (once their stderr has been read to its end)."""
+        self.stop(timeout)
+        if self.drainer is not None:
+            self.drainer.join(timeout)
+        return list(self.lines)
+
     def client(self, i: int = 0, gcs: bool = False) -> "MavClient":
         port = self.gcs_remote_port if gcs else self.api_remote_port(i)
         return MavClient(port, sysid=i + 1)
+
+
+OFFBOARD_REPORT = re.compile(r"vehicle (\d+): .*offboard (\d+) setpoints in ([\d.]+) s")
+
+
+def offboard_received(lines: list[str]) -> dict[int, float]:
+    """Offboard setpoints each vehicle received per second of its own time in OFFBOARD, from its
+    stop report (vehicle_sitl.runner: what the link let through, not what was sent)."""
+    found = (OFFBOARD_REPORT.search(line) for line in lines)
+    return {int(m[1]): int(m[2]) / float(m[3]) for m in found if m and float(m[3]) > 0}
 
 
 class MavClient:

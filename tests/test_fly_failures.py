@@ -1,6 +1,7 @@
 """Flying through bad links and crashes (issue 9), real processes on loopback:
 - every vehicle's link losing 30 % both ways: arming, take-off, the mission and landing of every
-  vehicle still succeed, at the ground station's full setpoint rate;
+  vehicle still succeed, and each vehicle receives all the setpoints such a link lets through
+  (its own count: the ground station kept its rate); x1 is tests/test_lossy_radio.py;
 - the ground station SIGKILLed in each airborne phase: every vehicle ends up holding or landed,
   and no two come closer than the mission's safety radius while they do;
 - the zenoh router gone mid-mission: the ground station stops flying on stale state and brings
@@ -19,8 +20,9 @@ import sys
 import pytest
 
 from bridge.px4 import Mode
-from sitl_fleet import die_with_tests, free_tcp_port, gcs_messages
+from sitl_fleet import die_with_tests, free_tcp_port, gcs_messages, offboard_received
 from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, run_folder
+from test_lossy_radio import assert_received_rate
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
 # The lossy flight at x2: at x5 on two cores the ground station's threads and three vehicles leave
@@ -41,7 +43,6 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     assert r.returncode == 0, r.stdout[-1000:] + r.stderr[-3000:]        # stderr: the events, and why
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     assert rep["ended"] == "completed" and rep["errors_source"] == "truth"
-    assert all(rate > 47.0 for rate in rep["performance"]["setpoint_rate_hz"].values()), rep["performance"]
     assert sum(rep["performance"]["commands_retried"].values()) > 0          # the loss was real...
     assert all(0.2 < loss < 0.4 for loss in rep["performance"]["link_loss"].values()), rep["performance"]
     sitl = rep["conditions"]["vehicles"]                                  # what the vehicles said they simulate
@@ -52,6 +53,7 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
     states = gcs_states(fleet, seconds=3.0)                   # long enough for a heartbeat through 30 % loss
     assert len(states) == 3 and all(s.get("armed") is False and s.get("alt", 1.0) < 0.1
                                     for s in states.values()), states
+    assert_received_rate(offboard_received(fleet.stopped_lines()), 0.3)     # what reached each vehicle
 
 
 def _watch(fleet, seconds: float) -> tuple[dict[int, dict], float]:
