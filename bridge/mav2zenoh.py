@@ -346,7 +346,7 @@ class TelemetryBridge:
             v.rx_rate = (v.rx_count - n0) / (now - t0)
             v.rx_mark = (now, v.rx_count)
             r0, m0 = v.loss_mark
-            got, missed = v.seq.received - r0, v.seq.missed - m0
+            got, missed = v.seq.received - r0, max(0, v.seq.missed - m0)   # < 0: the last window's came late
             if got + missed > 0:
                 v.loss = missed / (got + missed)
             v.loss_mark = (v.seq.received, v.seq.missed)

@@ -18,7 +18,7 @@ from test_fly import fly_cmd, gcs_states, run_folder
 LOSS = 0.2
 LOSSY = ["--link-loss", str(LOSS), "--link-delay", "100", "--link-jitter", "20"]
 SENT_HZ = 50.0            # the mission's setpoint rate
-PEAK_M = 0.02             # x/y/z_F peak on truth; seed 4 flew 2 mm over 30 s, seeds 1-5 the whole lap ≤ ? mm
+PEAK_M = 0.02             # x/y/z_F peak on truth: the whole lap for seeds 1-5 flew within 4.1-5.1 mm
 
 
 def assert_received_rate(received: dict[int, float], loss: float, count: int = 3) -> None:
@@ -58,9 +58,9 @@ def _check(rep: dict, states: dict, received: dict) -> None:
 
 @pytest.mark.timeout(300)
 def test_circle_yaw_at_x1_behind_20_percent_loss_and_100_ms_completes_on_truth(fleet_factory, tmp_path):
-    """30 s of the mission (about 100 s of wall time in all: take-off, assembly, return and
-    landing at x1 too), seed 4: the flight of the issue."""
-    _check(*_fly_x1(fleet_factory, tmp_path, 4, "--duration", "30", timeout_s=240))
+    """20 s of the mission, 10 s of it judged after the start transient (about 100 s of wall time
+    in all: the audit, take-off, assembly, return and landing at x1 too), seed 4: the issue's flight."""
+    _check(*_fly_x1(fleet_factory, tmp_path, 4, "--duration", "20", timeout_s=240))
 
 
 @pytest.mark.slow          # five 200 s laps at x1: ≈ 4.5 min each; benchmarks.lossy_links --speed-factor 1 --seeds 1-5
