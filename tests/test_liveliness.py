@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Callable
 
 import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
+from bridge import bridge_cli
 from bridge import telemetry as tm
 from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBridge
 from bridge.round_trip import RoundTrip
@@ -50,7 +52,7 @@ def _lost_event(events: Collector, sysid: int) -> tm.Event:
 
 
 def _states(b: TelemetryBridge, sysid: int, seconds: float, t0_ms: int = 1000,
-            each: callable = None) -> float:
+            each: Callable[[int], object] | None = None) -> float:
     """LOCAL_POSITION_NED (and ATTITUDE every 5th) at STATE_HZ of wall time for `seconds`, no
     heartbeat; each(k) after every message. Returns when the last was fed (monotonic)."""
     n = round(seconds * STATE_HZ)
@@ -150,7 +152,11 @@ def test_an_autopilot_silent_while_its_companion_talks_is_lost_after_the_heartbe
             s.undeclare()
 
 
-def test_bad_liveliness_settings_are_refused(clients):
+def test_bad_liveliness_settings_are_refused(clients, capsys):
     for kw in ({"alive_timeout": 0.0}, {"heartbeat_timeout": -1.0}, {"speed_factor": 0.0}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             TelemetryBridge(clients(), **kw)
+    for flag in ("--speed-factor", "--timeout"):          # mlcs bridge refuses them before connecting
+        with pytest.raises(SystemExit) as exit_:
+            bridge_cli.main(["udpin://127.0.0.1:1", flag, "0"])
+        assert exit_.value.code == 2 and f"argument {flag}: must be > 0, got 0" in capsys.readouterr().err
