@@ -32,7 +32,7 @@ from ground_station.preflight import PreflightRefusal
 from ground_station.publisher import FlightPublisher
 from ground_station.recorder import with_truth
 from ground_station.flight_mcap import FlightMcap
-from ground_station.run_folder import write_run
+from ground_station.run_folder import PhaseFile, write_run
 from ground_station.run_log import make_run_dir
 from ground_station.foxglove_view import add_foxglove_argument, parse_address
 
@@ -96,17 +96,6 @@ class _StatusLine(FlightObserver):
                 f"{1000 * math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2):6.1f} mm  "
                 f"shape err = {1000 * max(abs(e[6]), abs(e[7])):5.1f} mm  V = {cmd.lyapunov:.2e}")
         print("\r" + text[:110].ljust(110), end="", file=sys.stderr, flush=True)
-
-
-class _PhaseFile(FlightObserver):
-    """The run folder's `phase` file holds the current phase, for tools and tests."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.path = run_dir / "phase"
-
-    def on_event(self, event) -> None:
-        if event.kind == "phase":
-            self.path.write_text(event.phase + "\n")
 
 
 def _mission(a: argparse.Namespace):
@@ -206,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
                          origin=mission.origin, tap=tap, audit=mission, force=a.force, count=mission.vehicles)
     publisher = FlightPublisher(session, tap)
-    observers = [publisher, status, _PhaseFile(run_dir)] + ([recording] if recording is not None else [])
+    observers = [publisher, status, PhaseFile(run_dir)] + ([recording] if recording is not None else [])
     flight = Flight(fleet, mission, layer, FlightConfig(compensation=a.compensation), observers=observers)
 
     def on_signal(signum, frame):  # noqa: ARG001

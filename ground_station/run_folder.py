@@ -4,7 +4,8 @@
     report.json, report.md  metrics after T0 beside the paper's bounds, how the run ended
     *.png                   the paper-style figures (only when the mission produced samples)
     events.json, ended.txt  every event with its time; the reason the run ended
-(`mlcs fly` adds one MAVLink .tlog per vehicle, and its `phase` file while flying.)
+    phase                   the current phase while flying (PhaseFile), for tools and tests
+(`mlcs fly` adds one MAVLink .tlog per vehicle.)
 Complete whatever the ending: a run aborted before the mission still has its report, with
 null errors, and its events.
 """
@@ -16,10 +17,23 @@ from pathlib import Path
 from typing import Any
 
 from ground_station.figures import write_figures
+from ground_station.observer import FlightEvent, FlightObserver
 from ground_station.planner.mission import Mission
 from ground_station.recorder import FlightOutcome
 from ground_station.report import build_report, transient_note, write_report
 from ground_station.run_log import write_json, write_timeseries
+
+
+class PhaseFile(FlightObserver):
+    """The run folder's `phase` file holds the current phase: what a tool or a test outside the
+    process waits on (e.g. the mission phase before it interrupts the flight)."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / "phase"
+
+    def on_event(self, event: FlightEvent) -> None:
+        if event.kind == "phase":
+            self.path.write_text(event.phase + "\n")
 
 
 def write_run(folder: str | Path, mission: Mission, outcome: FlightOutcome, conditions: Mapping[str, Any],

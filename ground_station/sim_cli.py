@@ -24,7 +24,7 @@ from ground_station.observer import FlightObserver
 from ground_station.planner.mission import Mission, MissionError, load_mission, shipped_missions
 from ground_station.report import format_error
 from ground_station.flight_mcap import FlightMcap
-from ground_station.run_folder import write_run
+from ground_station.run_folder import PhaseFile, write_run
 from ground_station.run_log import make_run_dir
 from ground_station.sim import SENSOR_PRESETS, SimConfig, SimResult, build_simulation, run_simulation
 
@@ -202,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     folder = Path(args.out) if args.out else make_run_dir("runs", mission.name)
     folder.mkdir(parents=True, exist_ok=True)
+    flight.add_observer(PhaseFile(folder))
     recording = None if args.no_mcap else FlightMcap(folder / "flight.mcap", mission,
                                                       positions=(fleet.sysids, fleet.truth))
     if recording is not None:

@@ -259,22 +259,24 @@ def test_cli_sigterm_lands_the_fleet_and_writes_the_run_folder(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "sim", "circle-yaw", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30.0
-    # flight.mcap is opened just before the flight (and its signal handlers); 0.3 s later the flight
-    # is at most ~30 s of vehicle time in at this machine's fastest (x100; a CPU-time threshold
-    # was past the end of the flight once the host got twice as fast)
-    while not (out / "flight.mcap").exists() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.3)
+    # the event, not a wall-clock moment: the run folder's `phase` file says the mission began (a
+    # fixed delay after flight.mcap appeared came before it on a loaded machine; the whole 200 s
+    # mission takes ~2 s of wall time at x100, far longer than this poll)
+    phase = out / "phase"
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and proc.poll() is None and \
+            not (phase.exists() and phase.read_text().strip() == "mission"):
+        time.sleep(0.005)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
     assert "interrupted by SIGTERM" in stdout
     rep = json.loads((out / "report.json").read_text())
     assert rep["ended"] == "interrupted by SIGTERM" and rep["ok"] is False
-    assert [p["name"] for p in rep["phases"]][-1] == "safe-state"
+    assert [p["name"] for p in rep["phases"]][-2:] == ["mission", "safe-state"]   # stopped in the mission
     assert (out / "ended.txt").read_text().strip() == "interrupted by SIGTERM"
-    assert 0 < rep["duration_s"] < 200.0
+    assert phase.read_text().strip() == "safe-state"
+    assert 0 <= rep["duration_s"] < 200.0                          # of the mission's 200 s
 
 
 def _write_mission(path: Path, **changes: str) -> Path:
