@@ -12,7 +12,7 @@ import pytest
 from bridge.px4 import Mode
 from sitl_fleet import StreamingClient, mav, streaming_client
 from sitl_wire import (ACCEPTED, ARM, CENTRED, DENIED, HOME_TOL, IN_AIR, INT32, K, LANDING, NAN, ON_GROUND, POS_ONLY, REAL32,
-                       TAKEOFF, TEMP_REJECTED, bytewise_int, enter_offboard, horizontal, is_armed, track,
+                       SETTLE_WALL_S, SETTLED, TAKEOFF, TEMP_REJECTED, bytewise_int, enter_offboard, horizontal, is_armed, track,
                        wait_disarmed)
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")
@@ -61,9 +61,12 @@ def _take_off_and_change_modes(c: StreamingClient) -> None:
     assert c.wait_mode(Mode.TAKEOFF, 5) is not None
     assert c.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == mav.MAV_LANDED_STATE_TAKEOFF, 5)
     assert c.wait_mode(Mode.LOITER, 20) is not None
-    c.sim_sleep(1.0)
-    lp = c.fresh("LOCAL_POSITION_NED")
-    assert abs(lp.z + 2.0) <= 0.1 and math.hypot(lp.x, lp.y) < 0.1, lp
+    # AUTO.LOITER comes while still climbing (0.8 m/s at 2.01 m): it overshoots to 2.18 m and
+    # settles 2 s of vehicle time later, so a sample 1 s after the heartbeat sat on the bound
+    # (100.8 mm against 100 once). Waited for: stopped there (the first sample under SETTLED:
+    # 1.9 mm off, every run, with and without a CPU hog; the bound is 3x that)
+    lp = c.wait_position(0.0, 0.0, -2.0, 0.006, SETTLE_WALL_S, max_speed=SETTLED)
+    assert lp is not None, c.fresh("LOCAL_POSITION_NED")
     assert c.fresh("EXTENDED_SYS_STATE").landed_state == IN_AIR
 
     # disarm in the air without force: refused
@@ -192,8 +195,8 @@ def test_parameter_protocol(fleet_factory):
 
         # the new take-off altitude is the one flown
         assert c.take_off()
-        c.sim_sleep(1.0)
-        lp = c.fresh("LOCAL_POSITION_NED")
-        assert abs(lp.z + 3.5) <= 0.1, lp
+        # as in _take_off_and_change_modes: stopped there (1.4 mm off when it first stops; 3x)
+        lp = c.wait_position(0.0, 0.0, -3.5, 0.0045, SETTLE_WALL_S, max_speed=SETTLED)
+        assert lp is not None, c.fresh("LOCAL_POSITION_NED")
     finally:
         c.close()
