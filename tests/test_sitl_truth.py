@@ -13,6 +13,7 @@ from bridge import telemetry as tm
 from bridge.frames import attitude_enu_to_ned, ned_to_enu
 from sitl_fleet import MavClient, zenoh_endpoint
 from sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
+from vehicle_sitl.sensors import PRESETS
 from zenoh_helpers import Collector, open_router
 
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
@@ -78,6 +79,69 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
     climbing = [s for s in truth if s.velocity[2] > 0.2]
     assert all(300.0 < w < 450.0 for s in climbing for w in s.motor_speeds)   # near hover, 361 rad/s
     assert all(s.wind == (0.0, 0.0, 0.0) for s in truth)
+
+
+def _estimates(clients: list[MavClient], count: int, after_ms: int, wall_s: float = 30.0) -> list[list]:
+    """`count` LOCAL_POSITION_NED of each vehicle stamped after `after_ms` (or what came within wall_s)."""
+    got: list[list] = [[] for _ in clients]
+    deadline = time.monotonic() + wall_s
+    while time.monotonic() < deadline and min(len(g) for g in got) < count:
+        for c, g in zip(clients, got):
+            m = c.conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.01)
+            if m is not None and m.get_srcSystem() == c.sysid and m.time_boot_ms > after_ms and len(g) < count:
+                g.append(m)
+    return got
+
+
+def _truth_until(seen: Collector, sysids: list[int], t: float, wall_s: float = 10.0) -> dict[int, list[tm.Truth]]:
+    """Each vehicle's truth samples, once they reach vehicle time t (they come in bursts)."""
+    deadline = time.monotonic() + wall_s
+    while True:
+        truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
+        by = {i: [s for s in truth if s.sysid == i] for i in sysids}
+        if all(b and b[-1].t >= t for b in by.values()) or time.monotonic() > deadline:
+            return by
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(90)
+def test_truth_is_the_true_state_not_the_estimate(fleet_factory):
+    """With RTK sensors a vehicle flies on its estimate, and LOCAL_POSITION_NED is that estimate;
+    its truth is where it really is. At the same vehicle time the two differ by the order of the
+    preset's error, on each of three vehicles (a truth topic fed from the estimator would be 0
+    apart, as it is with ideal sensors above)."""
+    rtk = PRESETS["rtk"]
+    router, ep = open_router()
+    try:
+        seen = Collector()
+        router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+        fleet = fleet_factory(3, speed_factor=2.0, extra=["--zenoh", ep, "--sensors", "rtk"])
+        clients = [fleet.client(i) for i in range(3)]
+        estimates = _estimates(clients, 150, after_ms=1500)         # the estimator warmed up
+        for c in clients:
+            c.close()
+        assert all(len(e) == 150 for e in estimates), [len(e) for e in estimates]
+        truth = _truth_until(seen, [1, 2, 3], max(e[-1].time_boot_ms for e in estimates) / 1000.0)
+    finally:
+        router.close()
+    apart = []
+    for k, msgs in enumerate(estimates):
+        samples = truth[k + 1]
+        times = np.array([s.t for s in samples])
+        for m in msgs:
+            s = _nearest(samples, times, m.time_boot_ms / 1000.0)
+            if s is not None:
+                apart.append(np.subtract(ned_to_enu(m.x, m.y, m.z), s.local_position))
+    d = np.array(apart)
+    assert len(d) > 0.9 * 450, len(d)                               # nearly every estimate has its truth
+    horizontal = float(np.sqrt(np.mean(d[:, :2] ** 2)))               # RMS per axis, the three pooled
+    vertical = float(np.sqrt(np.mean(d[:, 2] ** 2)))
+    print(f"estimate - truth, RMS per axis: {1000 * horizontal:.1f} mm horizontal, {1000 * vertical:.1f} mm vertical")
+    # measured on the ground, seeds 0-2: 4.7 mm = 0.42 σ horizontal, 12.6 mm = 0.56 σ vertical
+    # (σ of one fix: hypot(noise, bias), 11.2 and 22.4 mm), every run, with and without a CPU
+    # hog; the bounds are under a third and three times that
+    assert rtk.horizontal.sigma_m / 8.0 < horizontal < 1.3 * rtk.horizontal.sigma_m, horizontal
+    assert rtk.vertical.sigma_m / 8.0 < vertical < 1.7 * rtk.vertical.sigma_m, vertical
 
 
 def _speed(c: MavClient, wall_s: float) -> float:
