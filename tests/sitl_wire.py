@@ -105,7 +105,7 @@ def bytewise_int(value: float) -> int:
 def enter_offboard(c: StreamingClient, n: float, e: float, d: float) -> None:
     """Start a position setpoint stream at (n, e, d) and switch to OFFBOARD."""
     c.stream = dict(n=n, e=e, d=d, mask=POS_ONLY)
-    c.sleep(0.3)   # > 2 Hz stream established (0.3 s wall is > 1 s sim)
+    c.sim_sleep(1.0)   # > 2 Hz stream established: 1 s of vehicle time of it, however slow the host
     assert c.set_mode(6) == ACCEPTED
     assert c.wait_mode(Mode.OFFBOARD, 5) is not None
 
@@ -248,7 +248,7 @@ def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
     modes_without = {h.custom_mode for h in collect(c, {"HEARTBEAT"}, 2.0)["HEARTBEAT"]}
     assert c.set_mode(4, 3) == ACCEPTED            # back to AUTO.LOITER first: a fresh request, not the held one
     c.stream = dict(sticks=CENTRED)
-    c.sleep(0.3)
+    c.sim_sleep(1.0)                               # the joystick heard for 1 s of vehicle time
     entered = c.set_mode(3)
     assert c.wait_mode(Mode.POSCTL, 5) is not None, (without, modes_without, entered)
 
