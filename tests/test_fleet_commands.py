@@ -81,10 +81,23 @@ def assert_lines(stdout: str, urls: list[str], text: str) -> None:
         assert f"vehicle {k + 1} ({url}): {text}" in lines, stdout
 
 
+def states_when(fleet, count: int, cond, timeout: float = 20.0) -> dict[int, dict]:
+    """states() again until every vehicle's satisfies cond (or the timeout): the event waited
+    for, not a fixed delay after the command."""
+    deadline = time.monotonic() + timeout
+    while True:
+        got = states(fleet, count)
+        if all(cond(d) for d in got.values()) or time.monotonic() > deadline:
+            return got
+
+
+def _down(d: dict) -> bool:
+    return d.get("armed") is False and d.get("landed") == ON_GROUND and d.get("alt", 9.0) < 0.1
+
+
 def assert_down(fleet, count: int) -> None:
-    got = states(fleet, count)
-    for d in got.values():
-        assert d.get("armed") is False and d.get("landed") == ON_GROUND and d.get("alt", 9.0) < 0.1, got
+    got = states_when(fleet, count, _down)
+    assert all(_down(d) for d in got.values()), got
 
 
 @pytest.mark.slow     # 15 s: make test-slow (suite time on this 2-core machine)
@@ -127,7 +140,6 @@ def test_rtl_then_hold_on_airborne_vehicles(fleet_factory):
     r = mlcs("hold", urls)
     assert r.returncode == 0
     assert_lines(r.stdout, urls, f"holding ({Mode.LOITER.label})")
-    time.sleep(0.5)
     got = states(fleet, 2)            # held where RTL's climb had taken them, above the take-off altitude
     assert all(d.get("mode") is Mode.LOITER and d.get("armed") and d.get("alt", 0.0) > 2.5
                for d in got.values()), got
@@ -161,8 +173,7 @@ def test_disarm_on_the_ground_kill_only_with_yes(fleet_factory):
     r = mlcs("kill", urls, "--yes")
     assert r.returncode == 0
     assert_lines(r.stdout, urls, "killed (force-disarmed)")
-    time.sleep(1.0)                    # 2 m of free fall is 0.64 s of vehicle time
-    assert_down(fleet, 2)
+    assert_down(fleet, 2)              # 2 m of free fall: 0.64 s of vehicle time later
 
 
 @pytest.mark.slow     # 13 s: make test-slow (suite time on this 2-core machine)
