@@ -97,6 +97,15 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
     return out
 
 
+def gcs_states_when(fleet, cond, timeout: float = 30.0) -> dict[int, dict]:
+    """gcs_states() again until all three vehicles' satisfy cond (or the timeout)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        states = gcs_states(fleet)
+        if (len(states) == 3 and all(cond(s) for s in states.values())) or time.monotonic() > deadline:
+            return states
+
+
 @pytest.mark.serial
 @pytest.mark.timeout(240)
 def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
@@ -326,8 +335,9 @@ def test_ground_station_killed_vehicles_hold(fleet3, tmp_path):
         assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
         proc.kill()
         proc.wait(timeout=10)
-        time.sleep(3.0 / SPEED + 1.0)                 # past COM_OF_LOSS_T in vehicle time
-        states = gcs_states(fleet3)
+        # the event: every vehicle reports AUTO.LOITER (its offboard-loss failsafe, COM_OF_LOSS_T
+        # of vehicle time later), however long the host takes to get there
+        states = gcs_states_when(fleet3, lambda s: s.get("mode") is Mode.LOITER)
         for sysid in (1, 2, 3):
             assert states[sysid]["mode"] is Mode.LOITER, states
             assert states[sysid]["armed"] and states[sysid]["alt"] > 1.0, states
