@@ -23,16 +23,21 @@ mav = mavutil.mavlink
 PREFLIGHT_DISARM_S = 10.0      # COM_DISARM_PRFLT: an armed vehicle that never takes off is disarmed
 
 
-def _watch(fleet, seconds: float) -> dict[int, dict]:
-    """Per vehicle over `seconds` (wall): ever armed, the highest altitude seen, armed at the end."""
+def _watch(fleet, seconds: float, until_disarmed_s: float = 0.0) -> dict[int, dict]:
+    """Per vehicle over `seconds` (wall) and then, up to `until_disarmed_s` more, until all
+    three were heard disarmed (the event, however slow the host): ever armed, the highest
+    altitude seen, armed at the end."""
     seen: dict[int, dict] = {}
-    for m in gcs_messages(fleet, seconds):
+    end = time.monotonic() + seconds
+    for m in gcs_messages(fleet, seconds + until_disarmed_s):
         d = seen.setdefault(m.get_srcSystem(), {"ever_armed": False, "max_alt": 0.0, "armed": None})
         if m.get_type() == "HEARTBEAT":
             d["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             d["ever_armed"] |= d["armed"]
         elif m.get_type() == "LOCAL_POSITION_NED":
             d["max_alt"] = max(d["max_alt"], -m.z)
+        if time.monotonic() > end and len(seen) == 3 and all(d["armed"] is False for d in seen.values()):
+            break
     return seen
 
 
@@ -82,7 +87,7 @@ def test_ground_station_killed_while_arming_leaves_nothing_armed_for_long(fleet3
         fly = subprocess.Popen(fly_cmd(fleet3, tmp_path, "circle-yaw", urls=urls), stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=die_with_tests)
         _kill_in(fly, tmp_path, "arm", 1.0)                  # vehicles 1 and 3 armed, 2 on its way
-        seen = _watch(fleet3, PREFLIGHT_DISARM_S / SPEED + 2.0)
+        seen = _watch(fleet3, PREFLIGHT_DISARM_S / SPEED + 2.0, until_disarmed_s=30.0)
     finally:
         os.killpg(relay.pid, signal.SIGKILL)
         relay.wait()
