@@ -19,6 +19,7 @@ import pytest
 
 from bridge.px4 import Mode
 from sitl_fleet import HOST, mav, streaming_client
+from sitl_wire import SETTLE_WALL_S, SETTLED
 
 SEED = 20240611
 DATAGRAMS = 3000
@@ -153,9 +154,10 @@ def test_flying_vehicle_survives_fuzzing_on_both_links(fleet_factory):
     socks = []
     try:
         assert c.take_off()
-        c.sim_sleep(1.0)
-        here = c.fresh("LOCAL_POSITION_NED")
-        assert abs(here.z + 2.0) < 0.1
+        # hovering: stopped at MIS_TAKEOFF_ALT (1 s after the LOITER heartbeat it is still in its
+        # 0.18 m overshoot; tests/test_sitl_commands.py measures this settling)
+        here = c.wait_position(0.0, 0.0, -2.0, 0.006, SETTLE_WALL_S, max_speed=SETTLED)
+        assert here is not None, c.fresh("LOCAL_POSITION_NED")
 
         fuzz = Fuzzer(SEED, sysid=1)
         targets = [(HOST, fleet.api_port(0)), (HOST, fleet.gcs_port(0))]
@@ -191,7 +193,7 @@ def test_flying_vehicle_survives_fuzzing_on_both_links(fleet_factory):
         after = c.fresh("LOCAL_POSITION_NED")
         assert after is not None, "no telemetry after fuzzing"
         worst = max(worst, math.dist((after.x, after.y, after.z), (here.x, here.y, here.z)))
-        assert worst < 0.3, f"moved {worst:.3f} m while fuzzed"
+        assert worst < 0.015, f"moved {worst:.3f} m while fuzzed"    # 4 mm every run, with a CPU hog too
         hb = c.fresh("HEARTBEAT")
         assert hb.custom_mode == Mode.LOITER.custom_mode and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
 

@@ -47,6 +47,19 @@ def wait_position(link: VehicleLink, ned, tol: float, timeout: float):
                          and math.dist((m.x, m.y, m.z), ned) < tol, timeout)
 
 
+def until(cond, timeout: float) -> bool:
+    """Poll cond until it holds (True) or the timeout (False): for what another thread delivers."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+SETTLED = 0.02              # m/s: hovering, not passing through the take-off's overshoot
+
+
 def fly_offboard(link: VehicleLink, target, takeoff_alt: float | None = None) -> dict:
     """Arm, take off, stream, enter offboard, fly to target, follow a velocity, hold, land."""
     out: dict = {}
@@ -55,8 +68,13 @@ def fly_offboard(link: VehicleLink, target, takeoff_alt: float | None = None) ->
     assert link.wait_armed(True, 5.0)
     link.takeoff(takeoff_alt)
     out["loiter"] = link.wait_mode(Mode.LOITER, 30.0)
-    p = link.latest("LOCAL_POSITION_NED")
-    out["takeoff_alt"] = -p.z
+    # AUTO.LOITER comes while still climbing and overshoots by ~0.18 m: the altitude it hovers
+    # at is the first stopped sample within 0.1 m of MIS_TAKEOFF_ALT (2 m) or takeoff_alt
+    alt = 2.0 if takeoff_alt is None else takeoff_alt
+    p = link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED" and abs(m.z + alt) < 0.1
+                      and math.dist((m.vx, m.vy, m.vz), (0.0, 0.0, 0.0)) < SETTLED, 30.0)
+    out["takeoff_alt"] = None if p is None else -p.z
+    p = p or link.latest("LOCAL_POSITION_NED")
     link.send_setpoint(NedSetpoint(position=(p.x, p.y, p.z), yaw=0.0))
     link.keep_streaming(10.0 * K)
     time.sleep(1.0)                             # setpoints stream for 1 s before OFFBOARD
@@ -78,7 +96,9 @@ def fly_offboard(link: VehicleLink, target, takeoff_alt: float | None = None) ->
 
 def check_flight(out: dict, takeoff_alt: float) -> None:
     assert out["loiter"], "never reached AUTO.LOITER after take-off"
-    assert out["takeoff_alt"] == pytest.approx(takeoff_alt, abs=0.1)
+    # first stopped: 1.9 mm off at 2 m, 2.8 mm at 1.5 m (the same every run, with or without a
+    # CPU hog: the take-off is the same in vehicle time); the bound is 3x the larger
+    assert out["takeoff_alt"] is not None and out["takeoff_alt"] == pytest.approx(takeoff_alt, abs=0.0085)
     assert out["streamed"] >= 2 * K, "keep-alive did not stream"
     assert out["offboard"], "OFFBOARD not entered"
     assert out["reached"] is not None, "did not get within 0.1 m of the target"
@@ -153,8 +173,11 @@ def test_sysid_discovery_ignores_gcs_and_companion_heartbeats_and_no_ack_retries
             assert re.search(r"vehicle 5 \(udpout://127\.0\.0\.1:\d+\): ARM_DISARM: no COMMAND_ACK after 3",
                              str(e.value)), str(e.value)
             assert link.stats.commands_retried == 2
-            time.sleep(0.1)
-            sent = [m for m in fake.of_type("COMMAND_LONG") if m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM]
+
+            def arms() -> list:
+                return [m for m in fake.of_type("COMMAND_LONG") if m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM]
+            assert until(lambda: len(arms()) >= 3, 5.0)           # the fake has read the last one
+            sent = arms()
             assert [m.confirmation for m in sent] == [0, 1, 2]
             assert {(m.target_system, m.target_component) for m in sent} == {(5, 1)}
 
@@ -177,8 +200,8 @@ def test_sysid_discovery_ignores_gcs_and_companion_heartbeats_and_no_ack_retries
                     except LinkError as exc:
                         errors.append(exc)
             link.add_listener(commanding_listener)
-            time.sleep(0.4)
-            assert errors and "deadlock" in str(errors[0]) and link.alive()
+            assert until(lambda: bool(errors), 5.0)               # at the fake's next heartbeat (10 Hz)
+            assert "deadlock" in str(errors[0]) and link.alive()
         finally:
             link.close()
 
@@ -200,7 +223,7 @@ def test_nan_setpoint_sends_nothing_and_valid_one_is_px4_shaped():
 
             sp = NedSetpoint(position=(1.0, 2.0, -3.0), velocity=(0.1, 0.2, 0.3), yaw=0.25)
             link.send_setpoint(sp, time_boot_ms=1234)
-            assert link.wait_for(lambda m: False, 0.2) is None
+            assert until(lambda: fake.of_type("SET_POSITION_TARGET_LOCAL_NED"), 5.0)
             (m,) = fake.of_type("SET_POSITION_TARGET_LOCAL_NED")
             assert (m.target_system, m.target_component, m.coordinate_frame) == (3, 1, mav.MAV_FRAME_LOCAL_NED)
             assert m.type_mask == sp.type_mask() == 0b1001_1100_0000   # PX4 docs pos+vel 0x0DC0, with yaw
@@ -208,8 +231,9 @@ def test_nan_setpoint_sends_nothing_and_valid_one_is_px4_shaped():
 
             # keep-alive: re-sends the last setpoint at the rate, and stops when told
             link.keep_streaming(20.0)
-            time.sleep(0.5)
+            time.sleep(0.5)                       # the keep-alive's rate is of the wall clock
             link.stop_streaming()
+            assert until(lambda: len(fake.of_type("SET_POSITION_TARGET_LOCAL_NED")) == link.setpoints_sent, 5.0)
             n = len(fake.of_type("SET_POSITION_TARGET_LOCAL_NED"))
             assert 6 <= n <= 14, n
             assert link.stats.setpoints_resent == link.setpoints_sent - 1
