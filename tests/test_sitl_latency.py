@@ -35,17 +35,23 @@ def test_latency_delays_commands_and_telemetry_both_ways(fleet_factory):
         assert cs.wait("HEARTBEAT", timeout=5) and cf.wait("HEARTBEAT", timeout=5)
         slow_rtt, fast_rtt = _round_trips(cs, 12), _round_trips(cf, 12)
         assert 0.11 < np.median(slow_rtt) < 0.16, slow_rtt            # 2 x 60 ms, in and out (+ the loop)
-        assert np.ptp(slow_rtt) > 0.005, slow_rtt                       # ±10 ms of jitter each way
+        # The spread is the configured jitter's: each way uniform in 60 ± 10 ms, rounded to the
+        # 5 ms physics step, plus up to a step of waiting for it: σ = 8.9 ms for a round trip, and
+        # the σ of 12 round trips is within 3.1-14.9 ms but for 1 in 10^4 (that model, sampled).
+        # Measured: 7.3-11.4 ms, 8.2-11.4 with a CPU hog; with --jitter 0, 0.4-0.7 ms.
+        assert 0.0031 < np.std(slow_rtt, ddof=1) < 0.0149, slow_rtt
         assert np.median(fast_rtt) < 0.03, fast_rtt
         # The link's own TIMESYNC round trip (what mlcs fly predicts and leads by) sees the same.
         links = [VehicleLink(f"udpin://127.0.0.1:{f.gcs_remote_port}") for f in (slow, fast)]
         for link in links:
             link.open(timeout=5.0)
-        time.sleep(2.5)                                                 # ~10 TIMESYNC requests at 4 Hz
+        deadline = time.monotonic() + 20.0                              # TIMESYNC requests go at 4 Hz
+        while min(lk.round_trip.answered for lk in links) < 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
         slow_link, fast_link = (lk.round_trip for lk in links)
         for link in links:
             link.close()
-        assert slow_link.answered >= 5 and fast_link.answered >= 5
+        assert slow_link.answered >= 10 and fast_link.answered >= 10
         assert 0.11 < slow_link.median_s() < 0.16, slow_link.median_s()
         assert 0.095 < slow_link.min_s() < slow_link.median_s()        # 2 x (60 - 10) ms at the least
         assert fast_link.median_s() < 0.03, fast_link.median_s()
