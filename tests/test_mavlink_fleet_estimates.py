@@ -45,10 +45,16 @@ def test_estimates_follow_the_newest_reports(fleet_factory, tmp_path):
         # the delays: taken at an observe once DELAYS_EVERY_WALL_S has passed, not at every one
         assert _until(lambda: link.round_trip.median_s() is not None, 5.0)
         fleet.observe()
-        time.sleep(mavlink_fleet.DELAYS_EVERY_WALL_S + 0.1)
-        fleet.observe()
+        # exactly speed x median / 2, the median as that observe read it: TIMESYNC answers come at
+        # 4 Hz, so it seldom moves between the two reads here; when it did, the next period
+        for _ in range(5):
+            time.sleep(mavlink_fleet.DELAYS_EVERY_WALL_S + 0.1)
+            median = link.round_trip.median_s()
+            fleet.observe()
+            if link.round_trip.median_s() == median:
+                break
         taken = fleet.uplink_delay_s()
-        assert taken == pytest.approx(2.0 * link.round_trip.median_s() / 2.0, rel=0.5)
+        assert taken == pytest.approx(2.0 * median / 2.0, rel=1e-12)
         assert 0.0 < taken < 0.05                         # loopback: well under 50 ms of vehicle time
         fleet.view.set_delay(link.sysid, 0.2)             # what an observe within the period leaves alone
         fleet.observe()
