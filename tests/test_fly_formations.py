@@ -102,7 +102,9 @@ def test_tetrahedron_flies_over_mavlink_within_10_mm(fleet_factory, tmp_path):
     r = _fly(fleet, tmp_path, str(tmp_path / "tetrahedron.toml"), "--duration", "20", timeout=200)
     report = check_flight(r, fleet, tmp_path, "tetrahedron")
     assert_within_goal(report, "tetrahedron")
-    assert report["errors"]["z4_F"]["peak"] > 0.0                      # the apex is judged too
+    # the apex is judged too, on its own truth: z4_F's peak measured 0.76 mm, 0.95 mm with a CPU
+    # hog (x4_F, y4_F: 2.8-3.5 mm); a third of the one and three times the other
+    assert 0.00025 < report["errors"]["z4_F"]["peak"] < 0.003, report["errors"]["z4_F"]
 
 
 def test_more_vehicles_than_the_mission_names_are_refused(tmp_path):
