@@ -1,9 +1,13 @@
 """Ground truth of a real `mlcs sitl` process on zenoh (mlcs/sim/<id>/truth, docs/design.md §8):
 it carries what the vehicle integrates, at >= 50 Hz of vehicle time, and publishing it never
-slows the vehicle, with or without a router to publish to."""
+slows the vehicle, with or without a router to publish to; with non-ideal sensors it is not the
+estimate, on the wire and in the report of an `mlcs fly` flight judged on it."""
 
 from __future__ import annotations
 
+import json
+import math
+import subprocess
 import time
 
 import numpy as np
@@ -13,8 +17,10 @@ from bridge import telemetry as tm
 from bridge.frames import attitude_enu_to_ned, ned_to_enu
 from sitl_fleet import MavClient, zenoh_endpoint
 from sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
+from ground_station.run_log import read_timeseries
+from test_fly import SPEED, fly_cmd, free_tcp_port, run_folder
 from vehicle_sitl.sensors import PRESETS
-from zenoh_helpers import Collector, open_router
+from zenoh_helpers import ROOT, Collector, open_router
 
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
 
@@ -186,3 +192,43 @@ def test_truth_never_slows_the_vehicle(fleet_factory):
     assert alone > 0.95 * speed and with_router > 0.95 * speed, (alone, with_router)
     # 50 Hz of vehicle time, to the same 95 % as the pace (a fresh-clone CI run under load: 48.3 Hz)
     assert (len(truth) - 1) / span > 0.95 * 50.0, (len(truth), span)
+
+
+@pytest.mark.timeout(150)
+def test_a_flight_on_rtk_is_judged_on_the_truth_not_on_what_the_ground_station_saw(fleet_factory, tmp_path):
+    """`mlcs fly` against vehicles flying on their RTK estimates (a shortened circle-yaw): the
+    vehicles' errors from truth are their tracking errors as the ground station saw them plus
+    their estimates' errors, so larger than vehicles_estimated's; and the time series' true and
+    seen positions are apart by about the preset's error. A truth fed from the estimator would leave
+    them as close as in an ideal flight: 0.2-3.1 mm, HOME_POSITION's rounding and latency
+    (tests/test_fly.py's end-to-end flight)."""
+    text = (ROOT / "ground_station" / "missions" / "circle-yaw.toml").read_text()
+    assert "assembly_s = 15.0" in text
+    mission = tmp_path / "circle-yaw.toml"
+    mission.write_text(text.replace("assembly_s = 15.0", "assembly_s = 6.0"))      # the suite's time
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--sensors", "rtk"])
+    fleet.zenoh_port = port
+    r = subprocess.run(fly_cmd(fleet, tmp_path, str(mission), "--duration", "15", "--no-mcap"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    folder = run_folder(tmp_path)
+    report = json.loads((folder / "report.json").read_text())
+    assert report["errors_source"] == "truth" and report["truth_samples"] == report["samples"], report["performance"]
+    truth = {k: v["position"]["rms"] for k, v in report["vehicles"].items()}
+    seen = {k: v["position"]["rms"] for k, v in report["vehicles_estimated"].items()}
+    print(f"vehicles' position RMS from truth {truth}, as seen {seen}")
+    assert set(truth) == {"1", "2", "3"} == set(seen)
+    # over the three (one vehicle's tracking and estimate errors can partly cancel): measured
+    # 15.6-18.4 mm from truth against 10.8-12.6 mm as seen, with and without a CPU hog
+    assert np.sqrt(np.mean(np.square(list(truth.values())))) > np.sqrt(np.mean(np.square(list(seen.values())))), \
+        (truth, seen)
+    series = read_timeseries(folder)
+    apart = np.linalg.norm((series.xi - series.xi_meas).reshape(-1, 3, 3), axis=2)
+    rms = float(np.sqrt(np.nanmean(apart ** 2)))
+    rtk = PRESETS["rtk"]
+    sigma = math.sqrt(2 * rtk.horizontal.sigma_m ** 2 + rtk.vertical.sigma_m ** 2)   # 27.4 mm, of one fix
+    print(f"true and seen positions apart: {1000 * rms:.1f} mm RMS ({rms / sigma:.2f} of the preset's σ)")
+    # measured 14.0-15.2 mm (0.51-0.55 σ), with and without a CPU hog; the bounds: above what an
+    # ideal flight's rounding can give (6 mm at most), and three times the measured
+    assert 0.007 < rms < 1.6 * sigma, rms
