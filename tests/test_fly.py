@@ -149,8 +149,11 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     # truth with congestion control DROP: a loaded fresh-clone CI run (setpoints at 43 Hz, the
     # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks
     assert report["truth_samples"] >= 0.95 * report["samples"], report["performance"]
+    assert report["passed"] == {"x_F.peak": True, "y_F.peak": True}, report["passed"]   # the paper's 250 mm
     for key in ("x_F", "y_F"):
-        assert report["errors"][key]["peak"] < 0.25, report["errors"][key]   # the paper's bound
+        # what this flight does: peaks of 1.5-1.8 mm, 7.0-7.2 mm with a CPU hog (setpoints at 36
+        # Hz, a third of the ticks late); the bound is three times the loaded figure
+        assert report["errors"][key]["peak"] < 0.025, report["errors"][key]
     assert set(report["vehicles"]) == {"1", "2", "3"} == set(report["vehicles_estimated"])
     for key in ("x_F", "y_F", "z_F", "p_F", "q_F"):
         truth, seen = report["errors"][key]["rms"], report["errors_estimated"][key]["rms"]
@@ -251,7 +254,8 @@ def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None
     assert matched > 50, matched
     print(f"{who}: {matched} transforms matched the states relayed")
     errors = [m for _, m in got["/errors"]]
-    assert len(errors) > 500 and max(abs(m["x_F_mm"]) for m in errors if m["t"] > 15.0) < 250.0
+    # as the ground station saw them, after 15 s: 2.1 mm, 7.8 mm with a CPU hog (as report.json's)
+    assert len(errors) > 500 and max(abs(m["x_F_mm"]) for m in errors if m["t"] > 15.0) < 25.0
     assert any("mission" in m.name for _, m in got["/log"]), [m.name for _, m in got["/log"]]
 
 

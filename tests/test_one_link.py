@@ -21,7 +21,7 @@ from bridge.link import VehicleLink
 from bridge.mavlink2 import mavlink
 from bridge.mavlink_url import parse_url, url_sysid, with_sysid
 from sitl_fleet import Fleet
-from zenoh_helpers import Collector, py, stop_proc
+from zenoh_helpers import ROOT, Collector, py, stop_proc
 
 SPEED = 5.0
 
@@ -108,9 +108,10 @@ def test_the_bridge_publishes_every_vehicle_heard_on_a_link(one_link_fleet, rout
     assert sysids == {2}, err
 
 
-def _fly(fleet, tmp_path, *urls: str, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
-    """`mlcs fly positioning` at these URLs (no vehicle is armed in these tests)."""
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", "positioning", "--speed-factor", str(SPEED),
+def _fly(fleet, tmp_path, *urls: str, extra: tuple[str, ...] = (), mission: str = "positioning"
+         ) -> subprocess.CompletedProcess:
+    """`mlcs fly MISSION` at these URLs (positioning: no vehicle is armed in those tests)."""
+    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(SPEED),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", *extra]
     for u in urls:
         cmd += ["--vehicle", u]
@@ -149,14 +150,23 @@ def test_a_bad_sysid_suffix_is_a_usage_error_before_any_run_folder(tmp_path, cap
 @pytest.mark.slow
 @pytest.mark.timeout(200)
 def test_fly_three_vehicles_on_one_link(one_link_fleet, tmp_path):
-    """`mlcs fly --vehicle URL` flies the three systems it hears on it, in sysid order, one tlog each."""
-    r = _fly(one_link_fleet, tmp_path, one_link_fleet.url, extra=("--duration", "22"))
+    """`mlcs fly --vehicle URL` flies the three systems it hears on it, in sysid order, one tlog
+    each: the first 22 s of circle-yaw (assembled in 6 s instead of 15), within its usual errors."""
+    text = (ROOT / "ground_station" / "missions" / "circle-yaw.toml").read_text()
+    assert "assembly_s = 15.0" in text
+    mission = tmp_path / "circle-yaw.toml"
+    mission.write_text(text.replace("assembly_s = 15.0", "assembly_s = 6.0"))
+    r = _fly(one_link_fleet, tmp_path, one_link_fleet.url, extra=("--duration", "22"), mission=str(mission))
     assert r.returncode == 0, r.stdout + r.stderr
     folder = (tmp_path / "runs" / "latest").resolve()
     report = json.loads((folder / "report.json").read_text())
     assert report["ended"] == "completed" and set(report["vehicles"]) == {"1", "2", "3"}
+    assert report["errors_source"] == "truth" and report["passed"] == {"x_F.peak": True, "y_F.peak": True}
     for key in ("x_F", "y_F"):
-        assert report["errors"][key]["peak"] < 0.25, report["errors"][key]
+        # measured peaks: 0.9 / 2.0 mm (x / y), 2.2 / 5.8 mm with a CPU hog (setpoints at 36 Hz);
+        # the bound is over three times the loaded figure (positioning, flown here before, was
+        # still converging: 28-74 mm, against a bound of 250 that proved nothing)
+        assert report["errors"][key]["peak"] < 0.02, report["errors"][key]
     for i in (1, 2, 3):                 # vehicle i's tlog: only its frames, and ours (sysid 255)
         log = mavutil.mavlink_connection(str(folder / f"vehicle{i}.tlog"))
         sources = set()
