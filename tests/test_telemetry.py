@@ -217,9 +217,13 @@ def test_router_cli_relays_between_clients():
         a, b = zenoh.open(tm.client_config(ep)), zenoh.open(tm.client_config(ep))
         got = Collector()
         sub = b.declare_subscriber(tm.UAV_STATE_ALL, got)
-        time.sleep(0.2)
         st = sample_structs()[0]
-        tm.Publishers(a).put(tm.uav_state(st.sysid), st)
+        pubs = tm.Publishers(a)
+        deadline = time.monotonic() + 5.0        # the router knows the subscriber (a DROP sample)
+        while not pubs.publisher(tm.uav_state(st.sysid), tm.State).matching_status.matching:
+            assert time.monotonic() < deadline, "the router never matched the subscriber"
+            time.sleep(0.01)
+        pubs.put(tm.uav_state(st.sysid), st)
         it = got.wait(lambda it: True, 5.0)
         assert it is not None and tm.decode(it[4], it[3]) == st
         sub.undeclare()
