@@ -23,7 +23,7 @@ def test_fleet_stops_cleanly_on_signal(sig):
     assert len(children) == 3, children
     fleet.proc.send_signal(sig)
     assert fleet.proc.wait(timeout=10) == 0
-    time.sleep(0.3)
+    # the fleet waits for its vehicles before it exits: none may be left by then
     assert all(not _alive(pid) for pid in children), "a vehicle process outlived its fleet"
     reports = [ln for ln in fleet.lines if "slow-downs); rx" in ln]
     assert len(reports) == 3, fleet.lines   # every vehicle printed its counters on the way out
