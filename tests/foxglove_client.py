@@ -10,6 +10,7 @@ import json
 import struct
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -145,14 +146,22 @@ class Watcher(threading.Thread):
         seen = sorted(self.client.by_topic()) if self.client is not None else None
         raise AssertionError(f"not advertised within {seconds} s: {topics}; advertised: {seen}; {self.error!r}")
 
+    def wait_until(self, cond: Callable[[FoxgloveClient], bool], seconds: float) -> bool:
+        """Until cond(client) holds (e.g. the last message of a replay arrived), or `seconds`."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if self.client is not None and cond(self.client):
+                return True
+            time.sleep(0.05)
+        return False
+
     def halt(self) -> None:
         """Stop receiving and wait for the thread (also when the test fails before stop())."""
         self._done.set()
         self.join(timeout=10)
 
-    def stop(self, after_s: float = 0.0) -> FoxgloveClient:
-        """Stop (after `after_s` more of receiving) and return the client with what it got."""
-        time.sleep(after_s)
+    def stop(self) -> FoxgloveClient:
+        """Stop and return the client with what it got."""
         self.halt()
         assert self.error is None, repr(self.error)
         assert self.client is not None

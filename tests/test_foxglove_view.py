@@ -97,7 +97,9 @@ def test_a_replayed_sim_flight_is_seen_live(zenoh_router, tmp_path):
     replay = mlcs("replay", str(tmp_path / "run" / "flight.mcap"), "--speed", "8", "--connect", endpoint)
     _, err = replay.communicate(timeout=60)
     assert replay.returncode == 0, err
-    client = watcher.stop(after_s=1.0)
+    last = max(recorded["mlcs/formation/error"])         # the replay's last error reached the client
+    watcher.wait_until(lambda c: any(round(m["t"], 6) == last for _, m in c.received.get("/errors", [])), 20.0)
+    client = watcher.stop()
     view.terminate()
     view.communicate(timeout=30)
     ads = {t: c["schemaName"] for t, c in client.by_topic().items()}
