@@ -25,13 +25,17 @@ from zenoh_helpers import ROOT, Collector, open_router
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
 
 
-def _collect(c: MavClient, kinds: list[str], wall_s: float) -> list:
-    out = []
+def _collect(c: MavClient, kinds: list[str], wall_s: float, sim_s: float | None = None) -> list:
+    """(arrival, message) of these kinds for `wall_s` of wall time, or with `sim_s` until the
+    vehicle's time advanced that much (bounded by wall_s)."""
+    out: list = []
     end = time.monotonic() + wall_s
     while time.monotonic() < end:
         m = c.conn.recv_match(type=kinds, blocking=True, timeout=0.1)
         if m is not None and m.get_srcSystem() == c.sysid:
             out.append((time.monotonic(), m))
+            if sim_s is not None and m.time_boot_ms - out[0][1].time_boot_ms >= 1000 * sim_s:
+                break
     return out
 
 
@@ -55,7 +59,7 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
         assert c.wait_healthy(15)
         home = c.wait("HOME_POSITION", timeout=5)
         assert c.command(ARM, 1) == ACCEPTED and c.command(TAKEOFF, *[NAN] * 7) == ACCEPTED
-        msgs = [m for _, m in _collect(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 3.0)]
+        msgs = [m for _, m in _collect(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 30.0, sim_s=6.0)]
         c.close()
         truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
     finally:
