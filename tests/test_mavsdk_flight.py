@@ -22,6 +22,9 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import Attitude, AttitudeRate, PositionNedYaw, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
+from bridge.px4 import Mode
+from sitl_fleet import MavClient
+
 SPEED = 2.0          # simulation runs 2x faster than the wall clock
 COUNT = 3
 
@@ -121,6 +124,24 @@ async def fly_one(d: Drone, takeoff_alt: float) -> dict:
     return out
 
 
+def _all_holding(fleet, timeout: float) -> bool:
+    """Until every vehicle's heartbeat on the GCS port says AUTO.LOITER (the offboard-loss
+    failsafe, COM_OF_LOSS_T of vehicle time after its last setpoint): the event, not a delay."""
+    c = MavClient(fleet.gcs_remote_port, sysid=0)
+    holding: set[int] = set()
+    deadline = time.monotonic() + timeout
+    try:
+        while len(holding) < COUNT and time.monotonic() < deadline:
+            m = c.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+            if m is not None and m.custom_mode == Mode.LOITER.custom_mode:
+                holding.add(m.get_srcSystem())
+            elif m is not None:
+                holding.discard(m.get_srcSystem())
+    finally:
+        c.close()
+    return len(holding) == COUNT
+
+
 async def _is(coro, expected) -> bool:
     return (await coro) == expected
 
@@ -173,7 +194,7 @@ async def _three_vehicles(fleet) -> None:
         before = {s: (await d.ned()).position for s, d in drones.items()}
         for h in handles:
             await mavsdk.remove_connection(h)
-        await asyncio.sleep(3.0 / SPEED + 1.0)
+        assert await asyncio.to_thread(_all_holding, fleet, 30.0), "the vehicles did not hold without setpoints"
         for i in range(COUNT):
             await mavsdk.add_any_connection(f"udpin://127.0.0.1:{fleet.api_remote_port(i)}")
         for sysid, d in drones.items():
