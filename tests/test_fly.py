@@ -147,7 +147,9 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     assert report["mission"] == "circle-yaw" and report["ended"] == "completed"
     assert report["errors_source"] == "truth", report.get("performance")
     # truth with congestion control DROP: a loaded fresh-clone CI run (setpoints at 43 Hz, the
-    # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks
+    # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks,
+    # before truth went through zenoh's ring in bursts; since, every tick had its truth in five
+    # runs, one with a CPU hog on each core (setpoints at 38 Hz)
     assert report["truth_samples"] >= 0.95 * report["samples"], report["performance"]
     assert report["passed"] == {"x_F.peak": True, "y_F.peak": True}, report["passed"]   # the paper's 250 mm
     for key in ("x_F", "y_F"):
