@@ -280,9 +280,10 @@ def test_open_udpin_and_udpout_discover_sysid(fleet_factory):
             assert link.mode is Mode.LOITER and link.armed is False
             assert link.heartbeat_age() < 1.5 and link.alive()
             assert link.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", 2.0) is not None
-        time.sleep(0.3)
-        assert seen and all(m.get_srcSystem() == 2 for m in seen)
-        assert outbound.stats.listener_errors >= len(seen)
+        assert until(lambda: len(seen) > 50, 5.0)          # the listener after the broken one was called
+        n = len(seen)                                       # before the errors: the reader goes on meanwhile
+        assert all(m.get_srcSystem() == 2 for m in seen[:n])
+        assert outbound.stats.listener_errors >= n
         assert outbound.stats.rx_messages > 50 and outbound.stats.rx_bad == 0
         with pytest.raises(LinkError, match="vehicle 2"):
             outbound.open()
