@@ -97,6 +97,15 @@ def gcs_states(fleet, seconds: float = 1.0) -> dict[int, dict]:
     return out
 
 
+def gcs_states_when(fleet, cond, timeout: float = 30.0) -> dict[int, dict]:
+    """gcs_states() again until all three vehicles' satisfy cond (or the timeout)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        states = gcs_states(fleet)
+        if (len(states) == 3 and all(cond(s) for s in states.values())) or time.monotonic() > deadline:
+            return states
+
+
 @pytest.mark.serial
 @pytest.mark.timeout(240)
 def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
@@ -138,10 +147,15 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     assert report["mission"] == "circle-yaw" and report["ended"] == "completed"
     assert report["errors_source"] == "truth", report.get("performance")
     # truth with congestion control DROP: a loaded fresh-clone CI run (setpoints at 43 Hz, the
-    # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks
+    # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks,
+    # before truth went through zenoh's ring in bursts; since, every tick had its truth in five
+    # runs, one with a CPU hog on each core (setpoints at 38 Hz)
     assert report["truth_samples"] >= 0.95 * report["samples"], report["performance"]
+    assert report["passed"] == {"x_F.peak": True, "y_F.peak": True}, report["passed"]   # the paper's 250 mm
     for key in ("x_F", "y_F"):
-        assert report["errors"][key]["peak"] < 0.25, report["errors"][key]   # the paper's bound
+        # what this flight does: peaks of 1.5-1.8 mm, 7.0-7.2 mm with a CPU hog (setpoints at 36
+        # Hz, a third of the ticks late); the bound is three times the loaded figure
+        assert report["errors"][key]["peak"] < 0.025, report["errors"][key]
     assert set(report["vehicles"]) == {"1", "2", "3"} == set(report["vehicles_estimated"])
     for key in ("x_F", "y_F", "z_F", "p_F", "q_F"):
         truth, seen = report["errors"][key]["rms"], report["errors_estimated"][key]["rms"]
@@ -242,7 +256,8 @@ def _check_live_view(client: FoxgloveClient, who: str, stderr: str = "") -> None
     assert matched > 50, matched
     print(f"{who}: {matched} transforms matched the states relayed")
     errors = [m for _, m in got["/errors"]]
-    assert len(errors) > 500 and max(abs(m["x_F_mm"]) for m in errors if m["t"] > 15.0) < 250.0
+    # as the ground station saw them, after 15 s: 2.1 mm, 7.8 mm with a CPU hog (as report.json's)
+    assert len(errors) > 500 and max(abs(m["x_F_mm"]) for m in errors if m["t"] > 15.0) < 25.0
     assert any("mission" in m.name for _, m in got["/log"]), [m.name for _, m in got["/log"]]
 
 
@@ -326,8 +341,9 @@ def test_ground_station_killed_vehicles_hold(fleet3, tmp_path):
         assert _wait_phase(tmp_path, "mission", 120), "the mission never started"
         proc.kill()
         proc.wait(timeout=10)
-        time.sleep(3.0 / SPEED + 1.0)                 # past COM_OF_LOSS_T in vehicle time
-        states = gcs_states(fleet3)
+        # the event: every vehicle reports AUTO.LOITER (its offboard-loss failsafe, COM_OF_LOSS_T
+        # of vehicle time later), however long the host takes to get there
+        states = gcs_states_when(fleet3, lambda s: s.get("mode") is Mode.LOITER)
         for sysid in (1, 2, 3):
             assert states[sysid]["mode"] is Mode.LOITER, states
             assert states[sysid]["armed"] and states[sysid]["alt"] > 1.0, states

@@ -1,9 +1,13 @@
 """Ground truth of a real `mlcs sitl` process on zenoh (mlcs/sim/<id>/truth, docs/design.md §8):
 it carries what the vehicle integrates, at >= 50 Hz of vehicle time, and publishing it never
-slows the vehicle, with or without a router to publish to."""
+slows the vehicle, with or without a router to publish to; with non-ideal sensors it is not the
+estimate, on the wire and in the report of an `mlcs fly` flight judged on it."""
 
 from __future__ import annotations
 
+import json
+import math
+import subprocess
 import time
 
 import numpy as np
@@ -13,18 +17,25 @@ from bridge import telemetry as tm
 from bridge.frames import attitude_enu_to_ned, ned_to_enu
 from sitl_fleet import MavClient, zenoh_endpoint
 from sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
-from zenoh_helpers import Collector, open_router
+from ground_station.run_log import read_timeseries
+from test_fly import SPEED, fly_cmd, free_tcp_port, run_folder
+from vehicle_sitl.sensors import PRESETS
+from zenoh_helpers import ROOT, Collector, open_router
 
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
 
 
-def _collect(c: MavClient, kinds: list[str], wall_s: float) -> list:
-    out = []
+def _collect(c: MavClient, kinds: list[str], wall_s: float, sim_s: float | None = None) -> list:
+    """(arrival, message) of these kinds for `wall_s` of wall time, or with `sim_s` until the
+    vehicle's time advanced that much (bounded by wall_s)."""
+    out: list = []
     end = time.monotonic() + wall_s
     while time.monotonic() < end:
         m = c.conn.recv_match(type=kinds, blocking=True, timeout=0.1)
         if m is not None and m.get_srcSystem() == c.sysid:
             out.append((time.monotonic(), m))
+            if sim_s is not None and m.time_boot_ms - out[0][1].time_boot_ms >= 1000 * sim_s:
+                break
     return out
 
 
@@ -48,7 +59,7 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
         assert c.wait_healthy(15)
         home = c.wait("HOME_POSITION", timeout=5)
         assert c.command(ARM, 1) == ACCEPTED and c.command(TAKEOFF, *[NAN] * 7) == ACCEPTED
-        msgs = [m for _, m in _collect(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 3.0)]
+        msgs = [m for _, m in _collect(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 30.0, sim_s=6.0)]
         c.close()
         truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
     finally:
@@ -78,6 +89,69 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
     climbing = [s for s in truth if s.velocity[2] > 0.2]
     assert all(300.0 < w < 450.0 for s in climbing for w in s.motor_speeds)   # near hover, 361 rad/s
     assert all(s.wind == (0.0, 0.0, 0.0) for s in truth)
+
+
+def _estimates(clients: list[MavClient], count: int, after_ms: int, wall_s: float = 30.0) -> list[list]:
+    """`count` LOCAL_POSITION_NED of each vehicle stamped after `after_ms` (or what came within wall_s)."""
+    got: list[list] = [[] for _ in clients]
+    deadline = time.monotonic() + wall_s
+    while time.monotonic() < deadline and min(len(g) for g in got) < count:
+        for c, g in zip(clients, got):
+            m = c.conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.01)
+            if m is not None and m.get_srcSystem() == c.sysid and m.time_boot_ms > after_ms and len(g) < count:
+                g.append(m)
+    return got
+
+
+def _truth_until(seen: Collector, sysids: list[int], t: float, wall_s: float = 10.0) -> dict[int, list[tm.Truth]]:
+    """Each vehicle's truth samples, once they reach vehicle time t (they come in bursts)."""
+    deadline = time.monotonic() + wall_s
+    while True:
+        truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
+        by = {i: [s for s in truth if s.sysid == i] for i in sysids}
+        if all(b and b[-1].t >= t for b in by.values()) or time.monotonic() > deadline:
+            return by
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(90)
+def test_truth_is_the_true_state_not_the_estimate(fleet_factory):
+    """With RTK sensors a vehicle flies on its estimate, and LOCAL_POSITION_NED is that estimate;
+    its truth is where it really is. At the same vehicle time the two differ by the order of the
+    preset's error, on each of three vehicles (a truth topic fed from the estimator would be 0
+    apart, as it is with ideal sensors above)."""
+    rtk = PRESETS["rtk"]
+    router, ep = open_router()
+    try:
+        seen = Collector()
+        router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+        fleet = fleet_factory(3, speed_factor=2.0, extra=["--zenoh", ep, "--sensors", "rtk"])
+        clients = [fleet.client(i) for i in range(3)]
+        estimates = _estimates(clients, 150, after_ms=1500)         # the estimator warmed up
+        for c in clients:
+            c.close()
+        assert all(len(e) == 150 for e in estimates), [len(e) for e in estimates]
+        truth = _truth_until(seen, [1, 2, 3], max(e[-1].time_boot_ms for e in estimates) / 1000.0)
+    finally:
+        router.close()
+    apart = []
+    for k, msgs in enumerate(estimates):
+        samples = truth[k + 1]
+        times = np.array([s.t for s in samples])
+        for m in msgs:
+            s = _nearest(samples, times, m.time_boot_ms / 1000.0)
+            if s is not None:
+                apart.append(np.subtract(ned_to_enu(m.x, m.y, m.z), s.local_position))
+    d = np.array(apart)
+    assert len(d) > 0.9 * 450, len(d)                               # nearly every estimate has its truth
+    horizontal = float(np.sqrt(np.mean(d[:, :2] ** 2)))               # RMS per axis, the three pooled
+    vertical = float(np.sqrt(np.mean(d[:, 2] ** 2)))
+    print(f"estimate - truth, RMS per axis: {1000 * horizontal:.1f} mm horizontal, {1000 * vertical:.1f} mm vertical")
+    # measured on the ground, seeds 0-2: 4.7 mm = 0.42 σ horizontal, 12.6 mm = 0.56 σ vertical
+    # (σ of one fix: hypot(noise, bias), 11.2 and 22.4 mm), every run, with and without a CPU
+    # hog; the bounds are under a third and three times that
+    assert rtk.horizontal.sigma_m / 8.0 < horizontal < 1.3 * rtk.horizontal.sigma_m, horizontal
+    assert rtk.vertical.sigma_m / 8.0 < vertical < 1.7 * rtk.vertical.sigma_m, vertical
 
 
 def _speed(c: MavClient, wall_s: float) -> float:
@@ -122,3 +196,44 @@ def test_truth_never_slows_the_vehicle(fleet_factory):
     assert alone > 0.95 * speed and with_router > 0.95 * speed, (alone, with_router)
     # 50 Hz of vehicle time, to the same 95 % as the pace (a fresh-clone CI run under load: 48.3 Hz)
     assert (len(truth) - 1) / span > 0.95 * 50.0, (len(truth), span)
+
+
+@pytest.mark.timeout(150)
+def test_a_flight_on_rtk_is_judged_on_the_truth_not_on_what_the_ground_station_saw(fleet_factory, tmp_path):
+    """`mlcs fly` against vehicles flying on their RTK estimates (a shortened circle-yaw): the
+    vehicles' errors from truth are their tracking errors as the ground station saw them plus
+    their estimates' errors, so larger than vehicles_estimated's; and the time series' true and
+    seen positions are apart by about the preset's error. A truth fed from the estimator would leave
+    them as close as in an ideal flight: 0.2-3.1 mm, HOME_POSITION's rounding and latency
+    (tests/test_fly.py's end-to-end flight)."""
+    text = (ROOT / "ground_station" / "missions" / "circle-yaw.toml").read_text()
+    assert "assembly_s = 15.0" in text
+    mission = tmp_path / "circle-yaw.toml"
+    mission.write_text(text.replace("assembly_s = 15.0", "assembly_s = 6.0"))      # the suite's time
+    port = free_tcp_port()
+    fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--sensors", "rtk"])
+    fleet.zenoh_port = port
+    r = subprocess.run(fly_cmd(fleet, tmp_path, str(mission), "--duration", "15", "--no-mcap"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    folder = run_folder(tmp_path)
+    report = json.loads((folder / "report.json").read_text())
+    assert report["errors_source"] == "truth", report["performance"]
+    assert report["truth_samples"] >= 0.95 * report["samples"], report["performance"]      # as tests/test_fly.py
+    truth = {k: v["position"]["rms"] for k, v in report["vehicles"].items()}
+    seen = {k: v["position"]["rms"] for k, v in report["vehicles_estimated"].items()}
+    print(f"vehicles' position RMS from truth {truth}, as seen {seen}")
+    assert set(truth) == {"1", "2", "3"} == set(seen)
+    # over the three (one vehicle's tracking and estimate errors can partly cancel): measured
+    # 15.6-18.4 mm from truth against 10.8-12.6 mm as seen, with and without a CPU hog
+    assert np.sqrt(np.mean(np.square(list(truth.values())))) > np.sqrt(np.mean(np.square(list(seen.values())))), \
+        (truth, seen)
+    series = read_timeseries(folder)
+    apart = np.linalg.norm((series.xi - series.xi_meas).reshape(-1, 3, 3), axis=2)
+    rms = float(np.sqrt(np.nanmean(apart ** 2)))
+    rtk = PRESETS["rtk"]
+    sigma = math.sqrt(2 * rtk.horizontal.sigma_m ** 2 + rtk.vertical.sigma_m ** 2)   # 27.4 mm, of one fix
+    print(f"true and seen positions apart: {1000 * rms:.1f} mm RMS ({rms / sigma:.2f} of the preset's σ)")
+    # measured 14.0-15.2 mm (0.51-0.55 σ), with and without a CPU hog; the bounds: above what an
+    # ideal flight's rounding can give (6 mm at most), and three times the measured
+    assert 0.007 < rms < 1.6 * sigma, rms
