@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from bridge.command_protocol import CommandProtocol, command_params
@@ -360,11 +360,27 @@ class VehicleLink:
         """SET_MESSAGE_INTERVAL (511) on this link: hz > 0 sets the rate, 0 stops the stream."""
         return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, message_interval_us(hz))
 
+    def set_message_intervals(self, rates_hz: Mapping[int, float]) -> list[int]:
+        """set_message_interval for each stream; the ones the vehicle refused or never
+        acknowledged (it keeps streaming those at its own rate)."""
+        refused = []
+        for msg_id, hz in rates_hz.items():
+            try:
+                self.set_message_interval(msg_id, hz)
+            except (CommandError, LinkError):
+                refused.append(msg_id)
+        return refused
+
     # ----- parameters --------------------------------------------------------------------
     def get_param(self, name: str, timeout: float = 3.0) -> float:
         """PARAM_REQUEST_READ; integer params decoded from PX4's bytewise encoding."""
         self._require_open()
         return self._params.get(name, timeout)
+
+    def get_params(self, names: Sequence[str], timeout: float = 3.0) -> dict[str, float | None]:
+        """Several PARAM_REQUEST_READs at once (bridge.params); None for one never answered."""
+        self._require_open()
+        return self._params.get_many(names, timeout)
 
     def set_param(self, name: str, value: float, timeout: float = 3.0) -> float:
         """PARAM_SET with the param's own type (read first if unknown); returns the echoed value.

@@ -1,16 +1,18 @@
-"""PX4 parameters over the MAVLink parameter protocol: read one, or set one and check the echo.
+"""PX4 parameters over the MAVLink parameter protocol: read some, or set one and check the echo.
 
 PX4 packs integer parameters bytewise into PARAM_VALUE's float (`bridge.px4`'s codec), so a
 PARAM_SET must carry the parameter's own type: the type of every PARAM_VALUE seen is kept, and
 an unknown one is read first. A reply is recognised only by its name, and either message may be
-lost, so a request is sent up to PARAM_ATTEMPTS times within its timeout.
+lost, so a request is sent up to PARAM_ATTEMPTS times within its timeout. Several reads go out
+at once (as QGroundControl reads a parameter list): over a lossy radio their round trips and
+re-sends overlap instead of adding up.
 """
 
 from __future__ import annotations
 
 import struct
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from bridge.inbox import Inbox
 from bridge.link_errors import VehicleAddress
@@ -43,12 +45,31 @@ class ParamProtocol:
 
     def get(self, name: str, timeout: float) -> float:
         """PARAM_REQUEST_READ; integer params decoded from PX4's bytewise encoding."""
-        pid = param_id(name)
-        m = self._param_value(name, lambda: self._send(mavlink.MAVLink_param_request_read_message(
-            self._address.sysid, AUTOPILOT_COMPID, pid, -1)), timeout)
-        if m is None:
+        value = self.get_many([name], timeout)[name]
+        if value is None:
             raise self._address.error(f"no PARAM_VALUE for {name} within {timeout:g}s")
-        return decode_param(param_value_bytes(m), m.param_type)
+        return value
+
+    def get_many(self, names: Sequence[str], timeout: float) -> dict[str, float | None]:
+        """PARAM_REQUEST_READ of every name at once, the unanswered ones sent again up to
+        PARAM_ATTEMPTS times within `timeout`; each value decoded (None: never answered)."""
+        for name in names:
+            param_id(name)
+        deadline = time.monotonic() + timeout
+        got: dict[str, MAVLinkMessage] = {}
+        for _ in range(PARAM_ATTEMPTS):
+            waiting = {n: self._inbox.register(_naming(n)) for n in names if n not in got}
+            if not waiting:
+                break
+            for n in waiting:
+                self._send(mavlink.MAVLink_param_request_read_message(self._address.sysid, AUTOPILOT_COMPID,
+                                                                      param_id(n), -1))
+            slot_end = min(deadline, time.monotonic() + timeout / PARAM_ATTEMPTS)
+            for n, w in waiting.items():
+                m = self._inbox.wait(w, max(0.0, slot_end - time.monotonic()))
+                if m is not None:
+                    got[n] = m
+        return {n: decode_param(param_value_bytes(got[n]), got[n].param_type) if n in got else None for n in names}
 
     def set(self, name: str, value: float, timeout: float) -> float:
         """PARAM_SET with the param's own type; the value the vehicle echoes, or LinkError if it kept another."""
@@ -71,10 +92,15 @@ class ParamProtocol:
         """Send (up to PARAM_ATTEMPTS times within timeout) and wait for the PARAM_VALUE naming `name`."""
         deadline = time.monotonic() + timeout
         for _ in range(PARAM_ATTEMPTS):
-            w = self._inbox.register(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
+            w = self._inbox.register(_naming(name))
             send()
             slot = max(0.0, min(timeout / PARAM_ATTEMPTS, deadline - time.monotonic()))
             m = self._inbox.wait(w, slot)
             if m is not None:
                 return m
         return None
+
+
+def _naming(name: str) -> Callable[[MAVLinkMessage], bool]:
+    """Matches the PARAM_VALUE of parameter `name`."""
+    return lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name

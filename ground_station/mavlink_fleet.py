@@ -58,6 +58,8 @@ AUDIT_PARAM_TRIES = 4              # reads per parameter: at 30 % loss each way 
 AUDIT_STATE_WAIT_S = 1.2           # vehicle time the audit waits for GPS_RAW_INT (1 Hz)
 SYSTEMS_SETTLE_S = 1.5         # vehicle time without a new heartbeat before the systems on a link are all known
 DELAYS_EVERY_WALL_S = 0.5      # the link delays are taken again this often, not at every tick (they move slowly)
+# The formation needs LOCAL_POSITION_NED at full rate, not the rest: slowing what we never use (or
+# only for a heading) cuts the parsing and logging load by two thirds (as MAVSDK asks for its rates).
 SLOW_STREAMS_HZ = {mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0,       # the take-off altitude, on the ground
                    mav.MAVLINK_MSG_ID_ATTITUDE: 10.0,                 # the heading views and take-off use
                    mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,                # the health: battery, pre-arm
@@ -173,14 +175,7 @@ class MavlinkFleet:
         self.bridge.set_origin_sysid(self.links[0].sysid)
         for link in self.links:
             self.bridge.attach(link.sysid, link.add_listener, link.round_trip)
-            # The formation needs LOCAL_POSITION_NED at full rate, not the rest: slowing what
-            # we never use (or only for a heading) cuts the parsing and logging load by two
-            # thirds (as MAVSDK asks for the rates it uses).
-            for msg_id, hz in SLOW_STREAMS_HZ.items():
-                try:
-                    link.set_message_interval(msg_id, hz)
-                except (CommandError, LinkError):
-                    pass   # a vehicle that refuses just keeps streaming at its own rate
+        in_parallel(self.links, lambda lk: lk.set_message_intervals(SLOW_STREAMS_HZ), "stream rates")   # at once
         self._wait_wall(lambda: all(self.view.has_state(s) for s in self.sysids), STATE_TIMEOUT_WALL_S,
                         "every vehicle's position on zenoh (HOME_POSITION needed)")
         # A vehicle that never answers TIMESYNC is flown without a delay.

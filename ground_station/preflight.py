@@ -89,18 +89,17 @@ def read(url: str, key: bytes | None, timeout_s: float) -> Reading:
 
 def read_link(link: VehicleLink, r: Reading, timeout_s: float, state_wait_s: float | None = None,
               tries: int = 1) -> Reading:
-    """Fill `r` from an open link: each parameter (None when unanswered after `tries` reads, each
-    re-sent within it: a lossy link needs several), then home, GPS and battery as last streamed,
-    waiting up to state_wait_s (default timeout_s) for home and GPS."""
+    """Fill `r` from an open link: the parameters, read all at once (those unanswered again, up to
+    `tries` times, each read re-sent within it: a lossy link needs several; None when never
+    answered), then home, GPS and battery as last streamed, waiting up to state_wait_s (default
+    timeout_s) for home and GPS."""
     r.sysid = link.sysid
-    for name in PARAMS:
-        r.params[name] = None
-        for _ in range(tries):
-            try:
-                r.params[name] = link.get_param(name, timeout=min(3.0, timeout_s))
-                break
-            except LinkError:
-                continue
+    r.params = dict.fromkeys(PARAMS)
+    for _ in range(tries):
+        missing = [name for name, value in r.params.items() if value is None]
+        if not missing:
+            break
+        r.params.update(link.get_params(missing, timeout=min(3.0, timeout_s)))
     deadline = time.monotonic() + (timeout_s if state_wait_s is None else state_wait_s)
     while time.monotonic() < deadline and (link.latest("HOME_POSITION") is None or link.latest("GPS_RAW_INT") is None):
         time.sleep(0.05)

@@ -351,6 +351,14 @@ def test_commands_acks_and_params(fleet_factory):
             link.set_param("COM_OBL_RC_ACT", 4.5)
         with pytest.raises(LinkError, match="no PARAM_VALUE for NO_SUCH_PARAM"):
             link.get_param("NO_SUCH_PARAM", timeout=0.3)
+        # several at once, as the pre-flight audit reads them: the same values, None for an unknown
+        names = ["MIS_TAKEOFF_ALT", "COM_OBL_RC_ACT", "MAV_SYS_ID", "COM_OF_LOSS_T", "NO_SUCH_PARAM"]
+        got = link.get_params(names, timeout=0.6)
+        assert got == {"MIS_TAKEOFF_ALT": 1.75, "COM_OBL_RC_ACT": 4, "MAV_SYS_ID": 1,
+                       "COM_OF_LOSS_T": link.get_param("COM_OF_LOSS_T"), "NO_SUCH_PARAM": None}, got
+        # stream rates, several at once: a stream the vehicle does not know is refused, the rest set
+        assert link.set_message_intervals({mav.MAVLINK_MSG_ID_ALTITUDE: 0.0, mav.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+                                           999_999: 1.0}) == [999_999]
 
         assert wait_healthy(link)
         assert link.arm() == mav.MAV_RESULT_ACCEPTED
