@@ -116,6 +116,9 @@ def test_offboard_setpoints(fleet_factory):
     c = streaming_client(fleet)
     try:
         assert c.param_set("COM_OF_LOSS_T", 10.0).param_value == 10.0   # a hiccup here must not failsafe
+        # nor in the joystick's stream: 0.5 s of vehicle time is 0.1 wall s at x5, which a loaded
+        # machine's test thread once missed mid-climb (manual control lost, then RTL)
+        assert c.param_set("COM_RC_LOSS_T", 2.5).param_value == 2.5
         assert c.take_off()
         enter_offboard(c, 0.0, 0.0, -2.0)
         _position_and_nan(c)
