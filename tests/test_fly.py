@@ -54,6 +54,17 @@ def fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str, urls: list[str] | 
     return cmd + list(extra)
 
 
+def quick_mission(tmp_path: Path, name: str = "circle-yaw", assembly_s: float = 6.0) -> Path:
+    """A shipped mission file assembled in `assembly_s` instead of its own time (the suite's
+    time): the formation's trajectory is the shipped mission's."""
+    text = (ROOT / "ground_station" / "missions" / f"{name}.toml").read_text()
+    line = re.search(r"^assembly_s = [0-9.]+", text, re.M)
+    assert line is not None, name
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace(line.group(0), f"assembly_s = {assembly_s}", 1))
+    return path
+
+
 def _fleet3(fleet_factory, speed: float):
     port = free_tcp_port()
     fleet = fleet_factory(3, speed_factor=speed, extra=["--zenoh", f"tcp/127.0.0.1:{port}"])

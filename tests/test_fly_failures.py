@@ -21,7 +21,7 @@ import pytest
 
 from bridge.px4 import Mode
 from sitl_fleet import die_with_tests, free_tcp_port, gcs_messages, offboard_received
-from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, run_folder
+from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, gcs_states_when, run_folder
 from test_lossy_radio import assert_received_rate
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
@@ -50,7 +50,7 @@ def test_a_fleet_behind_30_percent_loss_flies_and_lands(fleet_factory, tmp_path)
                                                    for c in sitl.values()), sitl
     for key in ("x_F", "y_F", "z_F"):
         assert rep["errors"][key]["peak"] < 0.05, rep["errors"]            # ...and the formation held
-    states = gcs_states(fleet, seconds=3.0)                   # long enough for a heartbeat through 30 % loss
+    states = gcs_states_when(fleet, lambda s: s.get("armed") is False and s.get("alt", 1.0) < 0.1)
     assert len(states) == 3 and all(s.get("armed") is False and s.get("alt", 1.0) < 0.1
                                     for s in states.values()), states
     assert_received_rate(offboard_received(fleet.stopped_lines()), 0.3)     # what reached each vehicle

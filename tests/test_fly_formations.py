@@ -20,7 +20,7 @@ from ground_station.formation.batch import inverse_many
 from ground_station.planner.mission import load_mission
 from ground_station.run_log import read_timeseries
 from sitl_fleet import MavClient
-from test_fly import _children, free_tcp_port, run_folder
+from test_fly import _children, free_tcp_port, quick_mission, run_folder
 from zenoh_helpers import ROOT
 
 
@@ -96,10 +96,7 @@ def test_tetrahedron_flies_over_mavlink_within_10_mm(fleet_factory, tmp_path):
     """The first 20 s (two thirds of a pitch period, judged after T0 = 5 s), assembled in 6 s
     instead of 20 to save the suite's time: the formation's trajectory is the shipped mission's."""
     fleet = _fleet(fleet_factory, 4, 2.0)
-    text = (ROOT / "ground_station" / "missions" / "tetrahedron.toml").read_text()
-    assert "assembly_s = 20.0" in text
-    (tmp_path / "tetrahedron.toml").write_text(text.replace("assembly_s = 20.0", "assembly_s = 6.0"))
-    r = _fly(fleet, tmp_path, str(tmp_path / "tetrahedron.toml"), "--duration", "20", timeout=200)
+    r = _fly(fleet, tmp_path, str(quick_mission(tmp_path, "tetrahedron")), "--duration", "20", timeout=200)
     report = check_flight(r, fleet, tmp_path, "tetrahedron")
     assert_within_goal(report, "tetrahedron")
     # the apex is judged too, on its own truth: z4_F's peak measured 0.76 mm, 0.95 mm with a CPU

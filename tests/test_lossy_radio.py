@@ -13,7 +13,7 @@ import subprocess
 import pytest
 
 from sitl_fleet import free_tcp_port, offboard_received
-from test_fly import fly_cmd, gcs_states, run_folder
+from test_fly import fly_cmd, gcs_states_when, quick_mission, run_folder
 
 LOSS = 0.2
 LOSSY = ["--link-loss", str(LOSS), "--link-delay", "100", "--link-jitter", "20"]
@@ -29,16 +29,17 @@ def assert_received_rate(received: dict[int, float], loss: float, count: int = 3
     assert all(0.9 * expected < hz < expected + 0.5 * SENT_HZ * loss for hz in received.values()), (expected, received)
 
 
-def _fly_x1(fleet_factory, tmp_path, seed: int, *fly_args: str, timeout_s: float) -> tuple[dict, dict, dict]:
+def _fly_x1(fleet_factory, tmp_path, seed: int, mission: str, *fly_args: str,
+            timeout_s: float) -> tuple[dict, dict, dict]:
     """The flight: its report, the vehicles' modes afterwards, the setpoint rates they received."""
     port = free_tcp_port()
     fleet = fleet_factory(3, speed_factor=1.0, extra=["--zenoh", f"tcp/127.0.0.1:{port}", *LOSSY, "--seed", str(seed)])
     fleet.zenoh_port = port
-    r = subprocess.run(fly_cmd(fleet, tmp_path, "circle-yaw", *fly_args), capture_output=True, text=True,
+    r = subprocess.run(fly_cmd(fleet, tmp_path, mission, *fly_args), capture_output=True, text=True,
                        timeout=timeout_s)
     assert r.returncode == 0, r.stdout[-1000:] + r.stderr[-3000:]        # stderr: the events, and why
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
-    states = gcs_states(fleet, seconds=3.0)                   # long enough for a heartbeat through the loss
+    states = gcs_states_when(fleet, lambda s: s.get("armed") is False and s.get("alt", 1.0) < 0.1)
     return rep, states, offboard_received(fleet.stopped_lines())
 
 
@@ -58,13 +59,15 @@ def _check(rep: dict, states: dict, received: dict) -> None:
 
 @pytest.mark.timeout(300)
 def test_circle_yaw_at_x1_behind_20_percent_loss_and_100_ms_completes_on_truth(fleet_factory, tmp_path):
-    """20 s of the mission, 10 s of it judged after the start transient (about 100 s of wall time
-    in all: the audit, take-off, assembly, return and landing at x1 too), seed 4: the issue's flight."""
-    _check(*_fly_x1(fleet_factory, tmp_path, 4, "--duration", "20", timeout_s=240))
+    """The first 14 s of circle-yaw, 4 s of it judged after the start transient, assembled (and
+    returned) in 6 s instead of 15 to save the suite's time: the audit, take-off, assembly,
+    return and landing at x1 too; seed 4, the issue's flight."""
+    _check(*_fly_x1(fleet_factory, tmp_path, 4, str(quick_mission(tmp_path)), "--duration", "14", "--no-mcap",
+                    timeout_s=240))
 
 
 @pytest.mark.slow          # five 200 s laps at x1: ≈ 4.5 min each; benchmarks.lossy_links --speed-factor 1 --seeds 1-5
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
 def test_the_whole_lap_at_x1_behind_20_percent_loss_completes_for_seeds_1_to_5(fleet_factory, tmp_path, seed):
-    _check(*_fly_x1(fleet_factory, tmp_path, seed, timeout_s=540))
+    _check(*_fly_x1(fleet_factory, tmp_path, seed, "circle-yaw", timeout_s=540))

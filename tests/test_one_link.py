@@ -21,7 +21,8 @@ from bridge.link import VehicleLink
 from bridge.mavlink2 import mavlink
 from bridge.mavlink_url import parse_url, url_sysid, with_sysid
 from sitl_fleet import Fleet
-from zenoh_helpers import ROOT, Collector, py, stop_proc
+from test_fly import quick_mission
+from zenoh_helpers import Collector, py, stop_proc
 
 SPEED = 5.0
 
@@ -152,10 +153,7 @@ def test_a_bad_sysid_suffix_is_a_usage_error_before_any_run_folder(tmp_path, cap
 def test_fly_three_vehicles_on_one_link(one_link_fleet, tmp_path):
     """`mlcs fly --vehicle URL` flies the three systems it hears on it, in sysid order, one tlog
     each: the first 22 s of circle-yaw (assembled in 6 s instead of 15), within its usual errors."""
-    text = (ROOT / "ground_station" / "missions" / "circle-yaw.toml").read_text()
-    assert "assembly_s = 15.0" in text
-    mission = tmp_path / "circle-yaw.toml"
-    mission.write_text(text.replace("assembly_s = 15.0", "assembly_s = 6.0"))
+    mission = quick_mission(tmp_path)
     r = _fly(one_link_fleet, tmp_path, one_link_fleet.url, extra=("--duration", "22"), mission=str(mission))
     assert r.returncode == 0, r.stdout + r.stderr
     folder = (tmp_path / "runs" / "latest").resolve()

@@ -18,9 +18,9 @@ from bridge.frames import attitude_enu_to_ned, ned_to_enu
 from sitl_fleet import MavClient, zenoh_endpoint
 from sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
 from ground_station.run_log import read_timeseries
-from test_fly import SPEED, fly_cmd, free_tcp_port, run_folder
+from test_fly import SPEED, fly_cmd, free_tcp_port, quick_mission, run_folder
 from vehicle_sitl.sensors import PRESETS
-from zenoh_helpers import ROOT, Collector, open_router
+from zenoh_helpers import Collector, open_router
 
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
 
@@ -206,10 +206,7 @@ def test_a_flight_on_rtk_is_judged_on_the_truth_not_on_what_the_ground_station_s
     seen positions are apart by about the preset's error. A truth fed from the estimator would leave
     them as close as in an ideal flight: 0.2-3.1 mm, HOME_POSITION's rounding and latency
     (tests/test_fly.py's end-to-end flight)."""
-    text = (ROOT / "ground_station" / "missions" / "circle-yaw.toml").read_text()
-    assert "assembly_s = 15.0" in text
-    mission = tmp_path / "circle-yaw.toml"
-    mission.write_text(text.replace("assembly_s = 15.0", "assembly_s = 6.0"))      # the suite's time
+    mission = quick_mission(tmp_path)                               # assembled in 6 s: the suite's time
     port = free_tcp_port()
     fleet = fleet_factory(3, speed_factor=SPEED, extra=["--zenoh", f"tcp/127.0.0.1:{port}", "--sensors", "rtk"])
     fleet.zenoh_port = port
