@@ -37,7 +37,8 @@ def _fly_x1(fleet_factory, tmp_path, seed: int, mission: str, *fly_args: str,
     fleet.zenoh_port = port
     r = subprocess.run(fly_cmd(fleet, tmp_path, mission, *fly_args), capture_output=True, text=True,
                        timeout=timeout_s)
-    assert r.returncode == 0, r.stdout[-1000:] + r.stderr[-3000:]        # stderr: the events, and why
+    if r.returncode != 0:        # stderr: the events and why; the vehicles' lines: what they saw
+        pytest.fail(r.stdout[-1000:] + r.stderr[-3000:] + "\n".join(fleet.stopped_lines()[-40:]))
     rep = json.loads((run_folder(tmp_path) / "report.json").read_text())
     states = gcs_states_when(fleet, lambda s: s.get("armed") is False and s.get("alt", 1.0) < 0.1)
     return rep, states, offboard_received(fleet.stopped_lines())
