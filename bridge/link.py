@@ -334,9 +334,26 @@ class VehicleLink:
         return self.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
 
     def set_mode(self, mode: Mode) -> int:
-        """DO_SET_MODE with CUSTOM_MODE_ENABLED and PX4's main/sub mode (as floats)."""
+        """DO_SET_MODE with CUSTOM_MODE_ENABLED and PX4's main/sub mode (as floats).
+
+        When no ACK came back at all but a heartbeat received since the first send reports
+        `mode`, the change is taken as accepted (counted in stats.modes_seen_not_acked): the
+        heartbeat is the vehicle's own word on its mode, as QGroundControl reads it, and a
+        radio losing a fifth of each direction loses the round trips of all ten attempts about
+        once in 27 000 commands, while the vehicle sits in the mode it was asked for.
+        """
         main, sub = mode.value
-        return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+        seen = self._inbox.register(lambda m: is_autopilot_heartbeat(m)
+                                    and Mode.from_custom_mode(m.custom_mode) is mode)
+        try:
+            return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+        except CommandError as e:
+            if e.result is not None or self._inbox.wait(seen, 0.0) is None:
+                raise
+            self.stats.modes_seen_not_acked += 1
+            return mavlink.MAV_RESULT_ACCEPTED
+        finally:
+            self._inbox.wait(seen, 0.0)
 
     def hold(self) -> int:
         """AUTO.LOITER: hold position where the vehicle is."""

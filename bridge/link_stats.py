@@ -18,4 +18,5 @@ class LinkStats:
     tx_messages: int = 0
     commands_sent: int = 0
     commands_retried: int = 0
+    modes_seen_not_acked: int = 0  # DO_SET_MODE never ACKed, its mode in a heartbeat since (set_mode)
     setpoints_resent: int = 0     # by the keep-alive

@@ -208,6 +208,29 @@ def test_sysid_discovery_ignores_gcs_and_companion_heartbeats_and_no_ack_retries
 
 @pytest.mark.sitl
 @pytest.mark.timeout(20)
+def test_a_mode_change_never_acked_is_taken_from_the_heartbeat_only_when_it_reports_that_mode():
+    """Every ACK lost (the fake answers no DO_SET_MODE) while its heartbeat says AUTO.LOITER:
+    asking for AUTO.LOITER succeeds on the heartbeat, asking for OFFBOARD still fails."""
+    with FakeAutopilot(sysid=5) as fake:
+        link = VehicleLink(f"udpout://{HOST}:{fake.port}", command_timeout_s=0.2, command_retries=2)
+        try:
+            link.open(timeout=3.0)
+            assert link.hold() == mav.MAV_RESULT_ACCEPTED
+            assert link.stats.modes_seen_not_acked == 1 and link.stats.commands_retried == 2
+            with pytest.raises(CommandError) as e:
+                link.start_offboard()
+            assert e.value.result is None and e.value.command == mav.MAV_CMD_DO_SET_MODE
+            assert link.stats.modes_seen_not_acked == 1
+
+            def mode_commands() -> int:
+                return len([m for m in fake.of_type("COMMAND_LONG") if m.command == mav.MAV_CMD_DO_SET_MODE])
+            assert until(lambda: mode_commands() >= 6, 5.0) and mode_commands() == 6   # three attempts each
+        finally:
+            link.close()
+
+
+@pytest.mark.sitl
+@pytest.mark.timeout(20)
 def test_nan_setpoint_sends_nothing_and_valid_one_is_px4_shaped():
     with FakeAutopilot(sysid=3) as fake:
         link = VehicleLink(f"udpout://{HOST}:{fake.port}", sysid=3)
