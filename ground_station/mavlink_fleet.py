@@ -85,6 +85,7 @@ class MavlinkFleet:
         formation needs (fewer URLs: the systems heard on them, by sysid)."""
         self.session = session
         self._tap = tap
+        self._tick_hz = tick_hz
         self._half_tick = 0.5 / tick_hz
         self.urls = list(urls)
         self.run_dir = run_dir
@@ -282,12 +283,13 @@ class MavlinkFleet:
                 break
             time.sleep(POLL_WALL_S)
         # While the switch is asked for and confirmed (commands re-sent over a lossy link take seconds)
-        # nothing fresh is sent: the keep-alive re-sends the first setpoints throughout, or a vehicle that
-        # already switched would lose its stream, fail safe to hold and refuse the retried command. Then it
-        # covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S of vehicle time
-        # stops it, so the vehicles' own offboard-loss failsafe takes over.
+        # nothing fresh is sent: the keep-alive re-sends the first setpoints throughout, at the flight's
+        # tick rate, or a vehicle that already switched would lose its stream, fail safe to hold and refuse
+        # the retried command (and a vehicle's OFFBOARD stream has one rate from its switch to its end).
+        # Then it covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S of vehicle
+        # time stops it, so the vehicles' own offboard-loss failsafe takes over.
         for link in self._flying:
-            link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor, max_stale_s=None)
+            link.keep_streaming(self._tick_hz * self.speed_factor, max_stale_s=None)
         self._all(VehicleLink.start_offboard, "entering offboard", self._flying)
         self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self._flying), max(
             OFFBOARD_CONFIRM_S / self.speed_factor, OFFBOARD_CONFIRM_WALL_S), "every vehicle to report OFFBOARD")
