@@ -53,22 +53,8 @@ class ParamProtocol:
     def get_many(self, names: Sequence[str], timeout: float) -> dict[str, float | None]:
         """PARAM_REQUEST_READ of every name at once, the unanswered ones sent again up to
         PARAM_ATTEMPTS times within `timeout`; each value decoded (None: never answered)."""
-        for name in names:
-            param_id(name)
-        deadline = time.monotonic() + timeout
-        got: dict[str, MAVLinkMessage] = {}
-        for _ in range(PARAM_ATTEMPTS):
-            waiting = {n: self._inbox.register(_naming(n)) for n in names if n not in got}
-            if not waiting:
-                break
-            for n in waiting:
-                self._send(mavlink.MAVLink_param_request_read_message(self._address.sysid, AUTOPILOT_COMPID,
-                                                                      param_id(n), -1))
-            slot_end = min(deadline, time.monotonic() + timeout / PARAM_ATTEMPTS)
-            for n, w in waiting.items():
-                m = self._inbox.wait(w, max(0.0, slot_end - time.monotonic()))
-                if m is not None:
-                    got[n] = m
+        got = self._param_values(names, lambda n: mavlink.MAVLink_param_request_read_message(
+            self._address.sysid, AUTOPILOT_COMPID, param_id(n), -1), timeout)
         return {n: decode_param(param_value_bytes(got[n]), got[n].param_type) if n in got else None for n in names}
 
     def set(self, name: str, value: float, timeout: float) -> float:
@@ -78,8 +64,8 @@ class ParamProtocol:
             self.get(name, timeout)
         kind = self._types[name]
         wire = encode_param(value, kind)
-        m = self._param_value(name, lambda: self._send(mavlink.MAVLink_param_set_message(
-            self._address.sysid, AUTOPILOT_COMPID, pid, wire, kind)), timeout)
+        m = self._param_values([name], lambda _: mavlink.MAVLink_param_set_message(
+            self._address.sysid, AUTOPILOT_COMPID, pid, wire, kind), timeout).get(name)
         if m is None:
             raise self._address.error(f"no PARAM_VALUE echo for {name} within {timeout:g}s")
         held = decode_param(param_value_bytes(m), m.param_type)
@@ -88,17 +74,26 @@ class ParamProtocol:
             raise self._address.error(f"{name} set to {value:g} but the vehicle kept {held:g}")
         return held
 
-    def _param_value(self, name: str, send: Callable[[], None], timeout: float) -> MAVLinkMessage | None:
-        """Send (up to PARAM_ATTEMPTS times within timeout) and wait for the PARAM_VALUE naming `name`."""
+    def _param_values(self, names: Sequence[str], request: Callable[[str], MAVLinkMessage],
+                      timeout: float) -> dict[str, MAVLinkMessage]:
+        """Send request(name) for every name at once and wait for the PARAM_VALUEs naming them,
+        the unanswered ones sent again, up to PARAM_ATTEMPTS rounds within `timeout`."""
+        for name in names:
+            param_id(name)
         deadline = time.monotonic() + timeout
+        got: dict[str, MAVLinkMessage] = {}
         for _ in range(PARAM_ATTEMPTS):
-            w = self._inbox.register(_naming(name))
-            send()
-            slot = max(0.0, min(timeout / PARAM_ATTEMPTS, deadline - time.monotonic()))
-            m = self._inbox.wait(w, slot)
-            if m is not None:
-                return m
-        return None
+            waiting = {n: self._inbox.register(_naming(n)) for n in names if n not in got}
+            if not waiting:
+                break
+            for n in waiting:
+                self._send(request(n))
+            slot_end = min(deadline, time.monotonic() + timeout / PARAM_ATTEMPTS)
+            for n, w in waiting.items():
+                m = self._inbox.wait(w, max(0.0, slot_end - time.monotonic()))
+                if m is not None:
+                    got[n] = m
+        return got
 
 
 def _naming(name: str) -> Callable[[MAVLinkMessage], bool]:
