@@ -41,8 +41,12 @@ def truth_ticks(series: FormationSeries, ticks: BoolArray) -> int:
     """How many of `ticks` have the true position of every flown robot (0 without truth)."""
     if series.xi_meas is None:
         return 0
-    flown = np.repeat(flown_slots(series), 3, axis=1)
-    return int((np.all(np.isfinite(series.xi) | ~flown, axis=1) & ticks).sum())
+    return int((_flown_positions_known(series, flown_slots(series)) & ticks).sum())
+
+
+def _flown_positions_known(series: FormationSeries, flown: BoolArray) -> BoolArray:
+    """(T,) whether every flown robot's position is finite at each tick."""
+    return np.all(np.isfinite(series.xi) | ~np.repeat(flown, 3, axis=1), axis=1)
 
 
 def _fraction(finite: BoolArray, defined: BoolArray) -> float | None:
@@ -67,8 +71,7 @@ def invalid_ticks(series: FormationSeries, ticks: BoolArray) -> int:
     """How many of `ticks` lack a variable or a position the flown slots define (a failed fk, a
     tick without truth): counted, never silently left out."""
     flown = flown_slots(series)
-    ok = (np.all(np.isfinite(series.q_tilde) | ~defined_variables(flown), axis=1)
-          & np.all(np.isfinite(series.xi) | ~np.repeat(flown, 3, axis=1), axis=1))
+    ok = np.all(np.isfinite(series.q_tilde) | ~defined_variables(flown), axis=1) & _flown_positions_known(series, flown)
     return int((~ok & ticks).sum())
 
 
