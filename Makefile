@@ -12,7 +12,7 @@ SPEED ?= 5
 	touch .venv/stamp
 
 demo: .venv/stamp
-	$(PY) -m ground_station.demo --speed-factor $(SPEED)
+	$(PY) -m ground_station.cli demo --speed-factor $(SPEED)
 
 # The fast tests on both cores (pytest-xdist), the real-process tests two at a time, then the
 # `serial` ones alone: their fleets fly against time or accuracy bounds, and two fleets sharing

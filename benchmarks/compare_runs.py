@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ground_station.run_log import read_timeseries
+from ground_station.outputs.run_log import read_timeseries
 
 
 def _report_differences(a: dict, b: dict) -> dict[str, float]:

@@ -1,9 +1,9 @@
 """MAVLink + zenoh path of `mlcs fly` against the in-process ideal (issue 4, "Benchmark").
 
 For each speed factor K it starts three SITL vehicles (`python -m vehicle_sitl --count 3`) on a
-free loopback UDP port block, flies `circle-yaw` with `python -m ground_station.fly_cli` (own
+free loopback UDP port block, flies `circle-yaw` with `python -m ground_station.cli.fly` (own
 zenoh router on a free TCP port, so a flight on the default ports is not disturbed), reads the
-run folder's report.json and then flies the same (shortened) mission in `ground_station.sim_cli`
+run folder's report.json and then flies the same (shortened) mission in `ground_station.cli.sim`
 with the SITL's default drag (0.17 kg/s) and `--latency` = the measured median (converted to
 vehicle time: K x the wall median, since the simulator's clock is vehicle time), so the two rows
 differ only by what the real link adds (jitter, stalls, clock estimation, SITL pacing).
@@ -27,7 +27,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.sitl_flight import ROOT, fly as fly_sitl
+from benchmarks.sitl_flight import ROOT
+from benchmarks.sitl_flight import fly as fly_sitl
 
 MISSION = "circle-yaw"
 SITL_DRAG = 0.17            # vehicle_sitl's default --drag
@@ -42,7 +43,7 @@ def fly(k: float, duration: float | None, work: Path, truth: bool = True) -> dic
 
 def sim(duration: float | None, latency_ms: float, work: Path, k: float) -> dict:
     out = work / f"sim-x{k:g}"
-    cmd = [sys.executable, "-m", "ground_station.sim_cli", MISSION, "--out", str(out), "--quiet",
+    cmd = [sys.executable, "-m", "ground_station.cli.sim", MISSION, "--out", str(out), "--quiet",
            "--drag", f"{SITL_DRAG:g}", "--latency", f"{latency_ms:.3f}"]
     if duration is not None:
         cmd += ["--duration", f"{duration:g}"]

@@ -31,13 +31,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.sitl_speed import cpu_seconds  # noqa: E402
-from bridge import telemetry  # noqa: E402
-from ground_station.mavlink_fleet import MavlinkFleet  # noqa: E402
+from bridge.zenoh import telemetry  # noqa: E402
+from ground_station.fleets.mavlink.fleet import MavlinkFleet  # noqa: E402
+from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
 WAIT_SAMPLE_S = 5.0   # after the CPU: the frames' waits are sampled for this long
 RUN_BUDGET_S = 180.0   # wall time one measurement of the other checkout may take (start, settle, measure, stop)

@@ -25,7 +25,7 @@ from pathlib import Path
 from benchmarks.host_speed import reference_ms
 from benchmarks.sim_scaling import MISSIONS
 from benchmarks.sitl_flight import fly
-from ground_station.report import ANGLE_KEYS
+from ground_station.outputs.report import ANGLE_KEYS
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,19 +14,19 @@ from __future__ import annotations
 
 import argparse
 import collections
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from sitl_fleet import Fleet, free_tcp_port  # noqa: E402
-
 from benchmarks.sim_scaling import MISSIONS  # noqa: E402
 from benchmarks.sitl_flight import fly_args  # noqa: E402
-from ground_station import flight, flight_mcap, fly_cli, mavlink_fleet, publisher  # noqa: E402
+from ground_station.cli import fly as fly_cli
+from ground_station.fleets.mavlink import fleet as mavlink_fleet
+from ground_station.flight import sequence as flight
+from ground_station.outputs import flight_mcap, publisher  # noqa: E402
+from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
 PARTS = [   # (label, class, method), in the order printed; indented labels are inside the one above
     ("mission (all of the tick)", flight.Flight, "_fly_mission"),

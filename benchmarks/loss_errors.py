@@ -20,12 +20,12 @@ import math
 
 import numpy as np
 
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
 from ground_station.formation.controller import measure
 from ground_station.formation.layer import FormationLayer
+from ground_station.outputs.report import build_report
 from ground_station.planner.mission import load_mission
-from ground_station.report import build_report
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 LOSS_AT_S = 45.0
 CASES = (("hexagon", "reshape", 2), ("hexagon", "reshape", 5), ("hexagon-spare", "spare", 2))

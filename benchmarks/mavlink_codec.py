@@ -7,7 +7,7 @@ Python loop. Both are measured side by side, each in fresh interpreters (the loo
 fastcrc hidden from its import) taking turns for `--rounds` rounds, on the frames mlcs fly handles most: parsing a
 LOCAL_POSITION_NED datagram (`parse_buffer`, what the link reader calls for a datagram of
 several frames; for one of one frame, as PX4 sends them, it calls pymavlink's `decode` at once:
-bridge.mavlink_connection._whole_frame) and packing a SET_POSITION_TARGET_LOCAL_NED (what
+bridge.link.connection._whole_frame) and packing a SET_POSITION_TARGET_LOCAL_NED (what
 every setpoint costs). Medians over the rounds of the
 medians of `--repeats` timings of 5000 calls, in µs per frame, hot in the cache: a busy ground
 station pays more per frame, and this host's speed moves by up to 2x from minute to minute.
@@ -24,8 +24,8 @@ import timeit
 
 
 def _measure(repeats: int) -> dict[str, float]:
-    from bridge.mavlink2 import mavlink
-    from bridge.mavlink_connection import _whole_frame
+    from bridge.link.connection import _whole_frame
+    from bridge.mavlink.dialect import mavlink
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     datagram = mavlink.MAVLink_local_position_ned_message(1234, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(enc)
     parser = mavlink.MAVLink(None)

@@ -1,6 +1,6 @@
 """What outside clients get from `mlcs sitl` and from PX4 SIH, measured side by side (issue 10,
-item 3): the figures behind the shared expectations of tests/mission_wire.py and
-tests/sitl_wire.py, on one vehicle of each, as their estimates report them.
+item 3): the figures behind the shared expectations of vehicle_sitl/testing/mission_wire.py and
+vehicle_sitl/testing/sitl_wire.py, on one vehicle of each, as their estimates report them.
 
 - mission: AUTO.MISSION from the ground (take-off, a waypoint, DO_CHANGE_SPEED 0.6 m/s, a
   waypoint, land): closest pass to each waypoint, the second leg's speed, where it landed;
@@ -16,12 +16,10 @@ import argparse
 import math
 import os
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from mission_wire import mission_flight_as_px4  # noqa: E402
-from sitl_fleet import Fleet, StreamingClient  # noqa: E402
-from sitl_wire import attitude_offboard_as_px4, enter_offboard, manual_control_as_px4  # noqa: E402
+from vehicle_sitl.testing.mission_wire import mission_flight_as_px4  # noqa: E402
+from vehicle_sitl.testing.sitl_fleet import Fleet, StreamingClient  # noqa: E402
+from vehicle_sitl.testing.sitl_wire import attitude_offboard_as_px4, enter_offboard, manual_control_as_px4  # noqa: E402
 
 ROWS = [("mission", "closest to waypoint 1, m", lambda o: o["mission"]["near"][1]),
         ("mission", "closest to waypoint 2, m", lambda o: o["mission"]["near"][3]),
@@ -67,7 +65,7 @@ def on_sitl(speed_factor: float) -> dict:
 
 
 def on_px4() -> dict:
-    from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
+    from vehicle_sitl.px4.sih import Px4SihFleet, px4_dir
     with Px4SihFleet(count=1, root=px4_dir()) as fleet:
         inst = fleet.instances[0]
         c = StreamingClient(inst.api_port, sysid=inst.sysid)

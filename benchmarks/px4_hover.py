@@ -18,10 +18,10 @@ import time
 import numpy as np
 import zenoh
 
-from bridge import telemetry as tm
-from bridge.link import VehicleLink
 from benchmarks.sitl_flight import free_tcp_port
-from vehicle_sitl.px4_sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4_dir
+from bridge.link.vehicle_link import VehicleLink
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4_dir
 
 SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured
 

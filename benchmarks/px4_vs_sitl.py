@@ -26,8 +26,8 @@ from pathlib import Path
 
 from benchmarks.sitl_flight import ROOT, fly
 from ground_station.planner.mission import load_mission
-from sitl_fleet import free_tcp_port
-from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
+from vehicle_sitl.px4.sih import Px4SihFleet, px4_dir
+from vehicle_sitl.testing.sitl_fleet import free_tcp_port
 
 HOMES = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # the positioning triangle: it only translates
 SITL_POSITIONS = ";".join(f"{e:g},{n:g}" for e, n in HOMES)
@@ -43,7 +43,7 @@ def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: s
     runs.mkdir(parents=True, exist_ok=True)
     with Px4SihFleet(count=3, root=px4_dir(), positions=HOMES, speed_factor=k, truth=True,
                      truth_endpoint=endpoint, navigation=navigation, imu_noise_scale=imu_noise_scale) as fleet:
-        cmd = [sys.executable, "-m", "ground_station.fly_cli", mission,
+        cmd = [sys.executable, "-m", "ground_station.cli.fly", mission,
                *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
                "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
                "--compensation", compensation]

@@ -18,10 +18,10 @@ import math
 import tempfile
 from pathlib import Path
 
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
+from ground_station.outputs.report import ANGLE_KEYS, error_metrics
 from ground_station.planner.mission import load_mission
-from ground_station.report import ANGLE_KEYS, error_metrics
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 MISSIONS = {3: "circle-yaw", 4: "tetrahedron", 6: "hexagon", 9: "grid-9"}
 TARGETS = {3: 100.0, 9: 20.0}

@@ -19,12 +19,12 @@ import time
 
 import numpy as np
 
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
 from ground_station.formation.controller import control, measure
 from ground_station.formation.layer import FormationLayer
+from ground_station.outputs.report import error_metrics
 from ground_station.planner.mission import load_mission
-from ground_station.report import error_metrics
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 CONDITIONS: tuple[tuple[str, dict[str, object]], ...] = (
     ("ideal", {}),

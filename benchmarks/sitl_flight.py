@@ -14,8 +14,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from sitl_fleet import Fleet, free_tcp_port, offboard_received  # noqa: E402
+from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port, offboard_received  # noqa: E402
 
 RTF_RE = re.compile(r"vehicle (\d+): sim ([\d.]+) s at x([\d.]+) real time")
 
@@ -40,7 +39,7 @@ def fly(mission: str, k: float, duration: float | None, runs: Path, sitl_flags: 
     extra = [*sitl_flags, *(["--zenoh", endpoint] if truth else ["--no-truth"])]
     fleet = Fleet(count=count, speed_factor=k, extra=extra).start()
     runs.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "ground_station.fly_cli",
+    cmd = [sys.executable, "-m", "ground_station.cli.fly",
            *fly_args(mission, fleet, endpoint, runs, k, duration), *fly_flags]
     budget = ((duration if duration is not None else mission_s) + 120.0) / k + 60.0  # + take-off ... landing
     t0 = time.monotonic()

@@ -32,17 +32,14 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from sitl_fleet import Fleet, zenoh_endpoint  # noqa: E402
-from zenoh_helpers import Collector, open_router  # noqa: E402
-
-from bridge import telemetry as tm  # noqa: E402
-from bridge.px4 import message_interval_us  # noqa: E402
-from ground_station.fleet_view import MAX_EXTRAPOLATION_S  # noqa: E402
-from ground_station.mavlink_fleet import SLOW_STREAMS_HZ  # noqa: E402
-
-from vehicle_sitl.controller import Setpoint  # noqa: E402
-from vehicle_sitl.model import hover_state  # noqa: E402
+from bridge.mavlink.px4 import message_interval_us  # noqa: E402
+from bridge.zenoh import telemetry as tm  # noqa: E402
+from ground_station.fleets.mavlink.fleet import SLOW_STREAMS_HZ  # noqa: E402
+from ground_station.fleets.mavlink.view import MAX_EXTRAPOLATION_S  # noqa: E402
+from vehicle_sitl.control.controller import Setpoint  # noqa: E402
+from vehicle_sitl.dynamics.model import hover_state  # noqa: E402
+from vehicle_sitl.testing.sitl_fleet import Fleet, zenoh_endpoint  # noqa: E402
+from vehicle_sitl.testing.zenoh_helpers import Collector, open_router  # noqa: E402
 from vehicle_sitl.vehicle import SimVehicle  # noqa: E402
 
 RADIUS, PERIOD, ALT = 1.0, 30.0, 2.0

@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
           file=sys.stderr, flush=True)
     fleet = Fleet(count=3, speed_factor=k, extra=["--link-loss", f"{a.loss:g}", "--seed", str(a.seed),
                                                    "--zenoh", endpoint]).start()
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", str(mission),
+    cmd = [sys.executable, "-m", "ground_station.cli.fly", str(mission),
            *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
            "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(work / "runs")]
     budget = (60.0 * a.minutes + 120.0) / k + 120.0

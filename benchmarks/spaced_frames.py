@@ -23,7 +23,7 @@ GAPS_S = (0.0, 0.0013, 0.012)     # back to back; the fleet's gap at grid-9; one
 
 def _parse_cost(gap_s: float, frames: int) -> float:
     """Thread CPU per parse (µs) of `frames` parses, each after a sleep of gap_s."""
-    from bridge.mavlink2 import mavlink
+    from bridge.mavlink.dialect import mavlink
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     datagram = mavlink.MAVLink_local_position_ned_message(1234, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(enc)
     parser = mavlink.MAVLink(None)

@@ -15,14 +15,14 @@ import sys
 import threading
 import time
 
-from bridge import telemetry as tm
-from bridge.frames import FleetFrame
-from bridge.link import VehicleLink
-from bridge.link_errors import LinkError
+from bridge.link.errors import LinkError
+from bridge.link.systems_heard import SystemsHeard
+from bridge.link.vehicle_link import VehicleLink
 from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBridge
-from bridge.mavlink2 import mavlink
-from bridge.mavlink_url import parse_url, url_sysid, with_sysid
-from bridge.systems_heard import SystemsHeard
+from bridge.mavlink.dialect import mavlink
+from bridge.mavlink.frames import FleetFrame
+from bridge.mavlink.url import parse_url, url_sysid, with_sysid
+from bridge.zenoh import telemetry as tm
 
 MSG_ID_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION   # 242
 

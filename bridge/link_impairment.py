@@ -2,7 +2,7 @@
 scheduled outages.
 
 One implementation for every place a link is made worse on purpose: the in-process radio of
-`mlcs sim` (ground_station.sim_radio: delay and jitter), the UDP links of `mlcs sitl` and the
+`mlcs sim` (ground_station.fleets.sim.radio: delay and jitter), the UDP links of `mlcs sitl` and the
 datagram relay `mlcs relay` (bridge.relay) — so "--link-loss 0.2 --link-delay 100" means the
 same wherever it is given. This machine's kernel has no netem qdisc, and neither do laptops,
 containers or CI runners: impairment has to live in user space.

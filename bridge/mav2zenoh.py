@@ -20,7 +20,7 @@
   `heartbeat_timeout` (30 s: an autopilot that died while a companion computer still talks),
   re-declared on the next HEARTBEAT. Both are vehicle seconds, as PX4's own link timers are:
   the silence (wall) times the vehicle clock's rate, which the link's TIMESYNC measures
-  (`bridge.round_trip`), or `speed_factor` until it has. A watchdog thread checks at 10 Hz.
+  (`bridge.link.round_trip`), or `speed_factor` until it has. A watchdog thread checks at 10 Hz.
   Loss and return also go out as `Event`s ("link_lost" / "link_restored") on mlcs/events.
 
 HOME_POSITION: PX4 streams it slowly or only on request. Until it is known `needs_home(sysid)`
@@ -45,12 +45,12 @@ from typing import Any, Callable
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
-from bridge.resolution import METRES, RADIANS, rounded  # noqa: E402
-from bridge import telemetry as tm  # noqa: E402
-from bridge.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
-from bridge.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
-from bridge.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: E402
-from bridge.sequence_loss import SequenceLoss  # noqa: E402
+from bridge.link.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: E402
+from bridge.mavlink.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
+from bridge.mavlink.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
+from bridge.mavlink.sequence_loss import SequenceLoss  # noqa: E402
+from bridge.zenoh import telemetry as tm  # noqa: E402
+from bridge.zenoh.resolution import METRES, RADIANS, rounded  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}

@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 from bridge import link_impairment
 from bridge.link_impairment import ImpairedLine, Impairment
-from bridge.mavlink_url import parse_url
+from bridge.mavlink.url import parse_url
 from bridge.stop_signal import stop_on_signals
 
 STEP_S = 0.001             # the lines' clock: 1 ms of wall time

@@ -5,12 +5,11 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-import sitl_fleet
-from bridge import telemetry as tm
-from sitl_fleet import Fleet
-from sitl_wire import drain_split
-from zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
-
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing import sitl_fleet
+from vehicle_sitl.testing.sitl_fleet import Fleet
+from vehicle_sitl.testing.sitl_wire import drain_split
+from vehicle_sitl.testing.zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
 
 REAL_PROCESS_FIXTURES = {"fleet_factory", "fleet3", "flight", "router", "clients", "one_link_fleet"}
 """Fixtures that start SITL vehicle processes, zenoh routers or `mlcs bridge`."""

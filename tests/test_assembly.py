@@ -12,8 +12,19 @@ from hypothesis import strategies as st
 
 from ground_station.environment import SeparationError, move_clearance
 from ground_station.formation.kinematics import inverse
-from ground_station.planner.assembly import (Leg, MergeLeg, active_leg, descent_leg, plan_assembly, plan_reassembly,
-                                             plan_return, plan_transfer, quintic, takeoff_legs, takeoff_pads)
+from ground_station.planner.assembly import (
+    Leg,
+    MergeLeg,
+    active_leg,
+    descent_leg,
+    plan_assembly,
+    plan_reassembly,
+    plan_return,
+    plan_transfer,
+    quintic,
+    takeoff_legs,
+    takeoff_pads,
+)
 
 
 def test_quintic_profile():

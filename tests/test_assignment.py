@@ -1,4 +1,4 @@
-"""Vehicles assigned to the formation's robots (ground_station.assignment), and flights through it."""
+"""Vehicles assigned to the formation's robots (ground_station.flight.assignment), and flights through it."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ground_station.assignment import assign
 from ground_station.environment import move_clearance
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import default_pads, simulate
+from ground_station.flight.assignment import assign
 from ground_station.planner.assembly import default_clearance
 from ground_station.planner.mission import load_mission
-from ground_station.sim import default_pads, simulate
-from ground_station.sim_config import SimConfig
 
 
 def test_assign_undoes_a_shuffle_and_minimises_the_squared_travel():

@@ -1,4 +1,4 @@
-"""The attitude estimator (vehicle_sitl.attitude) and the vehicles that fly on it.
+"""The attitude estimator (vehicle_sitl.control.attitude) and the vehicles that fly on it.
 
 First the filter alone, fed exact or seeded sensors: its frames, its levelling and at-rest gyro
 calibration, the aided tilt correction (a tilt error is taken out at the rate ATT_W_ACC says,
@@ -14,11 +14,11 @@ import math
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-
 from test_estimator import hold
-from vehicle_sitl.attitude import W_ACC, W_HEADING, AttitudeEstimator, quaternion_from_euler
-from vehicle_sitl.physics import G
-from vehicle_sitl.sensors import PRESETS, specific_force
+
+from vehicle_sitl.control.attitude import W_ACC, W_HEADING, AttitudeEstimator, quaternion_from_euler
+from vehicle_sitl.control.sensors import PRESETS, specific_force
+from vehicle_sitl.dynamics.physics import G
 
 DT = 0.005
 LEVEL = specific_force((0.0, 0.0, 0.0), 0.0, 0.0, 0.0)      # at rest or hovering level: g along body z

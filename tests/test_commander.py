@@ -14,11 +14,11 @@ from typing import Callable
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.px4 import OBL_HOLD, OBL_LAND, OBL_POSITION, OBL_RETURN, OFFBOARD_ENTRY_MAX_AGE_S, Mode
-from vehicle_sitl.commander import HEALTH_WARMUP_S, LANDED_DWELL_S, Commander, Home
-from vehicle_sitl.controller import Setpoint
-from vehicle_sitl.model import State
-from vehicle_sitl.params import Params
+from bridge.mavlink.px4 import OBL_HOLD, OBL_LAND, OBL_POSITION, OBL_RETURN, OFFBOARD_ENTRY_MAX_AGE_S, Mode
+from vehicle_sitl.autopilot.commander import HEALTH_WARMUP_S, LANDED_DWELL_S, Commander, Home
+from vehicle_sitl.autopilot.params import Params
+from vehicle_sitl.control.controller import Setpoint
+from vehicle_sitl.dynamics.model import State
 from vehicle_sitl.runner import COMMANDER_EVERY
 from vehicle_sitl.vehicle import SimVehicle
 

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from ground_station.compensation import AdaptationGains, AdaptiveCompensation, lead
-from ground_station.fleet import Target
+from ground_station.flight.compensation import AdaptationGains, AdaptiveCompensation, lead
+from ground_station.flight.fleet import Target
 
 DT = 0.02      # the formation layer's 50 Hz tick
 KP, KD = 1.0, 2.0

@@ -1,4 +1,4 @@
-"""The compiled kernels (vehicle_sitl.physics, formation.kernels) compute what their Python
+"""The compiled kernels (vehicle_sitl.dynamics.physics, formation.kernels) compute what their Python
 source computes when interpreted: the same run with NUMBA_DISABLE_JIT=1 in a child process gives
 the same bits. That is what lets `mlcs sim` and the SITL vehicles use them without changing any
 result (docs/design.md §6, §5.8)."""
@@ -18,8 +18,8 @@ import numpy as np
 PROGRAM = r"""
 import json, math
 import numpy as np
-from vehicle_sitl.controller import Setpoint
-from vehicle_sitl.model import Wind, hover_state
+from vehicle_sitl.control.controller import Setpoint
+from vehicle_sitl.dynamics.model import Wind, hover_state
 from vehicle_sitl.vehicle import SimVehicle
 from ground_station.formation import kinematics
 
@@ -67,12 +67,12 @@ def test_compiled_kernels_give_the_interpreted_bits():
 WARM_PROGRAM = r"""
 import json
 import numba
-from vehicle_sitl import physics
+from vehicle_sitl.dynamics import physics
 from vehicle_sitl.vehicle import warm_up
 from ground_station.formation import kernels
 from ground_station.planner.mission import load_mission
-from ground_station.sim import build_simulation
-from ground_station.sim_config import SimConfig
+from ground_station.fleets.sim.fleet import build_simulation
+from ground_station.fleets.sim.config import SimConfig
 
 def signatures():
     return {f"{m.__name__}.{n}": [str(s) for s in f.signatures] for m in (physics, kernels)
@@ -100,5 +100,5 @@ def test_warm_up_compiles_everything_a_flight_calls():
     out = subprocess.run([sys.executable, "-c", WARM_PROGRAM], capture_output=True, text=True, timeout=240,
                          check=True)
     seen = json.loads(out.stdout)
-    assert seen["warm"]["vehicle_sitl.physics.run_steps"] and seen["warm"]["ground_station.formation.kernels.layer_tick"]
+    assert seen["warm"]["vehicle_sitl.dynamics.physics.run_steps"] and seen["warm"]["ground_station.formation.kernels.layer_tick"]
     assert seen["flown"] == seen["warm"]

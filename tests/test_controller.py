@@ -15,8 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import vehicle_sitl.vehicle as vehicle_mod
-from vehicle_sitl.controller import DEFAULT_GAINS, AxisGains, Gains, Setpoint, control
-from vehicle_sitl.model import ArDroneParams, State, hover_state
+from vehicle_sitl.control.controller import DEFAULT_GAINS, AxisGains, Gains, Setpoint, control
+from vehicle_sitl.dynamics.model import ArDroneParams, State, hover_state
 from vehicle_sitl.vehicle import SimVehicle
 
 P = ArDroneParams()

@@ -1,4 +1,4 @@
-"""The vehicle's disturbance observer (vehicle_sitl.disturbance): it measures drag and wind, and
+"""The vehicle's disturbance observer (vehicle_sitl.dynamics.disturbance): it measures drag and wind, and
 the controller with it holds position where the paper's saturated loops are blown away."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vehicle_sitl.controller import DEFAULT_GAINS, Setpoint
-from vehicle_sitl.model import ArDroneParams, Wind, hover_state, with_drag
+from vehicle_sitl.control.controller import DEFAULT_GAINS, Setpoint
+from vehicle_sitl.dynamics.model import ArDroneParams, Wind, hover_state, with_drag
 from vehicle_sitl.vehicle import SimVehicle
 
 DRAG = 0.17

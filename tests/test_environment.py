@@ -12,8 +12,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ground_station.environment import (SeparationError, check_mission, check_separation, min_separation,
-                                        move_clearance, move_violation)
+from ground_station.environment import (
+    SeparationError,
+    check_mission,
+    check_separation,
+    min_separation,
+    move_clearance,
+    move_violation,
+)
 from ground_station.formation import kinematics as kin
 from ground_station.planner.mission import load_mission, shipped_missions
 

@@ -1,4 +1,4 @@
-"""The position estimator (vehicle_sitl.estimator) and the vehicles that fly on it.
+"""The position estimator (vehicle_sitl.control.estimator) and the vehicles that fly on it.
 
 The filter is first run on a known motion (a 1 m/s circle climbing and sinking), its
 accelerometer and fixes drawn by the presets' sensors, with no vehicle in the loop: how much of
@@ -16,17 +16,17 @@ import math
 import numpy as np
 import pytest
 
-from ground_station import sim_cli
-from ground_station.sim import SimFleet
-from ground_station.sim_config import SimConfig
-from vehicle_sitl.commander import Commander, Home
-from vehicle_sitl.controller import Setpoint
-from vehicle_sitl.estimator import PositionEstimator
-from vehicle_sitl.model import ModelError, State
-from vehicle_sitl.params import Params
+from ground_station.cli import sim as sim_cli
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import SimFleet
+from vehicle_sitl.autopilot.commander import Commander, Home
+from vehicle_sitl.autopilot.params import Params
+from vehicle_sitl.control.controller import Setpoint
+from vehicle_sitl.control.estimator import PositionEstimator
+from vehicle_sitl.control.sensors import PRESETS, SensorPreset, Sensors, specific_force
+from vehicle_sitl.dynamics.model import ModelError, State
+from vehicle_sitl.dynamics.physics import G
 from vehicle_sitl.runner import VehicleConfig
-from vehicle_sitl.physics import G
-from vehicle_sitl.sensors import PRESETS, SensorPreset, Sensors, specific_force
 from vehicle_sitl.vehicle import SimVehicle
 
 HZ = 200.0

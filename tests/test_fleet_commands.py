@@ -14,10 +14,10 @@ import sys
 import time
 
 import pytest
-
-from bridge.px4 import Mode
-from sitl_fleet import MavClient, free_udp_port, mav, streaming_client
 from test_fly import SPEED, _wait_phase, fly_cmd, free_tcp_port
+
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import MavClient, free_udp_port, mav, streaming_client
 
 ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 

@@ -1,4 +1,4 @@
-"""The ground station's view of its vehicles (ground_station.fleet_view), fed over a real zenoh
+"""The ground station's view of its vehicles (ground_station.fleets.mavlink.view), fed over a real zenoh
 session: the clock of a vehicle that fell behind is re-seeded, the link's delay is added to the
 clock and to the prediction."""
 
@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from bridge import telemetry as tm
-from ground_station.fleet_view import MAX_DELAY_S, MAX_EXTRAPOLATION_S, FleetView
-from zenoh_helpers import open_router
+from bridge.zenoh import telemetry as tm
+from ground_station.fleets.mavlink.view import MAX_DELAY_S, MAX_EXTRAPOLATION_S, FleetView
+from vehicle_sitl.testing.zenoh_helpers import open_router
 
 K = 5.0                  # speed factor
 PERIOD = 0.02            # vehicle s between states (50 Hz)

@@ -1,4 +1,4 @@
-"""The flight sequence's logic (ground_station.flight) flown on the in-process fleet: phases,
+"""The flight sequence's logic (ground_station.flight.sequence) flown on the in-process fleet: phases,
 the tick grid, a lost vehicle, a stop request, a stalled ground station. No network, seconds."""
 
 from __future__ import annotations
@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ground_station.assignment import AssignedFleet
-from ground_station.observer import FlightObserver
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import SimFleet, build_simulation, run_simulation
+from ground_station.flight.assignment import AssignedFleet
+from ground_station.flight.observer import FlightObserver
 from ground_station.planner.mission import load_mission
-from ground_station.sim import SimFleet, build_simulation, run_simulation
-from ground_station.sim_config import SimConfig
 
 PHASES = ["connect", "health", "arm", "takeoff", "assemble", "mission", "return", "land", "landed"]
 

@@ -10,15 +10,15 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+from foxglove_client import message_class
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from bridge import telemetry as tm
-from bridge.frames import enu_to_ned, ned_to_geodetic
-from bridge.px4 import SITL_HOME
-from foxglove_client import message_class
-from ground_station.flight_mcap import SCENE_RATE_HZ
-from ground_station.sim_cli import main as sim_main
+from bridge.mavlink.frames import enu_to_ned, ned_to_geodetic
+from bridge.mavlink.px4 import SITL_HOME
+from bridge.zenoh import telemetry as tm
+from ground_station.cli.sim import main as sim_main
+from ground_station.outputs.flight_mcap import SCENE_RATE_HZ
 
 DURATION_S = 20.0
 
@@ -116,7 +116,8 @@ def test_no_mcap_leaves_it_out_and_changes_nothing_else(run, tmp_path):
 
 def test_mlcs_plot_draws_the_figures_from_an_mcap_file(run, tmp_path):
     folder, _, _ = run
-    from ground_station.plot_cli import main as plot_main, series_from_mcap
+    from ground_station.cli.plot import main as plot_main
+    from ground_station.cli.plot import series_from_mcap
     mcap_series = series_from_mcap(folder / "flight.mcap")
     series = np.load(folder / "timeseries.npz")
     np.testing.assert_allclose(mcap_series.t, series["t"])
@@ -181,8 +182,8 @@ def test_mlcs_plot_draws_the_scene_at_a_mission_time(run, tmp_path):
     """`mlcs plot FILE --scene T`: the recording's /scene at mission time T (nearest of 10 Hz)
     with the /errors up to it, as a PNG; a recording without a formation scene is refused."""
     folder, _, _ = run
-    from ground_station.plot_cli import main as plot_main
-    from ground_station.scene_figure import _at
+    from ground_station.cli.plot import main as plot_main
+    from ground_station.outputs.scene_figure import _at
     entity, path, errors, t = _at(folder / "flight.mcap", 12.0)
     assert abs(t - 12.0) <= 0.05 and len(entity.spheres) == 3 and len(path.lines[0].points) == 400
     assert errors[-1]["t"] <= t + 1e-6 and len(errors) == pytest.approx(50 * t, abs=3)
@@ -206,8 +207,8 @@ def test_heard_samples_are_logged_at_the_flight_time_they_were_heard_at(tmp_path
     heard and written at the next drain at the flight time of that instant (the fleet's clock
     read once, the wall time since scaled by the speed factor), never before the one before it;
     a sample of a schema not ours is left out."""
-    from ground_station import flight_mcap
-    from ground_station.flight_mcap import FlightMcap
+    from ground_station.outputs import flight_mcap
+    from ground_station.outputs.flight_mcap import FlightMcap
     from ground_station.planner.mission import load_mission
     wall = [100.0]
     monkeypatch.setattr(flight_mcap.time, "monotonic", lambda: wall[0])
@@ -241,8 +242,8 @@ def test_truth_is_logged_at_the_flight_time_it_was_due_at(tmp_path, monkeypatch)
     once is written at the flight time its `wall` says it was due at (the speed factor scaling the
     wall time before the drain), never after the drain (a clock ahead) nor before the key's last
     sample; a payload without `wall` falls back to the time it was heard at."""
-    from ground_station import flight_mcap
-    from ground_station.flight_mcap import FlightMcap
+    from ground_station.outputs import flight_mcap
+    from ground_station.outputs.flight_mcap import FlightMcap
     from ground_station.planner.mission import load_mission
     clock = [5000.0]
     monkeypatch.setattr(flight_mcap.time, "monotonic", lambda: 100.0)      # every sample heard now

@@ -1,5 +1,5 @@
 """The formation as the robots that fly it make it (formation.flown) and what a report makes of
-slots not flown (ground_station.coverage, report.build_report): after a loss no robot is ever
+slots not flown (ground_station.outputs.coverage, report.build_report): after a loss no robot is ever
 judged on its desired position, and the errors before and after the loss are kept apart."""
 
 from __future__ import annotations
@@ -10,15 +10,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from ground_station.figures import _mark_loss
+from ground_station.flight.observer import MissionTick
+from ground_station.flight.series import FormationSeries
 from ground_station.formation.controller import measure
 from ground_station.formation.flown import defined_variables, flown_formation
 from ground_station.formation.kinematics import rotation_matrix
 from ground_station.formation.layer import FormationLayer
-from ground_station.observer import MissionTick
+from ground_station.outputs.figures import _mark_loss
+from ground_station.outputs.report import build_report, render_markdown
 from ground_station.planner.mission import load_mission
-from ground_station.report import build_report, render_markdown
-from ground_station.run_log import FormationSeries
 
 SHIFT = np.array([0.01, 0.0, 0.0])           # every flown robot 10 mm east of its place
 

@@ -20,18 +20,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove_client import FoxgloveClient, Watcher
 from mcap.reader import make_reader
 from pymavlink import mavutil
-from scipy.spatial.transform import Rotation
 from pymavlink.dialects.v20 import common as mav
+from scipy.spatial.transform import Rotation
 
-from bridge.frames import FleetFrame
-from bridge.px4 import Mode
-from foxglove_client import FoxgloveClient, Watcher
-from ground_station import foxglove_layout
-from ground_station.run_log import read_timeseries
-from sitl_fleet import MavClient, die_with_tests
-from zenoh_helpers import ROOT
+from bridge.mavlink.frames import FleetFrame
+from bridge.mavlink.px4 import Mode
+from ground_station.outputs import foxglove_layout
+from ground_station.outputs.run_log import read_timeseries
+from vehicle_sitl.testing.sitl_fleet import MavClient, die_with_tests
+from vehicle_sitl.testing.zenoh_helpers import ROOT
 
 SPEED = 5.0
 # The end-to-end flight also carries a monitor, a viewer and two Foxglove clients: at x5 a slower
@@ -47,7 +47,7 @@ def free_tcp_port() -> int:
 
 def fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str, urls: list[str] | None = None) -> list[str]:
     urls = urls or [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(3)]
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(fleet.speed_factor),
+    cmd = [sys.executable, "-m", "ground_station.cli.fly", mission, "--speed-factor", str(fleet.speed_factor),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}"]
     for u in urls:
         cmd += ["--vehicle", u]
@@ -124,13 +124,13 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     vehicles' ground truth (what the ground station saw reported beside), a separate zenoh
     subscriber process sees every vehicle's state and truth and the formation error."""
     monitor = subprocess.Popen(
-        [sys.executable, "-m", "ground_station.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3_e2e.zenoh_port}",
+        [sys.executable, "-m", "ground_station.cli.monitor", "--json", "--connect", f"tcp/127.0.0.1:{fleet3_e2e.zenoh_port}",
          "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=_observer)
     keys: set[str] = set()
     reader = threading.Thread(target=_keys_of_json_lines, args=(monitor.stdout, keys), daemon=True)
     reader.start()                      # read as it comes: a full pipe would make the monitor drop lines
     view_port, live_port = free_tcp_port(), free_tcp_port()
-    view = subprocess.Popen([sys.executable, "-m", "ground_station.view_cli", "--connect",
+    view = subprocess.Popen([sys.executable, "-m", "ground_station.cli.view", "--connect",
                              f"tcp/127.0.0.1:{fleet3_e2e.zenoh_port}", "--foxglove", f"127.0.0.1:{view_port}",
                              "--mission", "circle-yaw", "--duration", "150"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=_observer)

@@ -15,9 +15,9 @@ import time
 
 import pytest
 from pymavlink import mavutil
-
-from sitl_fleet import MavClient, die_with_tests, free_udp_port, gcs_messages
 from test_fly import SPEED, _wait_phase, fleet3, fly_cmd  # noqa: F401
+
+from vehicle_sitl.testing.sitl_fleet import MavClient, die_with_tests, free_udp_port, gcs_messages
 
 mav = mavutil.mavlink
 PREFLIGHT_DISARM_S = 10.0      # COM_DISARM_PRFLT: an armed vehicle that never takes off is disarmed

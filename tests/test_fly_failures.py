@@ -18,11 +18,11 @@ import subprocess
 import sys
 
 import pytest
-
-from bridge.px4 import Mode
-from sitl_fleet import die_with_tests, free_tcp_port, gcs_messages, offboard_received
 from test_fly import SPEED, _children, _wait_phase, fly_cmd, gcs_states, gcs_states_when, run_folder
 from test_lossy_radio import assert_received_rate
+
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import die_with_tests, free_tcp_port, gcs_messages, offboard_received
 
 SAFETY_RADIUS_M = 0.5          # min_separation_m of the shipped missions' check: vehicles never closer
 # The lossy flight at x2: at x5 on two cores the ground station's threads and three vehicles leave

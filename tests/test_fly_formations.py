@@ -15,14 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
+from test_fly import _children, free_tcp_port, quick_mission, run_folder
 
 from ground_station.formation.batch import inverse_many
+from ground_station.outputs.run_log import read_timeseries
 from ground_station.planner.mission import load_mission
-from ground_station.run_log import read_timeseries
-from sitl_fleet import MavClient
-from test_fly import _children, free_tcp_port, quick_mission, run_folder
-from zenoh_helpers import ROOT
-
+from vehicle_sitl.testing.sitl_fleet import MavClient
+from vehicle_sitl.testing.zenoh_helpers import ROOT
 
 GOAL_M = 0.010
 ANGLES = ("phi_F", "theta_F", "psi_F", "beta_F")
@@ -42,7 +41,7 @@ def _fly(fleet, tmp_path: Path, mission: str, *extra: str, timeout: float) -> su
 
 
 def _fly_cmd(fleet, tmp_path: Path, mission: str, *extra: str) -> list[str]:
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(fleet.speed_factor),
+    cmd = [sys.executable, "-m", "ground_station.cli.fly", mission, "--speed-factor", str(fleet.speed_factor),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", "--no-mcap"]
     for i in range(fleet.count):
         cmd += ["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"]
@@ -105,7 +104,7 @@ def test_tetrahedron_flies_over_mavlink_within_10_mm(fleet_factory, tmp_path):
 
 
 def test_more_vehicles_than_the_mission_names_are_refused(tmp_path):
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", "circle-yaw", "--runs", str(tmp_path / "runs")]
+    cmd = [sys.executable, "-m", "ground_station.cli.fly", "circle-yaw", "--runs", str(tmp_path / "runs")]
     for _ in range(4):
         cmd += ["--vehicle", f"udpin://127.0.0.1:{free_tcp_port()}"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)

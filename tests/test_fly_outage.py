@@ -16,9 +16,9 @@ import sys
 import time
 
 import pytest
-
-from sitl_fleet import die_with_tests, free_udp_port
 from test_fly import SPEED, _wait_phase, fleet3, fly_cmd, gcs_states, run_folder  # noqa: F401
+
+from vehicle_sitl.testing.sitl_fleet import die_with_tests, free_udp_port
 
 
 @pytest.fixture

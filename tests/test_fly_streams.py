@@ -1,4 +1,4 @@
-"""The streams mlcs fly asks each vehicle for (ground_station.mavlink_fleet.SLOW_STREAMS_HZ),
+"""The streams mlcs fly asks each vehicle for (ground_station.fleets.mavlink.fleet.SLOW_STREAMS_HZ),
 against a real `mlcs sitl` vehicle: what the formation reads keeps coming at its rate, the
 slowed streams come at theirs, and what nothing reads is stopped (each frame read costs the
 ground station CPU)."""
@@ -10,9 +10,9 @@ import threading
 
 import pytest
 
-from ground_station.mavlink_fleet import SLOW_STREAMS_HZ, MavlinkFleet
-from sitl_fleet import mav
-from zenoh_helpers import open_router
+from ground_station.fleets.mavlink.fleet import SLOW_STREAMS_HZ, MavlinkFleet
+from vehicle_sitl.testing.sitl_fleet import mav
+from vehicle_sitl.testing.zenoh_helpers import open_router
 
 WINDOW_S = 3.0             # of vehicle time: rates are the vehicle's, however slow the host
 SETTLE_S = 0.5             # of vehicle time after connect: a stream stopped in flight, its last frame

@@ -10,15 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
 from ground_station.formation import batch
 from ground_station.formation import kinematics as kin
 from ground_station.formation.controller import Gains, control
 from ground_station.formation.layer import FormationLayer
+from ground_station.outputs.report import error_metrics
 from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.trajectory import variables
-from ground_station.report import error_metrics
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 ANGLES = (3, 4, 5)
 

@@ -9,14 +9,14 @@ import json
 
 import numpy as np
 import pytest
+from foxglove_client import Watcher
 from mcap.reader import make_reader
 
-from foxglove_client import Watcher
-from ground_station import foxglove_layout
-from ground_station.foxglove_view import parse_address
-from ground_station.sim_cli import main as sim_main
-from sitl_fleet import free_tcp_port
-from zenoh_helpers import ROOT, mlcs, open_router
+from ground_station.cli.sim import main as sim_main
+from ground_station.outputs import foxglove_layout
+from ground_station.outputs.foxglove_view import parse_address
+from vehicle_sitl.testing.sitl_fleet import free_tcp_port
+from vehicle_sitl.testing.zenoh_helpers import ROOT, mlcs, open_router
 
 
 @pytest.fixture
@@ -28,7 +28,7 @@ def zenoh_router():
 
 def test_the_shipped_layout_is_the_generated_one():
     """docs/foxglove-layout.json is what foxglove_layout builds (regenerate: python -m
-    ground_station.foxglove_layout docs/foxglove-layout.json); its panels name our topics."""
+    ground_station.outputs.foxglove_layout docs/foxglove-layout.json); its panels name our topics."""
     shipped = (ROOT / "docs" / "foxglove-layout.json").read_text(encoding="utf-8")
     assert shipped == foxglove_layout.layout_json()
     doc = json.loads(shipped)
@@ -128,7 +128,8 @@ def test_a_replayed_sim_flight_is_seen_live(zenoh_router, tmp_path):
 def test_live_only_without_a_file(tmp_path):
     """`mlcs fly --no-mcap --foxglove`: FlightMcap with no path serves the channels and writes nothing."""
     from foxglove_client import FoxgloveClient
-    from ground_station.flight_mcap import FlightMcap
+
+    from ground_station.outputs.flight_mcap import FlightMcap
     from ground_station.planner.mission import load_mission
     rec = FlightMcap(None, load_mission("line-pitch"), own_messages=False, live=("127.0.0.1", 0))
     try:

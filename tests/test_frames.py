@@ -1,4 +1,4 @@
-"""ENU <-> NED conversions and the fleet frame (bridge.frames): every pair round-trips, has the
+"""ENU <-> NED conversions and the fleet frame (bridge.mavlink.frames): every pair round-trips, has the
 right signs, and vehicles with different homes share one fleet frame."""
 
 from __future__ import annotations
@@ -9,9 +9,23 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bridge.frames import (FleetFrame, attitude_enu_to_ned, attitude_ned_to_enu, axes_enu_to_ned, axes_ned_to_enu,
-                           body_rates_flu_to_frd, body_to_local_ned, enu_to_ned, euler_to_quaternion, ned_to_enu,
-                           ned_to_geodetic, yaw_enu_to_ned, yaw_ned_to_enu, yaw_rate_enu_to_ned, yaw_rate_ned_to_enu)
+from bridge.mavlink.frames import (
+    FleetFrame,
+    attitude_enu_to_ned,
+    attitude_ned_to_enu,
+    axes_enu_to_ned,
+    axes_ned_to_enu,
+    body_rates_flu_to_frd,
+    body_to_local_ned,
+    enu_to_ned,
+    euler_to_quaternion,
+    ned_to_enu,
+    ned_to_geodetic,
+    yaw_enu_to_ned,
+    yaw_ned_to_enu,
+    yaw_rate_enu_to_ned,
+    yaw_rate_ned_to_enu,
+)
 
 HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home
 finite = st.floats(-1e3, 1e3, allow_nan=False)

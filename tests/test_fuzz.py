@@ -17,9 +17,9 @@ import time
 
 import pytest
 
-from bridge.px4 import Mode
-from sitl_fleet import HOST, mav, streaming_client
-from sitl_wire import SETTLE_WALL_S, SETTLED
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import HOST, mav, streaming_client
+from vehicle_sitl.testing.sitl_wire import SETTLE_WALL_S, SETTLED
 
 SEED = 20240611
 DATAGRAMS = 3000

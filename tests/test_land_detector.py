@@ -1,4 +1,4 @@
-"""The land detector (vehicle_sitl.land_detector): PX4's three stages, then a sensed vehicle's
+"""The land detector (vehicle_sitl.control.land_detector): PX4's three stages, then a sensed vehicle's
 touchdown as its autopilot decides it (never the physics' contact flag), in the commander and
 in the in-process fleet."""
 
@@ -8,14 +8,14 @@ import math
 
 import pytest
 
-from ground_station.sim import SimFleet
-from ground_station.sim_config import SimConfig
-from bridge.px4 import Mode
-from vehicle_sitl.commander import Commander, Home
-from vehicle_sitl.controller import Setpoint
-from vehicle_sitl.land_detector import TRIG_TIME_S, LandDetector, LandInputs
-from vehicle_sitl.params import Params
-from vehicle_sitl.sensors import PRESETS
+from bridge.mavlink.px4 import Mode
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import SimFleet
+from vehicle_sitl.autopilot.commander import Commander, Home
+from vehicle_sitl.autopilot.params import Params
+from vehicle_sitl.control.controller import Setpoint
+from vehicle_sitl.control.land_detector import TRIG_TIME_S, LandDetector, LandInputs
+from vehicle_sitl.control.sensors import PRESETS
 from vehicle_sitl.vehicle import SimVehicle
 
 ON_GROUND = LandInputs(armed=True, thrust=0.0, velocity=(0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), descent_asked=True)

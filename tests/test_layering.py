@@ -62,10 +62,75 @@ def test_lower_layers_never_import_higher_ones(low, high):
     assert not {m: d for m, d in bad.items() if d}
 
 
+# Inside each package, the rooms (sub-packages and top-level modules) a room may import besides
+# itself: what is not listed is forbidden. A new room must be added here, with its rule.
+ROOMS: dict[str, set[str]] = {
+    "bridge.mavlink": set(),                                     # MAVLink itself: dialect, frames, PX4, signing
+    "bridge.link": {"bridge.mavlink"},                           # one vehicle's link, built on it
+    "bridge.zenoh": {"bridge.stop_signal"},                      # the zenoh contract and router
+    "bridge.link_impairment": set(),
+    "bridge.stop_signal": set(),
+    "bridge.relay": {"bridge.mavlink", "bridge.link_impairment", "bridge.stop_signal"},
+    "bridge.mav2zenoh": {"bridge.mavlink", "bridge.link", "bridge.zenoh"},
+    "bridge.bridge_cli": {"bridge.mavlink", "bridge.link", "bridge.zenoh", "bridge.mav2zenoh"},
+    "ground_station.formation": set(),                           # the paper's kinematics and control law
+    "ground_station.environment": {"ground_station.formation"},
+    "ground_station.planner": {"ground_station.formation", "ground_station.environment"},
+    "ground_station.flight": {"ground_station.formation", "ground_station.environment", "ground_station.planner"},
+    "ground_station.outputs": {"ground_station.formation", "ground_station.planner", "ground_station.flight"},
+    "ground_station.fleets": {"ground_station.formation", "ground_station.environment", "ground_station.planner",
+                              "ground_station.flight", "ground_station.outputs"},
+    "ground_station.cli": {"ground_station.formation", "ground_station.environment", "ground_station.planner",
+                           "ground_station.flight", "ground_station.outputs", "ground_station.fleets"},
+    "vehicle_sitl.dynamics": set(),                              # the airframe and its air
+    "vehicle_sitl.control": {"vehicle_sitl.dynamics"},           # sensing, estimation, control
+    "vehicle_sitl.vehicle": {"vehicle_sitl.dynamics", "vehicle_sitl.control"},
+    "vehicle_sitl.autopilot": {"vehicle_sitl.dynamics", "vehicle_sitl.control", "vehicle_sitl.vehicle"},
+    "vehicle_sitl.mavlink": {"vehicle_sitl.dynamics", "vehicle_sitl.control", "vehicle_sitl.autopilot"},
+    "vehicle_sitl.clock": set(),
+    "vehicle_sitl.truth": {"vehicle_sitl.dynamics"},
+    "vehicle_sitl.runner": {"vehicle_sitl.dynamics", "vehicle_sitl.control", "vehicle_sitl.vehicle",
+                            "vehicle_sitl.autopilot", "vehicle_sitl.mavlink", "vehicle_sitl.clock", "vehicle_sitl.truth"},
+    "vehicle_sitl.cli": {"vehicle_sitl.dynamics", "vehicle_sitl.control", "vehicle_sitl.vehicle",
+                         "vehicle_sitl.autopilot", "vehicle_sitl.runner"},
+    "vehicle_sitl.__main__": {"vehicle_sitl.cli"},
+    "vehicle_sitl.px4": {"vehicle_sitl.control", "vehicle_sitl.cli"},   # real PX4 SIH as a peer
+    "vehicle_sitl.testing": {"vehicle_sitl.px4"},                # the SITL test fleet: tests and benchmarks only
+}
+
+
+def _room(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def test_every_room_has_a_rule():
+    assert sorted({_room(m) for m in GRAPH if "." in m} - set(ROOMS)) == []
+
+
+def test_rooms_import_only_the_rooms_below_them():
+    bad = {m: sorted(d for d in deps if _room(d) != _room(m) and _room(d).split(".")[0] == m.split(".")[0]
+                     and "." in d and _room(d) not in ROOMS[_room(m)])
+           for m, deps in GRAPH.items() if "." in m}
+    assert {m: d for m, d in bad.items() if d} == {}
+
+
+def test_no_package_folder_holds_more_than_twelve_modules():
+    crowded = {str(d.relative_to(ROOT)): n for pkg in PACKAGES for d in [ROOT / pkg, *(ROOT / pkg).rglob("*/")]
+               if d.is_dir() and (d / "__init__.py").exists()
+               and (n := len([f for f in d.glob("*.py") if f.name not in ("__init__.py", "__main__.py")])) > 12}
+    assert crowded == {}
+
+
+def test_the_test_fleet_is_imported_by_tests_and_benchmarks_only():
+    users = sorted(m for m, deps in GRAPH.items()
+                   if not m.startswith("vehicle_sitl.testing") and any(d.startswith("vehicle_sitl.testing") for d in deps))
+    assert users == []
+
+
 def test_only_the_in_process_fleet_imports_the_vehicle_simulation():
     users = sorted(m for m, deps in GRAPH.items()
                    if m.startswith("ground_station") and any(d.startswith("vehicle_sitl") for d in deps))
-    assert users == ["ground_station.sim", "ground_station.sim_config"]     # the fleet and what it simulates
+    assert users == ["ground_station.fleets.sim.config", "ground_station.fleets.sim.fleet"]
 
 
 def test_no_import_cycles():
@@ -101,8 +166,8 @@ def test_no_import_cycles():
 
 def test_the_graph_is_real():
     """The checks above would pass on an empty graph: make sure imports were found."""
-    assert "bridge.frames" in GRAPH["vehicle_sitl.streams"]
-    assert "ground_station.flight" in GRAPH["ground_station.sim"]
+    assert "bridge.mavlink.frames" in GRAPH["vehicle_sitl.mavlink.streams"]
+    assert "ground_station.flight.sequence" in GRAPH["ground_station.fleets.sim.fleet"]
     assert "ground_station.formation.batch" in GRAPH["ground_station.environment"]
 
 

@@ -1,4 +1,4 @@
-"""bridge.link against real SITL vehicle processes (test_link_scripted: against a scripted fake).
+"""bridge.link.vehicle_link against real SITL vehicle processes (test_link_scripted: against a scripted fake).
 
 Vehicles run K times faster than real time; the link's own timeouts and heartbeats are in wall
 time, as they would be against a real PX4.
@@ -14,12 +14,12 @@ import time
 
 import pytest
 
-from bridge.link import VehicleLink
-from bridge.link_errors import CommandError, LinkError, command_name
-from bridge.mavlink_url import parse_url
-from bridge.offboard import NedSetpoint
-from bridge.px4 import Mode, message_interval_us
-from sitl_fleet import mav
+from bridge.link.errors import CommandError, LinkError, command_name
+from bridge.link.offboard import NedSetpoint
+from bridge.link.vehicle_link import VehicleLink
+from bridge.mavlink.px4 import Mode, message_interval_us
+from bridge.mavlink.url import parse_url
+from vehicle_sitl.testing.sitl_fleet import mav
 
 K = 4                                  # simulation speed factor
 NAN = float("nan")

@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ground_station.observer import FlightObserver
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import build_simulation, run_simulation
+from ground_station.flight.observer import FlightObserver
 from ground_station.planner.mission import LinkLossPolicy, load_mission
-from ground_station.sim import build_simulation, run_simulation
-from ground_station.sim_config import SimConfig
 
 LOST_AT = 40.0         # flight time; circle-yaw's mission starts at 22.5 s
 

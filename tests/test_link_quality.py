@@ -10,15 +10,14 @@ import random
 import time
 
 import pytest
-
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
-from bridge import telemetry as tm
-from bridge.link import VehicleLink
+from bridge.link.vehicle_link import VehicleLink
 from bridge.mav2zenoh import TelemetryBridge
-from bridge.sequence_loss import SequenceLoss
-from zenoh_helpers import Collector, open_router
+from bridge.mavlink.sequence_loss import SequenceLoss
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.zenoh_helpers import Collector, open_router
 
 
 def _numbered(seq: int, sysid: int = 1, compid: int = 1):

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from bridge.link import VehicleLink
-from sitl_fleet import free_udp_port, mav
+from bridge.link.vehicle_link import VehicleLink
+from vehicle_sitl.testing.sitl_fleet import free_udp_port, mav
 
 HOST = "127.0.0.1"
 HOLD_S = 0.3      # how long a listener holds the reader up in the arrival tests
@@ -36,7 +36,7 @@ def _plain_vehicle(port: int) -> tuple[socket.socket, mav.MAVLink, threading.Eve
 
 
 def _needs_kernel_stamps() -> None:
-    from bridge.mavlink_connection import _kernel_stamps
+    from bridge.link.connection import _kernel_stamps
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         if not _kernel_stamps(s):
             pytest.skip("this platform gives no kernel arrival stamps (the read's time is used)")
@@ -88,8 +88,9 @@ def test_frames_are_checked_with_the_compiled_crc_and_it_agrees_with_mavlinks():
     against that loop's."""
     import random
 
-    from bridge.mavlink2 import mavlink
     from pymavlink.dialects.v20 import common
+
+    from bridge.mavlink.dialect import mavlink
 
     assert mavlink.x25crc is mavlink._x25crc_fast and common.x25crc is common._x25crc_fast
     rng = random.Random(11)
@@ -175,9 +176,9 @@ def test_a_datagram_of_one_frame_is_decoded_as_parse_buffer_decodes_it():
     """What PX4 sends, one frame per datagram, skips parse_buffer's framing (mavlink_connection.
     _whole_frame): the same message, the same BAD_DATA for a bad CRC or signature, the same
     parser counters and signing state; anything else goes to parse_buffer."""
-    from bridge import signature_check
-    from bridge.mavlink2 import mavlink as mav      # the dialect the links parse with
-    from bridge.mavlink_connection import _whole_frame
+    from bridge.link.connection import _whole_frame
+    from bridge.mavlink import signature_check
+    from bridge.mavlink.dialect import mavlink as mav  # the dialect the links parse with
 
     key = bytes(range(32))
 
@@ -232,7 +233,8 @@ def test_a_read_times_out_in_the_kernel_rounded_up_to_whole_steps_never_zero():
     READ_TIMEOUT_STEP_S, at least one step (0 would block for ever) and at most READER_POLL_S."""
     import struct
     import sys
-    from bridge.mavlink_connection import READ_TIMEOUT_STEP_S, READER_POLL_S, SEND_TIMEOUT_S, _read_timeout
+
+    from bridge.link.connection import READ_TIMEOUT_STEP_S, READER_POLL_S, SEND_TIMEOUT_S, _read_timeout
     if sys.platform != "linux":
         pytest.skip("SO_RCVTIMEO is used on Linux only (elsewhere Python's own timeout)")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -260,7 +262,7 @@ def test_a_silent_vehicle_still_gets_our_heartbeat_and_timesync_requests_and_the
     """The reader's timers run between the kernel's timeouts when no frame comes: our 1 Hz
     heartbeat and the 4 Hz TIMESYNC requests keep reaching a vehicle that went quiet, and
     closing the link ends the reader within a poll."""
-    from bridge.mavlink_connection import READER_POLL_S
+    from bridge.link.connection import READER_POLL_S
     port = free_udp_port()
     vehicle, _enc, stop = _plain_vehicle(port)
     link = VehicleLink(f"udpin://{HOST}:{port}")

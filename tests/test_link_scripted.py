@@ -1,4 +1,4 @@
-"""bridge.link against a scripted fake autopilot (tests/sitl_fleet.FakeAutopilot), for what a
+"""bridge.link.vehicle_link against a scripted fake autopilot (tests/sitl_fleet.FakeAutopilot), for what a
 real vehicle will not do on demand: heartbeats of other systems on the link, commands never
 ACKed or answered IN_PROGRESS, ACKs for somebody else, no vehicle at all."""
 
@@ -8,13 +8,13 @@ import re
 import time
 
 import pytest
-
-from bridge.link import VehicleLink
-from bridge.link_errors import CommandError, LinkError
-from bridge.offboard import NedSetpoint
-from bridge.px4 import Mode
-from sitl_fleet import FakeAutopilot, free_udp_port, mav
 from test_link import HOST, NAN, until
+
+from bridge.link.errors import CommandError, LinkError
+from bridge.link.offboard import NedSetpoint
+from bridge.link.vehicle_link import VehicleLink
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import FakeAutopilot, free_udp_port, mav
 
 
 @pytest.mark.sitl

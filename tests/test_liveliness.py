@@ -13,13 +13,13 @@ from collections.abc import Callable
 import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
+from test_mav2zenoh import fake, heartbeat
 
 from bridge import bridge_cli
-from bridge import telemetry as tm
+from bridge.link.round_trip import RoundTrip
 from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBridge
-from bridge.round_trip import RoundTrip
-from test_mav2zenoh import fake, heartbeat
-from zenoh_helpers import Collector
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.zenoh_helpers import Collector
 
 STATE_HZ = 50.0
 WATCHDOG_S = 0.1        # the bridge checks at 10 Hz

@@ -11,9 +11,9 @@ import json
 import subprocess
 
 import pytest
-
-from sitl_fleet import free_tcp_port, offboard_received
 from test_fly import fly_cmd, gcs_states_when, quick_mission, run_folder
+
+from vehicle_sitl.testing.sitl_fleet import free_tcp_port, offboard_received
 
 LOSS = 0.2
 LOSSY = ["--link-loss", str(LOSS), "--link-delay", "100", "--link-jitter", "20"]

@@ -12,11 +12,11 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
-from bridge import telemetry as tm
-from bridge.frames import FleetFrame, ned_to_geodetic
-from bridge.link import VehicleLink
+from bridge.link.vehicle_link import VehicleLink
 from bridge.mav2zenoh import TelemetryBridge
-from zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
+from bridge.mavlink.frames import FleetFrame, ned_to_geodetic
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
 
 
 def fake(msg, sysid: int = 1, compid: int = 1):

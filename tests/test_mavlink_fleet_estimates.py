@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from ground_station import mavlink_fleet
-from ground_station.mavlink_fleet import MavlinkFleet
-from zenoh_helpers import open_router
+from ground_station.fleets.mavlink import fleet as mavlink_fleet
+from ground_station.fleets.mavlink.fleet import MavlinkFleet
+from vehicle_sitl.testing.zenoh_helpers import open_router
 
 
 def _until(cond, wall_s: float) -> bool:

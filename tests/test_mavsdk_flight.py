@@ -22,8 +22,8 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import Attitude, AttitudeRate, PositionNedYaw, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
-from bridge.px4 import Mode
-from sitl_fleet import MavClient
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import MavClient
 
 SPEED = 2.0          # simulation runs 2x faster than the wall clock
 COUNT = 3

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mav
 
-from vehicle_sitl.mission_transfer import RETRY_S, TIMEOUT_S, MissionTransfer, Plans
+from vehicle_sitl.autopilot.mission_transfer import RETRY_S, TIMEOUT_S, MissionTransfer, Plans
 
 REL = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 GCS, OTHER = (245, 190), (246, 190)

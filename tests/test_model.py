@@ -1,6 +1,6 @@
 """ArDrone model (docs/design.md §6): hover equilibrium, integrator, motors, firmware loops, ground, wind.
 
-Everything here runs the real pure functions of vehicle_sitl.model / vehicle_sitl.vehicle; the
+Everything here runs the real pure functions of vehicle_sitl.dynamics.model / vehicle_sitl.vehicle; the
 expected values are derived from the physical constants (or an independent reference
 integrator), never copied from a previous run.
 """
@@ -8,7 +8,6 @@ integrator), never copied from a previous run.
 from __future__ import annotations
 
 import dataclasses
-
 import math
 
 import numpy as np
@@ -17,11 +16,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from vehicle_sitl.controller import DEFAULT_GAINS, AxisGains, Gains, Setpoint
-from vehicle_sitl.model import (
-    G,
+from vehicle_sitl.control.controller import DEFAULT_GAINS, AxisGains, Gains, Setpoint
+from vehicle_sitl.dynamics.model import (
     ArDroneParams,
     Firmware,
+    G,
     ModelError,
     State,
     Wind,

@@ -1,4 +1,4 @@
-"""`mlcs monitor` (ground_station.monitor) in its own process, watching three SITL vehicles that
+"""`mlcs monitor` (ground_station.cli.monitor) in its own process, watching three SITL vehicles that
 `mlcs bridge` publishes on a real zenoh router: JSON lines, a stdout nobody reads, the table."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import time
 
 import msgspec
 
-from bridge import telemetry as tm
-from zenoh_helpers import py
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.zenoh_helpers import py
 
 
 def test_monitor_json_from_another_process(flight):
     _, ep = flight
-    p = py("import sys; from ground_station.monitor import main; "
+    p = py("import sys; from ground_station.cli.monitor import main; "
            f"sys.exit(main(['mlcs/uav/**', '--json', '--count', '5', '--connect', {ep!r}, '--duration', '20']))")
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
@@ -34,7 +34,7 @@ def test_monitor_json_with_a_stdout_nobody_reads(flight):
     """A full stdout pipe must not stall the monitor: it ends on time and the newest lines survive."""
     _, ep = flight
     t0 = time.time()
-    p = py("import sys; from ground_station.monitor import main; "
+    p = py("import sys; from ground_station.cli.monitor import main; "
            f"sys.exit(main(['mlcs/uav/**', '--json', '--connect', {ep!r}, '--duration', '3']))")
     time.sleep(5.0)                      # > 64 KiB of lines by now, none read
     assert p.poll() is None or p.returncode == 0   # blocked writing, or done
@@ -49,7 +49,7 @@ def test_monitor_json_with_a_stdout_nobody_reads(flight):
 
 def test_monitor_table(flight):
     _, ep = flight
-    p = py(f"import sys; from ground_station.monitor import main; sys.exit(main(['--connect', {ep!r}, '--duration', '1.5']))")
+    p = py(f"import sys; from ground_station.cli.monitor import main; sys.exit(main(['--connect', {ep!r}, '--duration', '1.5']))")
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     last = out.strip().split("\n\n")[-1]

@@ -15,14 +15,14 @@ import time
 import pytest
 import zenoh
 from pymavlink import mavutil
-
-from bridge import telemetry as tm
-from bridge.link import VehicleLink
-from bridge.mavlink2 import mavlink
-from bridge.mavlink_url import parse_url, url_sysid, with_sysid
-from sitl_fleet import Fleet
 from test_fly import quick_mission
-from zenoh_helpers import Collector, py, stop_proc
+
+from bridge.link.vehicle_link import VehicleLink
+from bridge.mavlink.dialect import mavlink
+from bridge.mavlink.url import parse_url, url_sysid, with_sysid
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.sitl_fleet import Fleet
+from vehicle_sitl.testing.zenoh_helpers import Collector, py, stop_proc
 
 SPEED = 5.0
 
@@ -112,7 +112,7 @@ def test_the_bridge_publishes_every_vehicle_heard_on_a_link(one_link_fleet, rout
 def _fly(fleet, tmp_path, *urls: str, extra: tuple[str, ...] = (), mission: str = "positioning"
          ) -> subprocess.CompletedProcess:
     """`mlcs fly MISSION` at these URLs (positioning: no vehicle is armed in those tests)."""
-    cmd = [sys.executable, "-m", "ground_station.fly_cli", mission, "--speed-factor", str(SPEED),
+    cmd = [sys.executable, "-m", "ground_station.cli.fly", mission, "--speed-factor", str(SPEED),
            "--runs", str(tmp_path / "runs"), "--listen", f"tcp/127.0.0.1:{fleet.zenoh_port}", *extra]
     for u in urls:
         cmd += ["--vehicle", u]
@@ -143,7 +143,7 @@ def test_fleet_commands_and_the_audit_reach_every_vehicle_on_a_link(one_link_fle
 
 
 def test_a_bad_sysid_suffix_is_a_usage_error_before_any_run_folder(tmp_path, capsys):
-    from ground_station import fly_cli
+    from ground_station.cli import fly as fly_cli
     assert fly_cli.main(["positioning", "--vehicle", "udpin://127.0.0.1:14540#id=2", "--runs", str(tmp_path)]) == 2
     assert "only sysid=N (1..255) is accepted" in capsys.readouterr().err and not any(tmp_path.iterdir())
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from ground_station.fleets.mavlink.preflight import Reading, audit, homes_enu
 from ground_station.planner.mission import load_mission
-from ground_station.preflight import Reading, audit, homes_enu
-from sitl_fleet import MavClient, free_tcp_port, free_udp_port
-from zenoh_helpers import ROOT
+from vehicle_sitl.testing.sitl_fleet import MavClient, free_tcp_port, free_udp_port
+from vehicle_sitl.testing.zenoh_helpers import ROOT
 
 SAFE = {"COM_OBL_RC_ACT": 5, "COM_OF_LOSS_T": 1.0, "NAV_DLL_ACT": 0, "GF_ACTION": 1, "GF_MAX_HOR_DIST": 100.0,
         "GF_MAX_VER_DIST": 20.0, "MIS_TAKEOFF_ALT": 2.0, "COM_LOW_BAT_ACT": 0}

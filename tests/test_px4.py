@@ -1,4 +1,4 @@
-"""PX4's MAVLink conventions (bridge.px4): modes, type_mask, parameter encoding."""
+"""PX4's MAVLink conventions (bridge.mavlink.px4): modes, type_mask, parameter encoding."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.offboard import NedSetpoint
-from bridge.px4 import (TYPE_MASK_ALL, Mode, TypeMask, decode_param, encode_param, px4_mode_label)
+from bridge.link.offboard import NedSetpoint
+from bridge.mavlink.px4 import TYPE_MASK_ALL, Mode, TypeMask, decode_param, encode_param, px4_mode_label
 
 INT32, REAL32, INT8 = mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_REAL32, mav.MAV_PARAM_TYPE_INT8
 
@@ -63,7 +63,7 @@ def test_param_codec_is_px4_bytewise():
 
 def test_force_bit_is_refused_only_with_accelerations_as_px4_does():
     """PX4's mavlink_receiver drops a setpoint with bit 9 only when it uses an acceleration."""
-    from vehicle_sitl.mavlink_server import decode_setpoint
+    from vehicle_sitl.mavlink.server import decode_setpoint
 
     def sp(mask: int):
         return decode_setpoint(mav.MAVLink_set_position_target_local_ned_message(
@@ -76,9 +76,9 @@ def test_force_bit_is_refused_only_with_accelerations_as_px4_does():
 
 
 def test_global_setpoints_become_local_ones_as_px4_makes_them():
-    from bridge.frames import ned_to_geodetic
-    from vehicle_sitl.commander import Home
-    from vehicle_sitl.mavlink_server import global_to_local
+    from bridge.mavlink.frames import ned_to_geodetic
+    from vehicle_sitl.autopilot.commander import Home
+    from vehicle_sitl.mavlink.server import global_to_local
     home = Home(47.397742, 8.545594, 488.0)
     lat, lon, _ = ned_to_geodetic(3.0, -2.0, 0.0, home.lat_deg, home.lon_deg, home.alt_m)
 

@@ -1,5 +1,5 @@
 """What outside clients send, answered by real PX4 SITL (SIH) as by `mlcs sitl` (issue 10, item 3):
-the same expectations (tests/sitl_wire.py) run against both. Marked px4: `make test-px4`."""
+the same expectations (vehicle_sitl/testing/sitl_wire.py) run against both. Marked px4: `make test-px4`."""
 
 from __future__ import annotations
 
@@ -9,13 +9,21 @@ from contextlib import contextmanager
 
 import pytest
 from pymavlink.dialects.v20 import common as mav
-
-from mission_wire import mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
-from sitl_fleet import StreamingClient
-from sitl_wire import (ACCEPTED, attitude_offboard_as_px4, enter_offboard, force_bit_as_px4, global_setpoints_as_px4,
-                       manual_control_as_px4, reposition_as_px4, wait_disarmed)
 from test_px4_sih import needs_px4
-from vehicle_sitl.px4_sih import Px4SihFleet, px4_dir
+
+from vehicle_sitl.px4.sih import Px4SihFleet, px4_dir
+from vehicle_sitl.testing.mission_wire import mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
+from vehicle_sitl.testing.sitl_fleet import StreamingClient
+from vehicle_sitl.testing.sitl_wire import (
+    ACCEPTED,
+    attitude_offboard_as_px4,
+    enter_offboard,
+    force_bit_as_px4,
+    global_setpoints_as_px4,
+    manual_control_as_px4,
+    reposition_as_px4,
+    wait_disarmed,
+)
 
 
 @pytest.fixture(scope="module")

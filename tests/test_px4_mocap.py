@@ -18,13 +18,13 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
-from bridge import telemetry as tm
-from bridge.frames import geodetic_to_ned, ned_to_geodetic
-from bridge.px4 import SITL_HOME
-from sitl_fleet import MavClient
-from vehicle_sitl import px4_sih
-from vehicle_sitl.px4_sih import NAVIGATION_PARAMS, Px4SihError, Px4SihFleet, home_of, px4_dir
-from vehicle_sitl.sih_relay import ORIGIN_S, Mocap
+from bridge.mavlink.frames import geodetic_to_ned, ned_to_geodetic
+from bridge.mavlink.px4 import SITL_HOME
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.px4 import sih as px4_sih
+from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihError, Px4SihFleet, home_of, px4_dir
+from vehicle_sitl.px4.sih_relay import ORIGIN_S, Mocap
+from vehicle_sitl.testing.sitl_fleet import MavClient
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_px4 = pytest.mark.skipif(

@@ -1,4 +1,4 @@
-"""`mlcs px4-sih`: real PX4 SITL with SIH as a development peer (vehicle_sitl/px4_sih.py).
+"""`mlcs px4-sih`: real PX4 SITL with SIH as a development peer (vehicle_sitl/px4/sih.py).
 
 The tests marked px4 start real PX4 processes from $PX4_DIR (`make test-px4`; README: real PX4
 SITL) and skip, saying why, where it is unset. The rest check, without PX4, what the launcher
@@ -22,13 +22,13 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
-from bridge import telemetry as tm
-from bridge.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
-from bridge.px4 import SITL_HOME
-from sitl_fleet import MavClient
-from vehicle_sitl import px4_sih
-from vehicle_sitl.px4_sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
-from vehicle_sitl.sih_relay import truth_from_hil
+from bridge.mavlink.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
+from bridge.mavlink.px4 import SITL_HOME
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.px4 import sih as px4_sih
+from vehicle_sitl.px4.sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
+from vehicle_sitl.px4.sih_relay import truth_from_hil
+from vehicle_sitl.testing.sitl_fleet import MavClient
 
 ROOT = Path(__file__).resolve().parents[1]
 HAVE_PX4 = bool(os.environ.get(px4_sih.PX4_DIR_ENV))
@@ -276,7 +276,7 @@ def test_mlcs_fly_flies_positioning_on_three_px4_sih_and_lands_them(px4_fleet, r
 
 
 def test_the_relays_clock_takes_the_least_delayed_system_time_and_never_goes_back():
-    from vehicle_sitl.sih_relay import _VehicleClock
+    from vehicle_sitl.px4.sih_relay import _VehicleClock
     c = _VehicleClock(speed_factor=2.0)
     assert c.at(100.0) is None
     c.heard(10_000, 100.003)                 # boot 10 s, heard 3 ms late

@@ -16,9 +16,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bridge import telemetry as tm
-from ground_station.sim_cli import main as sim_main
-from zenoh_helpers import ROOT, Collector, env_without_zenoh, mlcs, open_router, stop_proc
+from bridge.zenoh import telemetry as tm
+from ground_station.cli.sim import main as sim_main
+from vehicle_sitl.testing.zenoh_helpers import ROOT, Collector, env_without_zenoh, mlcs, open_router, stop_proc
 
 N = 40
 PERIOD_S = 0.02

@@ -9,18 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
+from ground_station.flight.observer import FlightObserver
+from ground_station.flight.recorder import with_truth
+from ground_station.flight.series import FormationSeries
 from ground_station.formation.controller import measure
 from ground_station.formation.flown import flown_formation
-from ground_station.observer import FlightObserver
+from ground_station.formation.layer import FormationLayer
+from ground_station.outputs.report import build_report, error_metrics
+from ground_station.outputs.run_folder import write_run
 from ground_station.planner.mission import MissionError, load_mission
 from ground_station.planner.reshape import keep_out_violation, plan_transfer_of_spare
-from ground_station.formation.layer import FormationLayer
-from ground_station.recorder import with_truth
-from ground_station.report import build_report, error_metrics
-from ground_station.run_folder import write_run
-from ground_station.run_log import FormationSeries
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 MISSIONS = Path(__file__).resolve().parents[1] / "ground_station" / "missions"
 LOSS_AT_S = 45.0          # flight time: mission time 17.5 s (take-off, 20 s assembly and settling first)

@@ -1,4 +1,4 @@
-"""The sensor presets (vehicle_sitl.sensors) produce fixes with their own numbers.
+"""The sensor presets (vehicle_sitl.control.sensors) produce fixes with their own numbers.
 
 Every source of every preset is checked for what its fixes are: the rate (exact spacing), the
 latency (a fix is the truth at the instant it was taken, delivered delay_s later), the white
@@ -16,9 +16,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vehicle_sitl.physics import G
-from vehicle_sitl.sensors import (PRESETS, Accelerometer, FixSensor, FixSource, GaussMarkov, Gyroscope, Sensors,
-                                  normal_stream, sensor_preset, specific_force)
+from vehicle_sitl.control.sensors import (
+    PRESETS,
+    Accelerometer,
+    FixSensor,
+    FixSource,
+    GaussMarkov,
+    Gyroscope,
+    Sensors,
+    normal_stream,
+    sensor_preset,
+    specific_force,
+)
+from vehicle_sitl.dynamics.physics import G
 
 SOURCES = {"mocap": PRESETS["mocap"].horizontal,
            "rtk-horizontal": PRESETS["rtk"].horizontal, "rtk-vertical": PRESETS["rtk"].vertical,

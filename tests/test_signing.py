@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.link import VehicleLink
-from bridge.px4 import Mode
+from bridge.link.vehicle_link import VehicleLink
+from bridge.mavlink.px4 import Mode
 
 KEY = bytes(range(1, 33))
 SPEED = 4.0
@@ -120,7 +120,7 @@ def test_a_ground_station_with_the_wrong_key_is_refused_and_arms_nothing(fleet_f
     wrong = tmp_path / "wrong.key"
     wrong.write_bytes(bytes(32))                                        # 32 raw bytes: also a key file
     urls = sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), [])
-    r = subprocess.run([sys.executable, "-m", "ground_station.fly_cli", "circle-yaw", *urls,
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli.fly", "circle-yaw", *urls,
                         "--speed-factor", str(SPEED), "--connect-timeout", "3", "--signing-key-file", str(wrong),
                         "--runs", str(tmp_path / "runs")], capture_output=True, text=True, timeout=60,
                        cwd=Path(__file__).resolve().parents[1])
@@ -139,7 +139,7 @@ def test_a_ground_station_with_the_wrong_key_is_refused_and_arms_nothing(fleet_f
 
 
 def test_key_files_are_read_and_bad_ones_refused_without_quoting_them(tmp_path):
-    from bridge.signing_key import read_file
+    from bridge.mavlink.signing_key import read_file
     hex_file, raw_file, bad = tmp_path / "a.key", tmp_path / "b.key", tmp_path / "c.key"
     hex_file.write_text("  " + KEY.hex().upper() + "\n")
     raw_file.write_bytes(KEY)

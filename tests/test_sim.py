@@ -24,12 +24,13 @@ import numpy as np
 import pytest
 
 from ground_station.environment import SeparationError
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import simulate
+from ground_station.flight.series import FormationSeries
+from ground_station.outputs.report import build_report, error_metrics
+from ground_station.outputs.run_log import read_timeseries
 from ground_station.planner.mission import load_mission
 from ground_station.planner.trajectory import VARIABLES
-from ground_station.report import build_report, error_metrics
-from ground_station.run_log import FormationSeries, read_timeseries
-from ground_station.sim import simulate
-from ground_station.sim_config import SimConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 GOAL_M = 0.010          # 5× better than the paper's 50 mm
@@ -176,7 +177,7 @@ def test_unsafe_mission_is_refused_before_flight():
 
 
 def test_report_json_shape(tmp_path):
-    from ground_station.run_folder import write_run
+    from ground_station.outputs.run_folder import write_run
 
     m = load_mission("line-pitch")
     r = simulate(m, SimConfig(duration_s=12.0, land=False))
@@ -324,7 +325,7 @@ def test_cli_refuses_bad_options(tmp_path):
 def test_make_run_dir_points_latest_at_the_newest(tmp_path):
     import datetime as dt
 
-    from ground_station.run_log import make_run_dir
+    from ground_station.outputs.run_log import make_run_dir
 
     when = dt.datetime(2025, 1, 2, 3, 4, 5, tzinfo=dt.timezone.utc)
     a = make_run_dir(tmp_path, "circle-yaw", when)
@@ -340,18 +341,18 @@ def test_mlcs_plot_redraws_a_run_folder(tmp_path):
     import subprocess
     import sys
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "ground_station.sim_cli", "positioning", "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli.sim", "positioning", "--out", str(out),
                         "--duration", "3", "--quiet", "--no-plots"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert list(out.glob("*.png")) == [] and "![" not in (out / "report.md").read_text()
     assert json.loads((out / "report.json").read_text())["performance"]["sim_s_per_wall_s"] > 1.0
-    r = subprocess.run([sys.executable, "-m", "ground_station.plot_cli", str(out)],
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli.plot", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.glob("*.png")) == ["angle_errors.png", "path3d.png",
                                                          "position_errors.png", "shape_errors.png"]
     assert all(p.stat().st_size > 10_000 for p in out.glob("*.png"))
-    r = subprocess.run([sys.executable, "-m", "ground_station.plot_cli", str(tmp_path)],
+    r = subprocess.run([sys.executable, "-m", "ground_station.cli.plot", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a readable run folder" in r.stderr
 
@@ -373,7 +374,7 @@ def test_each_condition_moves_the_truth_error_the_way_it_should():
 
 def test_invalid_samples_are_counted_and_too_few_or_too_sparse_valid_ones_fail_the_report():
     """T0 = 1 s at 50 Hz: k ticks leave k − 50 after T0. An OK report needs 100 valid ones and
-    every error covering 95 % of its ticks (ground_station.coverage)."""
+    every error covering 95 % of its ticks (ground_station.outputs.coverage)."""
     m = load_mission("circle-yaw")
     n = 300
     q_d = np.tile(m.desired(0.0)[0], (n, 1))

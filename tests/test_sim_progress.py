@@ -10,7 +10,7 @@ import re
 import subprocess
 import sys
 
-from zenoh_helpers import ROOT
+from vehicle_sitl.testing.zenoh_helpers import ROOT
 
 
 def _sim(tmp_path, stderr) -> subprocess.Popen:

@@ -1,4 +1,4 @@
-"""The simulated radio of `mlcs sim` (ground_station.sim_radio): latency both ways, jitter in
+"""The simulated radio of `mlcs sim` (ground_station.fleets.sim.radio): latency both ways, jitter in
 order, and telemetry that predicts only from what has arrived."""
 
 from __future__ import annotations
@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ground_station.fleet import Target
-from ground_station.sim import SimFleet
-from ground_station.sim_config import SimConfig
-from ground_station.sim_radio import Telemetry
-from vehicle_sitl.model import State
+from ground_station.fleets.sim.config import SimConfig
+from ground_station.fleets.sim.fleet import SimFleet
+from ground_station.fleets.sim.radio import Telemetry
+from ground_station.flight.fleet import Target
+from vehicle_sitl.dynamics.model import State
 
 DT = 0.005
 

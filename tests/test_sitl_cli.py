@@ -10,7 +10,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from sitl_fleet import Fleet, zenoh_endpoint
+from vehicle_sitl.testing.sitl_fleet import Fleet, zenoh_endpoint
 
 pytestmark = pytest.mark.sitl   # every test here starts `mlcs sitl` processes
 

@@ -9,11 +9,33 @@ import time
 
 import pytest
 
-from bridge.px4 import Mode
-from sitl_fleet import StreamingClient, mav, streaming_client
-from sitl_wire import (ACCEPTED, ARM, CENTRED, DENIED, HOME_TOL, IN_AIR, INT32, K, LANDING, NAN, ON_GROUND, POS_ONLY, REAL32,
-                       SETTLE_WALL_S, SETTLED, TAKEOFF, TEMP_REJECTED, bytewise_int, enter_offboard, horizontal, is_armed, track,
-                       wait_disarmed)
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import StreamingClient, mav, streaming_client
+from vehicle_sitl.testing.sitl_wire import (
+    ACCEPTED,
+    ARM,
+    CENTRED,
+    DENIED,
+    HOME_TOL,
+    IN_AIR,
+    INT32,
+    LANDING,
+    NAN,
+    ON_GROUND,
+    POS_ONLY,
+    REAL32,
+    SETTLE_WALL_S,
+    SETTLED,
+    TAKEOFF,
+    TEMP_REJECTED,
+    K,
+    bytewise_int,
+    enter_offboard,
+    horizontal,
+    is_armed,
+    track,
+    wait_disarmed,
+)
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")
 

@@ -1,5 +1,5 @@
 """`mlcs sitl --latency/--jitter`: every MAVLink message is delayed both ways, in vehicle time,
-as `mlcs sim --latency` delays its radio; the link's TIMESYNC round trip (bridge.round_trip)
+as `mlcs sim --latency` delays its radio; the link's TIMESYNC round trip (bridge.link.round_trip)
 measures it."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.link import VehicleLink
-from bridge.mavlink2 import mavlink
-from bridge.round_trip import RoundTrip
-from sitl_fleet import MavClient
+from bridge.link.round_trip import RoundTrip
+from bridge.link.vehicle_link import VehicleLink
+from bridge.mavlink.dialect import mavlink
+from vehicle_sitl.testing.sitl_fleet import MavClient
 
 
 def _round_trips(client: MavClient, n: int) -> np.ndarray:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from sitl_fleet import MavClient, die_with_tests, free_udp_port
+from vehicle_sitl.testing.sitl_fleet import MavClient, die_with_tests, free_udp_port
 
 SPEED = 4.0
 

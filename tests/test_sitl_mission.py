@@ -1,5 +1,5 @@
 """The mission protocol and AUTO.MISSION of `mlcs sitl`, held to what PX4 SIH answers (issue 10,
-item 3): tests/mission_wire.py's expectations, which tests/test_px4_clients.py runs against PX4."""
+item 3): vehicle_sitl/testing/mission_wire.py's expectations, which tests/test_px4_clients.py runs against PX4."""
 
 from __future__ import annotations
 
@@ -7,9 +7,14 @@ import asyncio
 
 import pytest
 
-from mission_wire import LEG2_SPEED, mavsdk_mission_as_px4, mission_flight_as_px4, mission_protocol_as_px4
-from sitl_fleet import streaming_client
-from sitl_wire import K
+from vehicle_sitl.testing.mission_wire import (
+    LEG2_SPEED,
+    mavsdk_mission_as_px4,
+    mission_flight_as_px4,
+    mission_protocol_as_px4,
+)
+from vehicle_sitl.testing.sitl_fleet import streaming_client
+from vehicle_sitl.testing.sitl_wire import K
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")
 

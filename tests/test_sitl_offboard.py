@@ -9,11 +9,31 @@ import math
 
 import pytest
 
-from bridge.px4 import Mode
-from sitl_fleet import StreamingClient, mav, streaming_client
-from sitl_wire import (attitude_offboard_as_px4, manual_control_as_px4, BODY_NED, HOME_TOL, INT32, K, NAN, POS_ONLY, POS_YAW, SETTLE_WALL_S, SETTLED, VEL_ONLY,
-                       bytewise_int, collect, enter_offboard, force_bit_as_px4, global_setpoints_as_px4, horizontal,
-                       reposition_as_px4, track, wait_disarmed)
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import StreamingClient, mav, streaming_client
+from vehicle_sitl.testing.sitl_wire import (
+    BODY_NED,
+    HOME_TOL,
+    INT32,
+    NAN,
+    POS_ONLY,
+    POS_YAW,
+    SETTLE_WALL_S,
+    SETTLED,
+    VEL_ONLY,
+    K,
+    attitude_offboard_as_px4,
+    bytewise_int,
+    collect,
+    enter_offboard,
+    force_bit_as_px4,
+    global_setpoints_as_px4,
+    horizontal,
+    manual_control_as_px4,
+    reposition_as_px4,
+    track,
+    wait_disarmed,
+)
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")
 

@@ -10,14 +10,14 @@ import math
 import numpy as np
 import pytest
 
-from bridge.frames import enu_to_ned
-from sitl_fleet import mav, streaming_client
-from sitl_wire import collect
+from bridge.mavlink.frames import enu_to_ned
+from vehicle_sitl.autopilot.commander import Home
 from vehicle_sitl.cli import _config, add_arguments, main
-from vehicle_sitl.commander import Home
-from vehicle_sitl.model import ModelError, State
+from vehicle_sitl.control.sensors import PRESETS
+from vehicle_sitl.dynamics.model import ModelError, State
 from vehicle_sitl.runner import VehicleConfig
-from vehicle_sitl.sensors import PRESETS
+from vehicle_sitl.testing.sitl_fleet import mav, streaming_client
+from vehicle_sitl.testing.sitl_wire import collect
 from vehicle_sitl.vehicle import SimVehicle
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")

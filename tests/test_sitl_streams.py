@@ -12,11 +12,22 @@ import time
 
 import pytest
 
-from bridge.frames import geodetic_to_ned
-from bridge.px4 import Mode
-from sitl_fleet import mav, streaming_client
-from sitl_wire import (ACCEPTED, ARM, DENIED, K, NAN, ON_GROUND, TEMP_REJECTED, UNSUPPORTED, collect, is_armed,
-                       rate_hz)
+from bridge.mavlink.frames import geodetic_to_ned
+from bridge.mavlink.px4 import Mode
+from vehicle_sitl.testing.sitl_fleet import mav, streaming_client
+from vehicle_sitl.testing.sitl_wire import (
+    ACCEPTED,
+    ARM,
+    DENIED,
+    NAN,
+    ON_GROUND,
+    TEMP_REJECTED,
+    UNSUPPORTED,
+    K,
+    collect,
+    is_armed,
+    rate_hz,
+)
 
 pytestmark = pytest.mark.usefixtures("split_fleet_lines")
 

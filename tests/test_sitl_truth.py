@@ -12,15 +12,15 @@ import time
 
 import numpy as np
 import pytest
-
-from bridge import telemetry as tm
-from bridge.frames import attitude_enu_to_ned, ned_to_enu
-from sitl_fleet import MavClient, zenoh_endpoint
-from sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
-from ground_station.run_log import read_timeseries
 from test_fly import SPEED, fly_cmd, free_tcp_port, quick_mission, run_folder
-from vehicle_sitl.sensors import PRESETS
-from zenoh_helpers import Collector, open_router
+
+from bridge.mavlink.frames import attitude_enu_to_ned, ned_to_enu
+from bridge.zenoh import telemetry as tm
+from ground_station.outputs.run_log import read_timeseries
+from vehicle_sitl.control.sensors import PRESETS
+from vehicle_sitl.testing.sitl_fleet import MavClient, zenoh_endpoint
+from vehicle_sitl.testing.sitl_wire import ACCEPTED, ARM, NAN, TAKEOFF
+from vehicle_sitl.testing.zenoh_helpers import Collector, open_router
 
 HALF_STEP_S = 0.0025        # half a physics step: time_boot_ms is the step's time floored to 1 ms
 
@@ -79,7 +79,7 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
             continue
         compared += 1
         if m.get_type() == "LOCAL_POSITION_NED":
-            # the same state: float32 on MAVLink, rounded to 1 µm in the truth (bridge.resolution)
+            # the same state: float32 on MAVLink, rounded to 1 µm in the truth (bridge.zenoh.resolution)
             np.testing.assert_allclose(ned_to_enu(m.x, m.y, m.z), s.local_position, rtol=1.2e-7, atol=5e-7)
             np.testing.assert_allclose(ned_to_enu(m.vx, m.vy, m.vz), s.velocity, rtol=1.2e-7, atol=5e-7)
             moving += s.velocity[2] > 0.2

@@ -1,4 +1,4 @@
-"""What the SITL vehicle says of itself (vehicle_sitl.streams), built in-process without sockets."""
+"""What the SITL vehicle says of itself (vehicle_sitl.mavlink.streams), built in-process without sockets."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import enu_to_ned
-from vehicle_sitl.commander import Commander, Home
-from vehicle_sitl.params import Params
-from vehicle_sitl.sensors import PRESETS
-from vehicle_sitl.streams import Telemetry
+from bridge.mavlink.frames import enu_to_ned
+from vehicle_sitl.autopilot.commander import Commander, Home
+from vehicle_sitl.autopilot.params import Params
+from vehicle_sitl.control.sensors import PRESETS
+from vehicle_sitl.mavlink.streams import Telemetry
 from vehicle_sitl.vehicle import SimVehicle
 
 

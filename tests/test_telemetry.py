@@ -1,4 +1,4 @@
-"""Zenoh telemetry (bridge.telemetry): schemas, keys, config precedence, sessions through a real
+"""Zenoh telemetry (bridge.zenoh.telemetry): schemas, keys, config precedence, sessions through a real
 router on a free loopback port, `mlcs router`."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import time
 import pytest
 import zenoh
 
-from bridge import telemetry as tm
-from sitl_fleet import zenoh_endpoint
-from zenoh_helpers import Collector, py, stop_proc
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.testing.sitl_fleet import zenoh_endpoint
+from vehicle_sitl.testing.zenoh_helpers import Collector, py, stop_proc
 
 
 def sample_structs() -> list[tm._Msg]:
@@ -211,7 +211,7 @@ def test_pubsub_through_router(clients):
 @pytest.mark.sitl
 def test_router_cli_relays_between_clients():
     ep = zenoh_endpoint()
-    p = py(f"import sys; from bridge.router_cli import router_main; sys.exit(router_main(['--listen', {ep!r}]))")
+    p = py(f"import sys; from bridge.zenoh.router import router_main; sys.exit(router_main(['--listen', {ep!r}]))")
     try:
         # client sessions wait (up to 5 s) for the router to come up
         a, b = zenoh.open(tm.client_config(ep)), zenoh.open(tm.client_config(ep))

@@ -9,13 +9,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ground_station.figures import write_figures
+from ground_station.flight.observer import MissionTick
+from ground_station.flight.recorder import FlightRecorder, with_truth
+from ground_station.flight.series import FormationSeries
 from ground_station.formation.layer import FormationLayer
-from ground_station.observer import MissionTick
+from ground_station.outputs.figures import write_figures
+from ground_station.outputs.report import build_report, render_markdown
 from ground_station.planner.mission import load_mission
-from ground_station.recorder import FlightRecorder, with_truth
-from ground_station.report import build_report, render_markdown
-from ground_station.run_log import FormationSeries
 
 BIAS = np.array([0.0, 0.02, 0.0] * 3)       # what the ground station sees: every robot 20 mm north
 

@@ -1,4 +1,4 @@
-"""The ground station's view of the SITL ground truth (ground_station.truth_view), without
+"""The ground station's view of the SITL ground truth (ground_station.fleets.mavlink.truth_view), without
 processes: two moving vehicles with different homes and clocks — one booted 7.31 s later,
 one running 2 % slow — put into the fleet frame and taken at the same instants."""
 
@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from bridge import telemetry as tm
-from bridge.frames import FleetFrame, ned_to_geodetic
-from ground_station.truth_view import MAX_GAP_S, TruthView
+from bridge.mavlink.frames import FleetFrame, ned_to_geodetic
+from bridge.zenoh import telemetry as tm
+from ground_station.fleets.mavlink.truth_view import MAX_GAP_S, TruthView
 
 HOME = (47.397742, 8.545594, 488.0)
 ORIGINS = {1: HOME, 2: ned_to_geodetic(25.0, 3.0, -0.5, *HOME)}      # vehicle 2: 3 m east, 25 m north

@@ -1,4 +1,4 @@
-"""Dryden turbulence (vehicle_sitl.turbulence): the standard's intensities and scales, the forming
+"""Dryden turbulence (vehicle_sitl.dynamics.turbulence): the standard's intensities and scales, the forming
 filters' statistics, seeding, and the wind each vehicle flies in."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.signal import welch
 
-from vehicle_sitl.model import vehicle_wind
-from vehicle_sitl.turbulence import DrydenParameters, DrydenTurbulence
+from vehicle_sitl.dynamics.model import vehicle_wind
+from vehicle_sitl.dynamics.turbulence import DrydenParameters, DrydenTurbulence
 
 DT = 0.005
 

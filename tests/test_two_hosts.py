@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl_fleet import die_with_tests
+from vehicle_sitl.testing.sitl_fleet import die_with_tests
 
 SPEED = 5.0
 ZENOH_PORT = 7447          # each namespace has its own ports: the defaults are free there
@@ -116,7 +116,7 @@ def _keys_seen(p: subprocess.Popen) -> set[str]:
 
 def _vehicles_on_b(hosts: Hosts, seconds: float = 2.0) -> dict[int, dict]:
     """Armed, mode and altitude of every vehicle, from their GCS links (to B's port 14550)."""
-    code = ("import json, time\nfrom pymavlink import mavutil\nfrom bridge.px4 import Mode\n"
+    code = ("import json, time\nfrom pymavlink import mavutil\nfrom bridge.mavlink.px4 import Mode\n"
             "c = mavutil.mavlink_connection('udpin:0.0.0.0:14550', source_system=245)\nout = {}\n"
             f"end = time.monotonic() + {seconds}\n"
             "while time.monotonic() < end:\n"
@@ -154,7 +154,7 @@ def _lab(tmp_path: Path) -> Iterator[tuple[Hosts, list[subprocess.Popen]]]:
 
 def _fly(hosts: Hosts, runs: Path, *extra: str) -> subprocess.Popen:
     """`mlcs fly` on host B with its default vehicle URLs (udpin://0.0.0.0:14540..14542)."""
-    return hosts.run(hosts.b, sys.executable, "-m", "ground_station.fly_cli", "circle-yaw",
+    return hosts.run(hosts.b, sys.executable, "-m", "ground_station.cli.fly", "circle-yaw",
                      "--speed-factor", f"{SPEED:g}", "--connect", f"tcp/127.0.0.1:{ZENOH_PORT}",
                      "--runs", str(runs), *extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -11,15 +11,16 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from bridge.frames import ned_to_enu, ned_to_geodetic, yaw_ned_to_enu
-from bridge import link_impairment, signing_key
-from bridge.px4 import SITL_HOME
-from .commander import Home
-from .params import ParamError
-from .turbulence import LEVELS
-from .runner import VehicleConfig, VehicleProcess, log
-from .sensors import PRESETS
-from .vehicle import warm_up
+from bridge import link_impairment
+from bridge.mavlink import signing_key
+from bridge.mavlink.frames import ned_to_enu, ned_to_geodetic, yaw_ned_to_enu
+from bridge.mavlink.px4 import SITL_HOME
+from vehicle_sitl.autopilot.commander import Home
+from vehicle_sitl.autopilot.params import ParamError
+from vehicle_sitl.control.sensors import PRESETS
+from vehicle_sitl.dynamics.turbulence import LEVELS
+from vehicle_sitl.runner import VehicleConfig, VehicleProcess, log
+from vehicle_sitl.vehicle import warm_up
 
 DEFAULT_HOME = SITL_HOME
 DEFAULT_SPACING_M = 3.0

@@ -13,20 +13,19 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from bridge import telemetry as tm
 from bridge.link_impairment import ImpairedLine, Impairment
-
-from .clock import SimClock
-from .commander import Commander, Home
-from .controller import DEFAULT_GAINS
-from .link import UdpLink
-from .mavlink_server import MavlinkServer
-from .model import ArDroneParams, ModelError, State, model_error_percent, vehicle_wind, with_drag
-from .params import Params
-from .sensors import sensor_preset
-from .streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetry
-from .truth import TRUTH_EVERY, TruthPublisher
-from .vehicle import Rates, SimVehicle, warm_up
+from bridge.zenoh import telemetry as tm
+from vehicle_sitl.autopilot.commander import Commander, Home
+from vehicle_sitl.autopilot.params import Params
+from vehicle_sitl.clock import SimClock
+from vehicle_sitl.control.controller import DEFAULT_GAINS
+from vehicle_sitl.control.sensors import sensor_preset
+from vehicle_sitl.dynamics.model import ArDroneParams, ModelError, State, model_error_percent, vehicle_wind, with_drag
+from vehicle_sitl.mavlink.link import UdpLink
+from vehicle_sitl.mavlink.server import MavlinkServer
+from vehicle_sitl.mavlink.streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, StreamSchedule, Telemetry
+from vehicle_sitl.truth import TRUTH_EVERY, TruthPublisher
+from vehicle_sitl.vehicle import Rates, SimVehicle, warm_up
 
 COMMANDER_EVERY = 4          # physics steps per commander update (50 Hz at 200 Hz physics)
 MAX_CATCHUP_STEPS = 20       # at most this many steps before servicing the sockets again
@@ -55,15 +54,15 @@ class VehicleConfig:
     wind_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_sigma: float = 0.0
     seed: int = 0                          # the fleet's seed: each vehicle draws its own stream from it
-    observer: bool = True                  # the controller's disturbance observer (vehicle_sitl.disturbance)
+    observer: bool = True                  # the controller's disturbance observer (vehicle_sitl.dynamics.disturbance)
     link: Impairment = Impairment()        # every MAVLink message, both ways, in vehicle time (--link-*)
     shared_gusts: bool = False
     turbulence: str = "none"
     drag: float = 0.0
     params_file: Path | None = None
     signing_key: bytes | None = None
-    sensors: str = "ideal"          # sensor preset (vehicle_sitl.sensors), seeded with `seed`
-    model_error_pct: float | None = None   # ± of the plant's errors (vehicle_sitl.model.model_error_percent)
+    sensors: str = "ideal"          # sensor preset (vehicle_sitl.control.sensors), seeded with `seed`
+    model_error_pct: float | None = None   # ± of the plant's errors (vehicle_sitl.dynamics.model.model_error_percent)
     truth: bool = False                   # publish mlcs/sim/<id>/truth (mlcs sitl: on unless --no-truth)
     zenoh_endpoint: str | None = None     # its router (None: MLCS_ZENOH_ENDPOINT or the default)
 

@@ -21,9 +21,9 @@ from collections import deque
 
 import zenoh
 
-from bridge.resolution import METRES, RAD_PER_S_MOTOR, RADIANS, rounded
-from bridge import telemetry as tm
-from .model import State
+from bridge.zenoh import telemetry as tm
+from bridge.zenoh.resolution import METRES, RAD_PER_S_MOTOR, RADIANS, rounded
+from vehicle_sitl.dynamics.model import State
 
 TRUTH_EVERY = 4          # physics steps per sample: 50 Hz of vehicle time at 200 Hz physics
 QUEUE_LEN = 64           # samples held while the thread is behind (1.3 s of vehicle time)

@@ -5,14 +5,14 @@ Rates follow the real system: physics and firmware at 200 Hz, the ArDrone's 30 H
 rate for the position controller (docs/design.md §6).
 
 With a sensor preset other than `ideal` the autopilot flies on what it measures: the sensors
-(vehicle_sitl.sensors) feed the attitude estimator (vehicle_sitl.attitude) and the position
-estimator (vehicle_sitl.estimator) at every physics step, controller and firmware get
+(vehicle_sitl.control.sensors) feed the attitude estimator (vehicle_sitl.control.attitude) and the position
+estimator (vehicle_sitl.control.estimator) at every physics step, controller and firmware get
 `estimate` (estimated position, velocity, attitude and body rates; the rotor speeds it
-commands), and the land detector (vehicle_sitl.land_detector) decides what the autopilot
+commands), and the land detector (vehicle_sitl.control.land_detector) decides what the autopilot
 believes about touching the ground. The truth stays in `state`, the physics' contact flag in
 `on_ground`. With `ideal` there are no sensors and no estimators: `estimate` is `state` itself
 and ground contact is the physics' (`touched_down`). A disturbance observer
-(vehicle_sitl.disturbance) tells the controller what drag and wind do, from the measured
+(vehicle_sitl.dynamics.disturbance) tells the controller what drag and wind do, from the measured
 acceleration. `model_error` makes the physics fly another plant than the nominal model the
 firmware, controller and observer know.
 """
@@ -24,14 +24,22 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .attitude import AttitudeEstimator
-from .controller import DEFAULT_GAINS, AttitudeSetpoint, Gains, Setpoint, attitude_control, control, integral_rates
-from .disturbance import DisturbanceObserver
-from .estimator import PositionEstimator
-from .land_detector import Z_VEL_MAX_M_S, LandDetector, LandInputs
-from .model import ArDroneParams, Firmware, ModelError, State, Wind
-from .physics import DISARMED, FLYING, G, IDLE, physics_step, run_steps
-from .sensors import PRESETS, SensorPreset, Sensors, specific_force
+from vehicle_sitl.control.attitude import AttitudeEstimator
+from vehicle_sitl.control.controller import (
+    DEFAULT_GAINS,
+    AttitudeSetpoint,
+    Gains,
+    Setpoint,
+    attitude_control,
+    control,
+    integral_rates,
+)
+from vehicle_sitl.control.estimator import PositionEstimator
+from vehicle_sitl.control.land_detector import Z_VEL_MAX_M_S, LandDetector, LandInputs
+from vehicle_sitl.control.sensors import PRESETS, SensorPreset, Sensors, specific_force
+from vehicle_sitl.dynamics.disturbance import DisturbanceObserver
+from vehicle_sitl.dynamics.model import ArDroneParams, Firmware, ModelError, State, Wind
+from vehicle_sitl.dynamics.physics import DISARMED, FLYING, IDLE, G, physics_step, run_steps
 
 IDLE_FRACTION = 0.3  # armed on the ground, rotors spin at this fraction of the hover voltage
 # Ground contact in a descent: level, the firmware's vertical-speed loop asked for its fastest

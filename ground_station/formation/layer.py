@@ -33,9 +33,9 @@ from typing import Protocol
 
 import numpy as np
 
+from ground_station.formation import kernels
 from ground_station.formation.batch import feedforward_many, inverse_many, jacobian_inverse_many
 from ground_station.formation.controller import FormationCommand, Gains, measure
-from ground_station.formation import kernels
 from ground_station.formation.flown import flown_formation
 from ground_station.formation.kinematics import DEGENERATE_TOLERANCE, LOCK_TOLERANCE, jacobian_inverse
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.px4 import OFFBOARD_MIN_RATE_HZ
+from bridge.mavlink.px4 import OFFBOARD_MIN_RATE_HZ
 from ground_station.environment import CHECK_STEP_S, AirspaceError, SeparationError, check_commanded
 from ground_station.formation.controller import Gains
 from ground_station.planner.loss_policy import LOSS_POLICIES, LinkLossPolicy
@@ -37,8 +37,6 @@ from ground_station.planner.trajectory import (
     TimeFunction,
     variables,
 )
-
-
 
 MAX_TRANSIENT_FRACTION = 0.25
 """T0 may exclude at most this much of the mission from the metrics."""
