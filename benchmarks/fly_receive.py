@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 import numpy as np  # noqa: E402
 
 from benchmarks.sitl_speed import cpu_seconds  # noqa: E402
-from bridge.zenoh import telemetry  # noqa: E402
+from bridge.zenoh import sessions  # noqa: E402
 from ground_station.fleets.mavlink.fleet import MavlinkFleet  # noqa: E402
 from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port  # noqa: E402
 
@@ -63,7 +63,7 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float, float, 
     it over, ms) receiving n idle vehicles."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
-    session = telemetry.open_session("router", None, endpoint)
+    session = sessions.open_session("router", None, endpoint)
     with tempfile.TemporaryDirectory(prefix="fly-receive-") as tlogs:
         mf = MavlinkFleet(session, [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(n)],
                           Path(tlogs), 50.0, count=n)

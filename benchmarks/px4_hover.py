@@ -20,7 +20,7 @@ import zenoh
 
 from benchmarks.sitl_flight import free_tcp_port
 from bridge.link.vehicle_link import VehicleLink
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4_dir
 
 SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured
@@ -32,18 +32,18 @@ def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None,
     per NED axis, the std of the truth, of the estimate and of their difference, and the
     difference's mean (m)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = zenoh.open(tm.router_config(endpoint))
+    router = zenoh.open(sessions.router_config(endpoint))
     truth: list[tuple[float, np.ndarray]] = []
     est: list[tuple[float, np.ndarray]] = []
     lock = threading.Lock()
 
     def on_truth(sample) -> None:
-        t = tm.decode(sample.payload.to_bytes(), str(sample.encoding))
+        t = schemas.decode(sample.payload.to_bytes(), str(sample.encoding))
         e, n, u = t.local_position
         with lock:
             truth.append((time.monotonic(), np.array([n, e, -u])))
 
-    sub = router.declare_subscriber(tm.SIM_TRUTH_ALL, on_truth)
+    sub = router.declare_subscriber(keys.SIM_TRUTH_ALL, on_truth)
     try:
         with Px4SihFleet(count=1, root=px4_dir(), truth=True, truth_endpoint=endpoint, navigation=navigation,
                          params=params or {}, imu_noise_scale=imu_noise_scale) as fleet:

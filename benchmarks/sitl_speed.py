@@ -33,7 +33,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mav
 
 from bridge.mavlink.px4 import message_interval_us  # noqa: E402
-from bridge.zenoh import telemetry as tm  # noqa: E402
+from bridge.zenoh import keys  # noqa: E402
 from ground_station.fleets.mavlink.fleet import SLOW_STREAMS_HZ  # noqa: E402
 from ground_station.fleets.mavlink.view import MAX_EXTRAPOLATION_S  # noqa: E402
 from vehicle_sitl.control.controller import Setpoint  # noqa: E402
@@ -199,7 +199,7 @@ def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[f
         if truth == "router":
             router, _ = open_router(ep)
             seen = Collector()
-            router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+            router.declare_subscriber(keys.SIM_TRUTH_ALL, seen)
     fleet = Fleet(count=count, speed_factor=speed, extra=extra).start()
     clients = [Client(fleet.api_remote_port(i), i + 1, speed) for i in range(count)]
     try:

@@ -22,7 +22,7 @@ from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBrid
 from bridge.mavlink.dialect import mavlink
 from bridge.mavlink.frames import FleetFrame
 from bridge.mavlink.url import parse_url, url_sysid, with_sysid
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import sessions
 
 MSG_ID_HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION   # 242
 
@@ -49,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mlcs bridge", description=(
         "Publish MAVLink vehicles' telemetry on zenoh (mlcs/uav/<id>/state, health, alive). "
         "Connects as a zenoh client to the router (default "
-        f"${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT}); --router runs one instead."))
+        f"${sessions.ENDPOINT_ENV} or {sessions.DEFAULT_ROUTER_ENDPOINT}); --router runs one instead."))
     p.add_argument("urls", nargs="+", metavar="URL",
                    help="MAVLink URL: udpin://0.0.0.0:14540, udpout://host:port, tcp://host:port, "
                         "serial:///dev/ttyUSB0:57600; every system heard on it is bridged, "
@@ -153,8 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        session = tm.open_session("router" if a.router else "client", a.zenoh_config, a.connect)
-    except tm.ConfigError as exc:
+        session = sessions.open_session("router" if a.router else "client", a.zenoh_config, a.connect)
+    except sessions.ConfigError as exc:
         print(f"mlcs bridge: {exc}", file=sys.stderr)
         return 1
     links: _Links | None = None
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         if stop.is_set():
             return 0
         print(f"mlcs bridge: vehicles {', '.join(map(str, links.by_sysid))} -> zenoh "
-              f"({'router' if a.router else 'client'}, {tm.config_source(a.zenoh_config)}); Ctrl-C to stop",
+              f"({'router' if a.router else 'client'}, {sessions.config_source(a.zenoh_config)}); Ctrl-C to stop",
               file=sys.stderr, flush=True)
         deadline = None if a.duration is None else time.monotonic() + a.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):

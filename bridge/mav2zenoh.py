@@ -49,7 +49,7 @@ from bridge.link.round_trip import RoundTrip, VehicleClock, arrived_ns  # noqa: 
 from bridge.mavlink.frames import FleetFrame, attitude_ned_to_enu, ned_to_enu  # noqa: E402
 from bridge.mavlink.px4 import AUTOPILOT_COMPID, px4_mode_label  # noqa: E402
 from bridge.mavlink.sequence_loss import SequenceLoss  # noqa: E402
-from bridge.zenoh import telemetry as tm  # noqa: E402
+from bridge.zenoh import keys, publishing, schemas  # noqa: E402
 from bridge.zenoh.resolution import METRES, RADIANS, rounded  # noqa: E402
 
 # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE) as Health.landed_state names it
@@ -98,7 +98,7 @@ class _Vehicle:
     health_key: tuple | None = None
     next_health: float = 0.0
     next_home_request: float = 0.0
-    state: tm.State | None = None
+    state: schemas.State | None = None
 
 
 class TelemetryBridge:
@@ -121,13 +121,13 @@ class TelemetryBridge:
                  alive_timeout: float = ALIVE_TIMEOUT_S, heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
                  speed_factor: float = 1.0, health_period: float = 0.5, home_request_period: float = 1.0,
                  compid: int | None = AUTOPILOT_COMPID, publish_events: bool = True,
-                 publishers: tm.Publishers | None = None) -> None:
+                 publishers: publishing.Publishers | None = None) -> None:
         for name, value in (("alive_timeout", alive_timeout), ("heartbeat_timeout", heartbeat_timeout),
                             ("speed_factor", speed_factor)):
             if not value > 0:
                 raise ValueError(f"{name} must be > 0, got {value}")
         self.session = session
-        self.publishers = publishers or tm.Publishers(session)
+        self.publishers = publishers or publishing.Publishers(session)
         self._own_publishers = publishers is None
         self.fleet = fleet
         self.origin_sysid = origin_sysid
@@ -211,7 +211,7 @@ class TelemetryBridge:
             v = self._vehicles.get(sysid)
             return v is not None and v.alive
 
-    def latest_state(self, sysid: int) -> tm.State | None:
+    def latest_state(self, sysid: int) -> schemas.State | None:
         with self._lock:
             v = self._vehicles.get(sysid)
             return None if v is None else v.state
@@ -236,7 +236,7 @@ class TelemetryBridge:
             return
         now = time.monotonic()
         wall = getattr(msg, "_timestamp", None) or time.time()
-        out: list[tuple[str, tm._Msg]] = []
+        out: list[tuple[str, schemas.Message]] = []
         with self._lock:
             if self._closed:
                 return
@@ -263,11 +263,11 @@ class TelemetryBridge:
         v.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         v.mode = px4_mode_label(m.custom_mode, m.base_mode, m.autopilot)
         if not v.alive:
-            v.token = self.session.liveliness().declare_token(tm.uav_alive(v.sysid))
+            v.token = self.session.liveliness().declare_token(keys.uav_alive(v.sysid))
             v.alive = True
             if self.publish_events:
                 kind, text = ("link_restored", "heartbeat back") if v.ever_alive else ("link_up", "first heartbeat")
-                out.append((tm.EVENTS, tm.Event(t=v.t, wall=time.time(), kind=kind, sysid=v.sysid,
+                out.append((keys.EVENTS, schemas.Event(t=v.t, wall=time.time(), kind=kind, sysid=v.sysid,
                                                 message=f"vehicle {v.sysid}: {text}")))
             v.ever_alive = True
             if v.home is None:
@@ -279,14 +279,14 @@ class TelemetryBridge:
         if v.offset is None or v.attitude is None or not _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
             return
         local = (float(m.x), float(m.y), float(m.z))
-        st = tm.State(sysid=v.sysid, t=m.time_boot_ms / 1000.0,
+        st = schemas.State(sysid=v.sysid, t=m.time_boot_ms / 1000.0,
                       position=rounded(FleetFrame.to_fleet_enu(local, v.offset), METRES),
                       velocity=rounded(ned_to_enu(m.vx, m.vy, m.vz), METRES), attitude=v.attitude,
                       local_ned=local, received=wall)
         v.state = st
         if v.clock is not None and v.clock.steady:      # its age when it arrived, not when it was read
             v.latencies.append(arrived_ns(m) / 1e9 - v.clock.our_time(st.t))
-        out.append((tm.uav_state(v.sysid), st))
+        out.append((keys.uav_state(v.sysid), st))
 
     def _on_attitude(self, v: _Vehicle, m, now: float, wall: float, out: list) -> None:
         if _finite(m.roll, m.pitch, m.yaw):         # rounded once here, not at each of the states it goes into
@@ -357,7 +357,7 @@ class TelemetryBridge:
         clock = v.clock = v.round_trip.clock() if v.round_trip is not None else None
         if clock is None or not clock.steady:
             v.latencies.clear()          # ages taken on a clock that no longer holds
-        out.append((tm.uav_health(v.sysid), tm.Health(
+        out.append((keys.uav_health(v.sysid), schemas.Health(
             sysid=v.sysid, t=v.t, mode=v.mode, armed=v.armed, landed_state=v.landed,
             battery_remaining=v.battery, link_age=link_age, rx_rate_hz=v.rx_rate,
             prearm_ok=v.prearm_ok, origin_enu=v.offset, loss=v.loss,
@@ -379,7 +379,7 @@ class TelemetryBridge:
     def check(self, now: float | None = None) -> None:
         """One watchdog pass (the thread calls this at 10 Hz)."""
         now = time.monotonic() if now is None else now
-        out: list[tuple[str, tm._Msg]] = []
+        out: list[tuple[str, schemas.Message]] = []
         ask: list[int] = []
         with self._lock:
             for v in self._vehicles.values():
@@ -393,7 +393,7 @@ class TelemetryBridge:
                             why = (f"nothing heard for {silent:.1f} s of vehicle time" if silent > self.alive_timeout
                                    else f"no heartbeat from its autopilot for {no_hb:.1f} s of vehicle time "
                                         "(other messages still arrive)")
-                            out.append((tm.EVENTS, tm.Event(t=v.t, wall=time.time(), kind="link_lost",
+                            out.append((keys.EVENTS, schemas.Event(t=v.t, wall=time.time(), kind="link_lost",
                                                             sysid=v.sysid, message=f"vehicle {v.sysid}: {why}")))
                         self._health(v, now, out)
                     elif v.home is None and now >= v.next_home_request:
@@ -438,11 +438,11 @@ class TelemetryBridge:
             except Exception:
                 pass
 
-    def _put(self, key: str, obj: tm._Msg) -> None:
+    def _put(self, key: str, obj: schemas.Message) -> None:
         if self._closed:
             return
         try:
-            if self.publishers.put(key, obj) and isinstance(obj, tm.State):
+            if self.publishers.put(key, obj) and isinstance(obj, schemas.State):
                 self.states_published += 1
         except Exception as exc:   # a publishing error must not kill a MAVLink reader thread
             print(f"mav2zenoh: cannot publish {key}: {exc!r}", file=sys.stderr)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, sessions
 from vehicle_sitl.testing import sitl_fleet
 from vehicle_sitl.testing.sitl_fleet import Fleet
 from vehicle_sitl.testing.sitl_wire import drain_split
@@ -50,7 +50,7 @@ def clients(router):
     opened: list[zenoh.Session] = []
 
     def make() -> zenoh.Session:
-        s = zenoh.open(tm.client_config(router))
+        s = zenoh.open(sessions.client_config(router))
         opened.append(s)
         return s
 
@@ -70,11 +70,11 @@ def flight():
     bridge = py("import sys; from bridge.bridge_cli import main; "
                 f"sys.exit(main({urls + ['--connect', router, '--duration', '60']!r}))")
     # ready once every vehicle's state is on zenoh
-    s = zenoh.open(tm.client_config(router))
+    s = zenoh.open(sessions.client_config(router))
     seen = Collector()
-    sub = s.declare_subscriber(tm.UAV_STATE_ALL, seen)
+    sub = s.declare_subscriber(keys.UAV_STATE_ALL, seen)
     for sysid in (1, 2, 3):
-        assert seen.wait(lambda it, k=tm.uav_state(sysid): it[1] == k, 20.0) is not None, \
+        assert seen.wait(lambda it, k=keys.uav_state(sysid): it[1] == k, 20.0) is not None, \
             f"no state from vehicle {sysid}: " + (bridge.stderr.read() if bridge.poll() is not None else "")
     sub.undeclare()
     s.close()

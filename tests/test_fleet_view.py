@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, publishing, schemas
 from ground_station.fleets.mavlink.view import MAX_DELAY_S, MAX_EXTRAPOLATION_S, FleetView
 from vehicle_sitl.testing.zenoh_helpers import open_router
 
@@ -25,7 +25,7 @@ W0 = 1.7e9
 def view():
     session, _ = open_router()
     fv = FleetView(session, [1], speed_factor=K)
-    yield fv, tm.Publishers(session)
+    yield fv, publishing.Publishers(session)
     fv.close()
     session.close()
 
@@ -35,10 +35,10 @@ def _feed(fv: FleetView, pubs, n0: int, n: int, behind_s: float = 0.0) -> None:
     were due, plus behind_s of vehicle time the vehicle has fallen behind the wall clock."""
     for i in range(n0, n0 + n):
         t = i * PERIOD
-        st = tm.State(sysid=1, t=t, position=(t, 0.0, 1.0), velocity=(1.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0),
+        st = schemas.State(sysid=1, t=t, position=(t, 0.0, 1.0), velocity=(1.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0),
                       local_ned=(0.0, t, -1.0), received=W0 + (t + behind_s) / K + LATENCY_WALL)
         seen = fv.wait_update(-1, 0.0)
-        pubs.put(tm.uav_state(1), st)
+        pubs.put(keys.uav_state(1), st)
         fv.wait_update(seen, 2.0)
         assert fv.state(1).state.t == pytest.approx(t)
 
@@ -63,10 +63,10 @@ def test_a_backlog_does_not_move_the_clock(view):
     _feed(fv, pubs, 0, 50)
     for i in range(50, 55):                                     # one backlog, received together
         t = i * PERIOD
-        st = tm.State(sysid=1, t=t, position=(t, 0.0, 1.0), velocity=(1.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0),
+        st = schemas.State(sysid=1, t=t, position=(t, 0.0, 1.0), velocity=(1.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0),
                       local_ned=(0.0, t, -1.0), received=W0 + 54 * PERIOD / K + 0.04)
         seen = fv.wait_update(-1, 0.0)
-        pubs.put(tm.uav_state(1), st)
+        pubs.put(keys.uav_state(1), st)
         fv.wait_update(seen, 2.0)
         assert fv.state(1).wall == pytest.approx(W0 + t / K + LATENCY_WALL, abs=1e-4)
 
@@ -98,9 +98,9 @@ def test_a_vehicle_whose_clock_goes_back_rebooted_and_is_never_flown_again(view)
     assert "restarted" not in fv.why_lost(1)
     newest = fv.state(1).state.t
     for i in (10, 11, 12):                                      # the new boot: t = 0.2 .. 0.24 s
-        st = tm.State(sysid=1, t=i * PERIOD, position=(9.0, 9.0, 0.0), velocity=(0.0, 0.0, 0.0),
+        st = schemas.State(sysid=1, t=i * PERIOD, position=(9.0, 9.0, 0.0), velocity=(0.0, 0.0, 0.0),
                       attitude=(0.0, 0.0, 0.0), local_ned=(0.0, 0.0, 0.0), received=W0 + 30.0)
-        pubs.put(tm.uav_state(1), st)
+        pubs.put(keys.uav_state(1), st)
     deadline = time.monotonic() + 2.0
     while "restarted" not in fv.why_lost(1) and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -113,10 +113,10 @@ def test_waiting_for_the_reference_vehicle_is_not_woken_by_the_others():
     counted but does not wake it (nine vehicles' 450 states a second would, for nothing); the
     reference's own state does, at once."""
     session, _ = open_router()
-    fv, pubs = FleetView(session, [1, 2]), tm.Publishers(session)
+    fv, pubs = FleetView(session, [1, 2]), publishing.Publishers(session)
 
     def publish(sysid: int) -> None:
-        pubs.put(tm.uav_state(sysid), tm.State(sysid=sysid, t=1.0, position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0),
+        pubs.put(keys.uav_state(sysid), schemas.State(sysid=sysid, t=1.0, position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0),
                                                attitude=(0.0, 0.0, 0.0), local_ned=(0.0, 0.0, -1.0),
                                                received=time.time()))
 

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from bridge.mavlink.frames import enu_to_ned, ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import schemas
 from ground_station.cli.sim import main as sim_main
 from ground_station.outputs.flight_mcap import SCENE_RATE_HZ
 
@@ -95,14 +95,14 @@ def test_counts_match_the_time_series_and_times_are_in_order(run):
 def test_the_recorded_formation_is_the_time_series(run):
     folder, _, messages = run
     series = np.load(folder / "timeseries.npz")
-    states = [tm.decode(data, "application/json;mlcs.FormationState/1")
+    states = [schemas.decode(data, "application/json;mlcs.FormationState/1")
               for topic, _, _, data in messages if topic == "mlcs/formation/state"]
     t = np.array([s.t for s in states])
     np.testing.assert_allclose(t, series["t"], atol=1e-12)
     xi = np.array([s.xi for s in states])
     cols = [f"xi{i}_{a}" for i in (1, 2, 3) for a in "xyz"]
     np.testing.assert_allclose(xi, np.column_stack([series[c] for c in cols]), atol=1e-12)
-    kinds = [tm.decode(d, "application/json;mlcs.Event/1").kind for topic, _, _, d in messages if topic == "mlcs/events"]
+    kinds = [schemas.decode(d, "application/json;mlcs.Event/1").kind for topic, _, _, d in messages if topic == "mlcs/events"]
     assert kinds == [e["kind"] for e in json.loads((folder / "events.json").read_text())]
 
 
@@ -215,9 +215,9 @@ def test_heard_samples_are_logged_at_the_flight_time_they_were_heard_at(tmp_path
     flight_t = [0.0]
     rec = FlightMcap(tmp_path / "f.mcap", load_mission("circle-yaw"), start_wall=1000.0, own_messages=False)
     tap = rec.tap(lambda: flight_t[0], 5.0)
-    st = tm.State(sysid=1, t=0.0, position=[1.0, 2.0, 3.0], velocity=[0.0, 0.0, 0.0], attitude=[0.0, 0.0, 0.0],
+    st = schemas.State(sysid=1, t=0.0, position=[1.0, 2.0, 3.0], velocity=[0.0, 0.0, 0.0], attitude=[0.0, 0.0, 0.0],
                   local_ned=[2.0, 1.0, -3.0], received=0.0)
-    payload, encoding = tm.encode(st)
+    payload, encoding = schemas.encode(st)
     for heard in (100.0, 100.1, 100.2):                       # heard 0.2, 0.1 and 0 wall s before the drain
         wall[0] = heard
         tap("mlcs/uav/1/state", payload, encoding)
@@ -253,7 +253,7 @@ def test_truth_is_logged_at_the_flight_time_it_was_due_at(tmp_path, monkeypatch)
     tap = rec.tap(lambda: flight_t[0], 2.0)
 
     def truth(wall: float) -> tuple[bytes, str]:
-        return tm.encode(tm.Truth(sysid=1, t=0.0, wall=wall, origin=(47.0, 8.0, 400.0), local_position=(0.0, 0.0, 1.0),
+        return schemas.encode(schemas.Truth(sysid=1, t=0.0, wall=wall, origin=(47.0, 8.0, 400.0), local_position=(0.0, 0.0, 1.0),
                                   velocity=(0.0, 0.0, 0.0), attitude=(0.0, 0.0, 0.0), body_rates=(0.0, 0.0, 0.0),
                                   wind=(0.0, 0.0, 0.0), motor_speeds=None))
     for wall in (4999.90, 4999.92, 4999.94, 4999.96, 4999.98, 5000.5):   # a burst, the last one's clock ahead

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.link.vehicle_link import VehicleLink
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink.sequence_loss import SequenceLoss
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.testing.zenoh_helpers import Collector, open_router
 
 
@@ -56,12 +56,12 @@ def test_a_jittered_stream_shows_its_loss_not_its_reordering():
     assert counter.missed / (counter.received + counter.missed) == pytest.approx(0.2, abs=0.01)   # ...loss exact
 
 
-def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
+def _health_of(fleet, seconds: float) -> tuple[schemas.Health, tuple[int, int]]:
     """The last Health a bridge on a VehicleLink to the fleet's vehicle published after `seconds`."""
     router, ep = open_router()
-    session = zenoh.open(tm.client_config(ep))
+    session = zenoh.open(sessions.client_config(ep))
     seen = Collector()
-    sub = session.declare_subscriber(tm.UAV_HEALTH_ALL, seen)
+    sub = session.declare_subscriber(keys.UAV_HEALTH_ALL, seen)
     link = VehicleLink(f"udpin://127.0.0.1:{fleet.api_remote_port(0)}")
     bridge = TelemetryBridge(session)
     try:
@@ -72,7 +72,7 @@ def _health_of(fleet, seconds: float) -> tuple[tm.Health, tuple[int, int]]:
         # through 30 % loss the bridge may wait for a second heartbeat, and on a loaded machine the
         # clock fit for another second of clean TIMESYNC answers: the newest Health once it has them
         while time.monotonic() < deadline:
-            health = [h for h in seen.decoded("health") if isinstance(h, tm.Health)]
+            health = [h for h in seen.decoded("health") if isinstance(h, schemas.Health)]
             if health and health[-1].latency_ms is not None:
                 break
             time.sleep(0.1)
@@ -106,10 +106,10 @@ def test_health_reports_the_loss_and_round_trip_of_a_bad_link(fleet_factory):
 
 def test_health_without_link_quality_still_decodes():
     """A Health from an older publisher has no loss or rtt_ms: it decodes, with them None."""
-    h = tm.Health(sysid=1, t=0.0, mode="AUTO.LOITER", armed=False, landed_state="ON_GROUND",
+    h = schemas.Health(sysid=1, t=0.0, mode="AUTO.LOITER", armed=False, landed_state="ON_GROUND",
                   battery_remaining=1.0, link_age=0.1, rx_rate_hz=50.0, loss=0.25, rtt_ms=12.0)
-    payload, enc = tm.encode(h)
-    assert (tm.decode(payload, enc).loss, tm.decode(payload, enc).rtt_ms) == (0.25, 12.0)
+    payload, enc = schemas.encode(h)
+    assert (schemas.decode(payload, enc).loss, schemas.decode(payload, enc).rtt_ms) == (0.25, 12.0)
     old = {k: v for k, v in json.loads(payload).items() if k not in ("loss", "rtt_ms")}
-    back = tm.decode(json.dumps(old).encode(), enc)
+    back = schemas.decode(json.dumps(old).encode(), enc)
     assert back.loss is None and back.rtt_ms is None and back.rx_rate_hz == 50.0

@@ -18,7 +18,7 @@ from test_mav2zenoh import fake, heartbeat
 from bridge import bridge_cli
 from bridge.link.round_trip import RoundTrip
 from bridge.mav2zenoh import ALIVE_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, TelemetryBridge
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas
 from vehicle_sitl.testing.zenoh_helpers import Collector
 
 STATE_HZ = 50.0
@@ -30,8 +30,8 @@ def _alive_events(clients, sysid: int) -> tuple[Collector, Collector, list]:
     """Collectors of vehicle `sysid`'s liveliness samples and of the bridge's events."""
     s = clients()
     alive, events = Collector(), Collector()
-    subs = [s.liveliness().declare_subscriber(tm.uav_alive(sysid), alive, history=True),
-            s.declare_subscriber(tm.EVENTS, events)]
+    subs = [s.liveliness().declare_subscriber(keys.uav_alive(sysid), alive, history=True),
+            s.declare_subscriber(keys.EVENTS, events)]
     return alive, events, subs
 
 
@@ -43,10 +43,10 @@ def _delete(alive: Collector, timeout: float):
     return alive.wait(lambda it: it[2] == zenoh.SampleKind.DELETE, timeout)
 
 
-def _lost_event(events: Collector, sysid: int) -> tm.Event:
+def _lost_event(events: Collector, sysid: int) -> schemas.Event:
     it = events.wait(lambda it: b"link_lost" in it[4], 3.0)
     assert it is not None, "no link_lost event"
-    ev = tm.decode(it[4], it[3])
+    ev = schemas.decode(it[4], it[3])
     assert ev.sysid == sysid
     return ev
 
@@ -99,7 +99,7 @@ def test_silence_is_counted_on_the_vehicle_clock_timesync_measured(clients):
     rate = 4.0
     alive, events, subs = _alive_events(clients, 12)
     health = Collector()
-    subs.append(clients().declare_subscriber(tm.uav_health(12), health))
+    subs.append(clients().declare_subscriber(keys.uav_health(12), health))
     b = TelemetryBridge(clients())
     rt = RoundTrip()
     b.attach(12, lambda _cb: None, rt)
@@ -108,8 +108,8 @@ def test_silence_is_counted_on_the_vehicle_clock_timesync_measured(clients):
         b.on_message(12, fake(heartbeat(), 12))
         assert _put(alive) is not None
         last = _states(b, 12, 1.5, each=lambda k: k % 5 == 0 and _answer(rt, 100.0 + rate * (time.monotonic() - start)))
-        skew = health.wait(lambda it: it[0] <= last and tm.decode(it[4], it[3]).clock_skew is not None, 0.0)
-        assert skew is not None and tm.decode(skew[4], skew[3]).clock_skew == pytest.approx(rate, rel=0.02)
+        skew = health.wait(lambda it: it[0] <= last and schemas.decode(it[4], it[3]).clock_skew is not None, 0.0)
+        assert skew is not None and schemas.decode(skew[4], skew[3]).clock_skew == pytest.approx(rate, rel=0.02)
         gone = _delete(alive, 3.0)
         assert gone is not None, "no DELETE after the silence"
         assert ALIVE_TIMEOUT_S / rate - 0.05 < gone[0] - last < ALIVE_TIMEOUT_S / rate + WATCHDOG_S + SLACK_S, \

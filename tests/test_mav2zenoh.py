@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.link.vehicle_link import VehicleLink
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink.frames import FleetFrame, ned_to_geodetic
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.testing.zenoh_helpers import HOME, POSITIONS, Collector, open_router, py, stop_proc
 
 
@@ -38,7 +38,7 @@ def test_bridge_state_health_and_liveliness(clients):
     silence and PUT again when the heartbeat returns."""
     bridge_s, sub_s = clients(), clients()
     alive, data = Collector(), Collector()
-    subs = [sub_s.liveliness().declare_subscriber(tm.UAV_ALIVE_ALL, alive, history=True),
+    subs = [sub_s.liveliness().declare_subscriber(keys.UAV_ALIVE_ALL, alive, history=True),
             sub_s.declare_subscriber("mlcs/**", data)]
     time.sleep(0.2)
     asked: list[int] = []
@@ -64,7 +64,7 @@ def test_bridge_state_health_and_liveliness(clients):
         b.on_message(7, fake(mav.MAVLink_local_position_ned_message(1040, 9.0, 9.0, -9.0, 0, 0, 0), 8))
         it = data.wait(lambda it: it[1] == "mlcs/uav/7/state", 3.0)
         assert it is not None
-        st = tm.decode(it[4], it[3])
+        st = schemas.decode(it[4], it[3])
         assert st.sysid == 7 and st.t == pytest.approx(1.02)
         assert st.position == pytest.approx((3.0 + 2.0, 25.0 + 1.0, 3.0), abs=0.02)
         assert st.velocity == pytest.approx((0.0, 0.5, 0.0))
@@ -83,11 +83,11 @@ def test_bridge_state_health_and_liveliness(clients):
         gone = alive.wait(lambda it: it[2] == zenoh.SampleKind.DELETE, 3.0)
         assert gone is not None and 0.9 < gone[0] - t_last < 1.5
         assert not b.is_alive(7)
-        assert data.wait(lambda it: it[1] == tm.EVENTS and b"link_lost" in it[4], 2.0) is not None
+        assert data.wait(lambda it: it[1] == keys.EVENTS and b"link_lost" in it[4], 2.0) is not None
         # heartbeat back: PUT again
         b.on_message(7, fake(heartbeat(), 7))
         assert alive.wait(lambda it: it[0] > gone[0] and it[2] == zenoh.SampleKind.PUT, 3.0) is not None
-        assert data.wait(lambda it: it[1] == tm.EVENTS and b"link_restored" in it[4], 2.0) is not None
+        assert data.wait(lambda it: it[1] == keys.EVENTS and b"link_restored" in it[4], 2.0) is not None
     finally:
         b.close()
     # closing the bridge drops its tokens: a second DELETE
@@ -134,14 +134,14 @@ def test_bridge_fleet_origin_is_the_named_vehicle(clients, how):
 # ----- real SITL vehicles -----------------------------------------------------------------------
 def test_sitl_states_in_one_fleet_frame(flight):
     fleet, ep = flight
-    s = zenoh.open(tm.client_config(ep))
+    s = zenoh.open(sessions.client_config(ep))
     data, alive = Collector(), Collector()
     subs = [s.declare_subscriber("mlcs/uav/**", data),
-            s.liveliness().declare_subscriber(tm.UAV_ALIVE_ALL, alive, history=True)]
+            s.liveliness().declare_subscriber(keys.UAV_ALIVE_ALL, alive, history=True)]
     for sysid in (1, 2, 3):
-        assert data.wait(lambda it, k=tm.uav_state(sysid): it[1] == k, 15.0) is not None, f"no state from {sysid}"
-        assert alive.wait(lambda it, k=tm.uav_alive(sysid): it[1] == k and it[2] == zenoh.SampleKind.PUT, 5.0)
-    assert data.wait(lambda it: it[1] == tm.uav_health(3), 5.0) is not None
+        assert data.wait(lambda it, k=keys.uav_state(sysid): it[1] == k, 15.0) is not None, f"no state from {sysid}"
+        assert alive.wait(lambda it, k=keys.uav_alive(sysid): it[1] == k and it[2] == zenoh.SampleKind.PUT, 5.0)
+    assert data.wait(lambda it: it[1] == keys.uav_health(3), 5.0) is not None
     states = data.decoded("state")
     for sysid, (e, n) in zip((1, 2, 3), POSITIONS):
         last = [st for st in states if st.sysid == sysid][-1]
@@ -149,9 +149,9 @@ def test_sitl_states_in_one_fleet_frame(flight):
         assert abs(last.local_ned[0]) < 0.05 and abs(last.local_ned[1]) < 0.05
         assert 0.0 <= time.time() - last.received < 5.0 and last.t > 0
     # the rate needs a 0.25 s window: wait for a Health that has one
-    it = data.wait(lambda it: it[1] == tm.uav_health(3) and tm.decode(it[4], it[3]).rx_rate_hz > 10, 3.0)
+    it = data.wait(lambda it: it[1] == keys.uav_health(3) and schemas.decode(it[4], it[3]).rx_rate_hz > 10, 3.0)
     assert it is not None, data.decoded("health")
-    health = tm.decode(it[4], it[3])
+    health = schemas.decode(it[4], it[3])
     assert health.link_age < 1.5 and health.landed_state == "ON_GROUND" and health.mode == "AUTO.LOITER"
     assert health.origin_enu == pytest.approx((0.0, 25.0, 0.0), abs=0.05) and health.prearm_ok
     for sub in subs:
@@ -162,9 +162,9 @@ def test_sitl_states_in_one_fleet_frame(flight):
 def test_liveliness_delete_when_vehicle_killed(fleet_factory):
     fleet = fleet_factory(1)
     router_session, ep = open_router()      # its own router: no other test's uav/1 token
-    bridge_s, sub_s = zenoh.open(tm.client_config(ep)), zenoh.open(tm.client_config(ep))
+    bridge_s, sub_s = zenoh.open(sessions.client_config(ep)), zenoh.open(sessions.client_config(ep))
     alive = Collector()
-    sub = sub_s.liveliness().declare_subscriber(tm.UAV_ALIVE_ALL, alive, history=True)
+    sub = sub_s.liveliness().declare_subscriber(keys.UAV_ALIVE_ALL, alive, history=True)
     link = VehicleLink(f"udpin://127.0.0.1:{fleet.api_remote_port(0)}")
     bridge = TelemetryBridge(bridge_s, request_home=lambda sysid: link.request_message(242, timeout=0.5))
     link.add_listener(bridge.listener(None))
@@ -199,9 +199,9 @@ def test_liveliness_delete_when_bridge_killed(fleet_factory):
     """A bridge crash shows as a liveliness DELETE too (its session's tokens vanish with it)."""
     fleet = fleet_factory(1)
     router_session, ep = open_router()
-    sub_s = zenoh.open(tm.client_config(ep))
+    sub_s = zenoh.open(sessions.client_config(ep))
     alive = Collector()
-    sub = sub_s.liveliness().declare_subscriber(tm.UAV_ALIVE_ALL, alive, history=True)
+    sub = sub_s.liveliness().declare_subscriber(keys.UAV_ALIVE_ALL, alive, history=True)
     url = f"udpin://127.0.0.1:{fleet.api_remote_port(0)}"
     bridge = py(f"import sys; from bridge.bridge_cli import main; sys.exit(main([{url!r}, '--connect', {ep!r}]))")
     try:

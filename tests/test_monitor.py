@@ -8,7 +8,7 @@ import time
 
 import msgspec
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas
 from vehicle_sitl.testing.zenoh_helpers import py
 
 
@@ -22,12 +22,12 @@ def test_monitor_json_from_another_process(flight):
     assert len(lines) == 5
     for line in lines:
         rec = json.loads(line)
-        assert tm.sysid_from_key(rec["key"]) in (1, 2, 3)
+        assert keys.sysid_from_key(rec["key"]) in (1, 2, 3)
         if rec["schema"] is None:
             assert rec["kind"] in ("alive", "lost")
             continue
-        obj = msgspec.convert(rec["data"], tm.SCHEMAS[rec["schema"]])
-        assert obj.sysid == tm.sysid_from_key(rec["key"])
+        obj = msgspec.convert(rec["data"], schemas.SCHEMAS[rec["schema"]])
+        assert obj.sysid == keys.sysid_from_key(rec["key"])
 
 
 def test_monitor_json_with_a_stdout_nobody_reads(flight):

@@ -20,7 +20,7 @@ from test_fly import quick_mission
 from bridge.link.vehicle_link import VehicleLink
 from bridge.mavlink.dialect import mavlink
 from bridge.mavlink.url import parse_url, url_sysid, with_sysid
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, sessions
 from vehicle_sitl.testing.sitl_fleet import Fleet
 from vehicle_sitl.testing.zenoh_helpers import Collector, py, stop_proc
 
@@ -89,8 +89,8 @@ def test_links_to_two_vehicles_share_one_connection(one_link_fleet):
 
 def _bridged(url: str, router: str, seconds: float) -> tuple[set[int], str]:
     got = Collector()
-    s = zenoh.open(tm.client_config(router))
-    sub = s.declare_subscriber(tm.UAV_STATE_ALL, got)
+    s = zenoh.open(sessions.client_config(router))
+    sub = s.declare_subscriber(keys.UAV_STATE_ALL, got)
     bridge = py("import sys; from bridge.bridge_cli import main; "
                 f"sys.exit(main([{url!r}, '--connect', {router!r}, '--duration', {str(seconds)!r}]))")
     try:

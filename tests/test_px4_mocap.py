@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge.mavlink.frames import geodetic_to_ned, ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.px4 import sih as px4_sih
 from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihError, Px4SihFleet, home_of, px4_dir
 from vehicle_sitl.px4.sih_relay import ORIGIN_S, Mocap
@@ -82,10 +82,10 @@ def mocap_fleet(router):
 def test_px4_on_mocap_knows_where_it_is_to_centimetres(mocap_fleet, router):
     """Home where it was put, and EKF2's position within 3 cm of SIH's truth on the ground (on
     SIH's GPS, 0.2-0.35 m), with an accuracy that lets the 2 m triangle pass the audit."""
-    session = zenoh.open(tm.client_config(router))
-    truth: dict[int, tm.Truth] = {}
-    sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, lambda s: truth.__setitem__(
-        int(str(s.key_expr).split("/")[2]), tm.decode(s.payload.to_bytes(), str(s.encoding))))
+    session = zenoh.open(sessions.client_config(router))
+    truth: dict[int, schemas.Truth] = {}
+    sub = session.declare_subscriber(keys.SIM_TRUTH_ALL, lambda s: truth.__setitem__(
+        int(str(s.key_expr).split("/")[2]), schemas.decode(s.payload.to_bytes(), str(s.encoding))))
     try:
         for inst in mocap_fleet.instances:
             c = MavClient(inst.api_port, sysid=inst.sysid)

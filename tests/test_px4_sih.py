@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge.mavlink.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.px4 import sih as px4_sih
 from vehicle_sitl.px4.sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
 from vehicle_sitl.px4.sih_relay import truth_from_hil
@@ -110,7 +110,7 @@ def test_sih_truth_becomes_mlcs_truth_in_the_homes_enu_frame():
     assert t.attitude == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)         # facing east is ENU yaw 0
     assert t.body_rates == pytest.approx((0.1, -0.2, -0.3))               # FRD -> FLU
     assert t.wind is None and t.motor_speeds is None
-    assert tm.decode(tm.encode(t)[0], tm.encode(t)[1]) == t
+    assert schemas.decode(schemas.encode(t)[0], schemas.encode(t)[1]) == t
 
 
 @pytest.mark.px4
@@ -185,9 +185,9 @@ def test_px4_sih_lays_out_ports_sysids_and_homes_on_loopback(px4_fleet):
 @pytest.mark.px4
 @needs_px4
 def test_sih_truth_is_published_on_the_vehicles_clock(router, px4_fleet):
-    got: dict[int, list[tm.Truth]] = {}
-    session = zenoh.open(tm.client_config(router))
-    sub = session.declare_subscriber(tm.SIM_TRUTH_ALL, lambda s: got.setdefault((m := tm.decode(s)).sysid, []).append(m))
+    got: dict[int, list[schemas.Truth]] = {}
+    session = zenoh.open(sessions.client_config(router))
+    sub = session.declare_subscriber(keys.SIM_TRUTH_ALL, lambda s: got.setdefault((m := schemas.decode(s)).sysid, []).append(m))
     c = MavClient(px4_fleet.instances[1].api_port, sysid=2)
     try:
         time.sleep(2.0)

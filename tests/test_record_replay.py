@@ -16,7 +16,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, publishing, schemas, sessions
 from ground_station.cli.sim import main as sim_main
 from vehicle_sitl.testing.zenoh_helpers import ROOT, Collector, env_without_zenoh, mlcs, open_router, stop_proc
 
@@ -95,19 +95,19 @@ def test_record_then_replay_to_a_monitor(router, tmp_path):
     out = tmp_path / "rec.mcap"
     rec = mlcs("record", "--out", str(out), "--connect", endpoint, "--duration", "4", "mlcs/**")
     _started(rec, "mlcs record:")
-    _until_subscribed(session, tm.FORMATION_STATE)
+    _until_subscribed(session, keys.FORMATION_STATE)
     # a second subscriber of the router's, in this process: when it has the last sample, the
     # router has sent it to every subscriber (the recorder's delivery is not observable from here)
-    twin = zenoh.open(tm.client_config(endpoint))
+    twin = zenoh.open(sessions.client_config(endpoint))
     heard = Collector()
-    twin.declare_subscriber(tm.EVENTS, heard)
-    _until_subscribed(session, tm.EVENTS)
-    pubs = tm.Publishers(session)
+    twin.declare_subscriber(keys.EVENTS, heard)
+    _until_subscribed(session, keys.EVENTS)
+    pubs = publishing.Publishers(session)
     for k in range(N):
-        pubs.put(tm.FORMATION_STATE, tm.FormationState(t=k * PERIOD_S, q_d=[0.0] * 9, q=[float(k)] * 9,
+        pubs.put(keys.FORMATION_STATE, schemas.FormationState(t=k * PERIOD_S, q_d=[0.0] * 9, q=[float(k)] * 9,
                                                        xi_d=[0.0] * 9, xi=[0.0] * 9, lyapunov=0.0))
         time.sleep(PERIOD_S)                          # the pace the replay keeps (a pace, not a wait)
-    pubs.put(tm.EVENTS, tm.Event(t=1.0, wall=time.time(), kind="phase", message="phase mission", phase="mission"))
+    pubs.put(keys.EVENTS, schemas.Event(t=1.0, wall=time.time(), kind="phase", message="phase mission", phase="mission"))
     assert heard.wait(lambda it: True, 10.0) is not None, "the last sample never left the router"
     twin.close()
     pubs.close()
@@ -115,18 +115,18 @@ def test_record_then_replay_to_a_monitor(router, tmp_path):
     with open(out, "rb") as f:
         reader = make_reader(f)
         got = [(ch.topic, sc.name, m.log_time, m.data) for sc, ch, m in reader.iter_messages()]
-    states = [g for g in got if g[0] == tm.FORMATION_STATE]
+    states = [g for g in got if g[0] == keys.FORMATION_STATE]
     assert len(states) == N and {g[1] for g in states} == {"mlcs.FormationState/1"}
-    assert [tm.decode(g[3], tm.encoding_of(tm.FormationState)).q[0] for g in states] == list(range(N))
-    assert [g[1] for g in got if g[0] == tm.EVENTS] == ["mlcs.Event/1"]
+    assert [schemas.decode(g[3], schemas.encoding_of(schemas.FormationState)).q[0] for g in states] == list(range(N))
+    assert [g[1] for g in got if g[0] == keys.EVENTS] == ["mlcs.Event/1"]
 
     monitor = _monitor_lines(endpoint, 4.0)
-    _until_subscribed(session, tm.FORMATION_STATE)    # the monitor is listening
+    _until_subscribed(session, keys.FORMATION_STATE)    # the monitor is listening
     replay = mlcs("replay", str(out), "--connect", endpoint, "--speed", "2")
     r_out, r_err = replay.communicate(timeout=30)
     assert replay.returncode == 0, r_err
     assert f"{N + 1} samples" in r_err
-    seen = _replayed(monitor, tm.FORMATION_STATE)
+    seen = _replayed(monitor, keys.FORMATION_STATE)
     assert [s["data"]["q"][0] for s in seen] == list(range(N))       # all of it, in order
     assert seen[0]["schema"] == "mlcs.FormationState/1"
 
@@ -138,7 +138,7 @@ def test_a_run_folders_flight_mcap_replays_its_zenoh_topics(router, tmp_path):
     series_t = np.load(folder / "timeseries.npz")["t"]
     monitor = _monitor_lines(endpoint, 60.0)
     lines = _Lines(monitor)
-    _until_subscribed(session, tm.FORMATION_STATE)    # the monitor is listening
+    _until_subscribed(session, keys.FORMATION_STATE)    # the monitor is listening
     t0 = time.monotonic()
     replay = mlcs("replay", str(folder / "flight.mcap"), "--connect", endpoint, "--speed", "20")
     _, r_err = replay.communicate(timeout=60)
@@ -146,11 +146,11 @@ def test_a_run_folders_flight_mcap_replays_its_zenoh_topics(router, tmp_path):
     assert replay.returncode == 0, r_err
     def last_tick(line: str) -> bool:                 # the last mission tick reached the monitor
         r = json.loads(line)
-        return r["key"] == tm.FORMATION_STATE and r["data"]["t"] == float(series_t[-1])
+        return r["key"] == keys.FORMATION_STATE and r["data"]["t"] == float(series_t[-1])
     assert lines.wait(last_tick, 20.0), lines.lines[-3:]
     monitor.send_signal(signal.SIGTERM)               # which stops cleanly, with everything printed
     assert monitor.wait(timeout=30) == 0, monitor.stderr.read()
-    seen = lines.records(tm.FORMATION_STATE)
+    seen = lines.records(keys.FORMATION_STATE)
     np.testing.assert_allclose([s["data"]["t"] for s in seen], series_t)   # every mission tick, in order
     flight_s = (json.loads((folder / "report.json").read_text())["phases"][-1]["start_s"])
     assert took >= flight_s / 20 * 0.9                                     # at its pace, not at once

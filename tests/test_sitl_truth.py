@@ -15,7 +15,7 @@ import pytest
 from test_fly import SPEED, fly_cmd, free_tcp_port, quick_mission, run_folder
 
 from bridge.mavlink.frames import attitude_enu_to_ned, ned_to_enu
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas
 from ground_station.outputs.run_log import read_timeseries
 from vehicle_sitl.control.sensors import PRESETS
 from vehicle_sitl.testing.sitl_fleet import MavClient, zenoh_endpoint
@@ -39,7 +39,7 @@ def _collect(c: MavClient, kinds: list[str], wall_s: float, sim_s: float | None 
     return out
 
 
-def _nearest(truth: list[tm.Truth], times: np.ndarray, t: float) -> tm.Truth | None:
+def _nearest(truth: list[schemas.Truth], times: np.ndarray, t: float) -> schemas.Truth | None:
     k = int(np.argmin(np.abs(times - t)))
     return truth[k] if abs(times[k] - t) < HALF_STEP_S else None
 
@@ -53,7 +53,7 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
     router, ep = open_router()
     try:
         seen = Collector()
-        router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+        router.declare_subscriber(keys.SIM_TRUTH_ALL, seen)
         fleet = fleet_factory(1, speed_factor=2.0, extra=["--zenoh", ep])
         c = fleet.client(0)
         assert c.wait_healthy(15)
@@ -61,7 +61,7 @@ def test_truth_carries_what_the_vehicle_integrates(fleet_factory):
         assert c.command(ARM, 1) == ACCEPTED and c.command(TAKEOFF, *[NAN] * 7) == ACCEPTED
         msgs = [m for _, m in _collect(c, ["LOCAL_POSITION_NED", "ATTITUDE"], 30.0, sim_s=6.0)]
         c.close()
-        truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
+        truth = [s for s in seen.decoded("truth") if isinstance(s, schemas.Truth)]
     finally:
         router.close()
     assert truth and {s.sysid for s in truth} == {1}
@@ -103,11 +103,11 @@ def _estimates(clients: list[MavClient], count: int, after_ms: int, wall_s: floa
     return got
 
 
-def _truth_until(seen: Collector, sysids: list[int], t: float, wall_s: float = 10.0) -> dict[int, list[tm.Truth]]:
+def _truth_until(seen: Collector, sysids: list[int], t: float, wall_s: float = 10.0) -> dict[int, list[schemas.Truth]]:
     """Each vehicle's truth samples, once they reach vehicle time t (they come in bursts)."""
     deadline = time.monotonic() + wall_s
     while True:
-        truth = [s for s in seen.decoded("truth") if isinstance(s, tm.Truth)]
+        truth = [s for s in seen.decoded("truth") if isinstance(s, schemas.Truth)]
         by = {i: [s for s in truth if s.sysid == i] for i in sysids}
         if all(b and b[-1].t >= t for b in by.values()) or time.monotonic() > deadline:
             return by
@@ -124,7 +124,7 @@ def test_truth_is_the_true_state_not_the_estimate(fleet_factory):
     router, ep = open_router()
     try:
         seen = Collector()
-        router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+        router.declare_subscriber(keys.SIM_TRUTH_ALL, seen)
         fleet = fleet_factory(3, speed_factor=2.0, extra=["--zenoh", ep, "--sensors", "rtk"])
         clients = [fleet.client(i) for i in range(3)]
         estimates = _estimates(clients, 150, after_ms=1500)         # the estimator warmed up
@@ -179,7 +179,7 @@ def test_truth_never_slows_the_vehicle(fleet_factory):
     router, _ = open_router(ep)
     try:
         seen = Collector()
-        router.declare_subscriber(tm.SIM_TRUTH_ALL, seen)
+        router.declare_subscriber(keys.SIM_TRUTH_ALL, seen)
         assert seen.wait(lambda it: True, 10.0) is not None, "the publisher never reached the router"
         n0 = len(seen.decoded("truth"))
         time.sleep(3.0)

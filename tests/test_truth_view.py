@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bridge.mavlink.frames import FleetFrame, ned_to_geodetic
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import schemas
 from ground_station.fleets.mavlink.truth_view import MAX_GAP_S, TruthView
 
 HOME = (47.397742, 8.545594, 488.0)
@@ -36,12 +36,12 @@ def motion(sysid: int, t: float) -> tuple[np.ndarray, np.ndarray]:
             np.array([-r * om * s, r * om * c, 0.1 + 0.6 * math.cos(3 * t)]))
 
 
-def sample(sysid: int, t: float, **change) -> tm.Truth:
+def sample(sysid: int, t: float, **change) -> schemas.Truth:
     p, v = motion(sysid, t)
     fields = dict(sysid=sysid, t=t, wall=wall_of(sysid, t), origin=ORIGINS[sysid], local_position=tuple(p.tolist()),
                   velocity=tuple(v.tolist()), attitude=(0.0, 0.0, 1.0), body_rates=(0.0, 0.0, 0.0),
                   wind=(0.0, 0.0, 0.0), motor_speeds=(361.0,) * 4)
-    return tm.Truth(**{**fields, **change})
+    return schemas.Truth(**{**fields, **change})
 
 
 def fleet_position(frame: FleetFrame, sysid: int, t: float) -> np.ndarray:
@@ -91,7 +91,7 @@ def test_restart_foreign_vehicle_and_unknown_frame(frame_and_view):
     assert view.samples(1) == 1
     far = sample(2, 1.0, origin=ned_to_geodetic(60.0, 0.0, 0.0, *HOME))
     assert not view.add(far) and view.refused == 1          # a vehicle 2 whose home is not ours
-    assert not view.add(tm.Truth(**{**tm.to_builtins(sample(2, 1.0)), "sysid": 3}))   # not in the fleet
+    assert not view.add(schemas.Truth(**{**schemas.to_builtins(sample(2, 1.0)), "sysid": 3}))   # not in the fleet
     blind = TruthView(None, [1], lambda: None, lambda s: None)
     assert not blind.add(sample(1, 1.0)) and blind.samples(1) == 0   # before the fleet frame is known
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from bridge.link_impairment import ImpairedLine, Impairment
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import schemas
 from vehicle_sitl.autopilot.commander import Commander, Home
 from vehicle_sitl.autopilot.params import Params
 from vehicle_sitl.clock import SimClock
@@ -117,10 +117,10 @@ class VehicleProcess:
         self._steps = 0
         self.handler_errors = 0
 
-    def _conditions(self) -> tm.SimConditions:
+    def _conditions(self) -> schemas.SimConditions:
         """What this vehicle simulates, for the ground station's run folder (mlcs/sim/<id>/conditions)."""
         c = self.cfg
-        return tm.SimConditions(sysid=c.sysid, speed_factor=c.speed_factor, sensors=c.sensors,
+        return schemas.SimConditions(sysid=c.sysid, speed_factor=c.speed_factor, sensors=c.sensors,
                                 wind_mean=tuple(c.wind_mean), gust_sigma=c.gust_sigma, turbulence=c.turbulence,
                                 shared_gusts=c.shared_gusts, drag_kg_s=c.drag, observer=c.observer, seed=c.seed,
                                 link=c.link.as_dict(), model_error=self.vehicle.model_error.as_dict())

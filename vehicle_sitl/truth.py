@@ -21,7 +21,7 @@ from collections import deque
 
 import zenoh
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, publishing, schemas, sessions
 from bridge.zenoh.resolution import METRES, RAD_PER_S_MOTOR, RADIANS, rounded
 from vehicle_sitl.dynamics.model import State
 
@@ -44,12 +44,12 @@ class TruthPublisher:
     """
 
     def __init__(self, sysid: int, origin: Vec3, endpoint: str | None = None,
-                 conditions: tm.SimConditions | None = None) -> None:
+                 conditions: schemas.SimConditions | None = None) -> None:
         self.sysid = sysid
         self.conditions = conditions
         self.origin = tuple(float(v) for v in origin)
         self.endpoint = endpoint
-        self.key = tm.sim_truth(sysid)
+        self.key = keys.sim_truth(sysid)
         self.dropped = 0          # samples pushed out of the full queue (no router, or a slow thread)
         self.published = 0
         self.connected = False
@@ -69,9 +69,9 @@ class TruthPublisher:
         if len(self._queue) >= BURST and not self._wake.is_set():
             self._wake.set()
 
-    def message(self, t: float, wall: float, s: State, wind: Vec3) -> tm.Truth:
+    def message(self, t: float, wall: float, s: State, wind: Vec3) -> schemas.Truth:
         """The mlcs.Truth payload of one sample (the model's state is already ENU/FLU)."""
-        return tm.Truth(sysid=self.sysid, t=t, wall=wall, origin=self.origin,
+        return schemas.Truth(sysid=self.sysid, t=t, wall=wall, origin=self.origin,
                         local_position=rounded((s.x, s.y, s.z), METRES), velocity=rounded((s.vx, s.vy, s.vz), METRES),
                         attitude=rounded((s.phi, s.theta, s.psi), RADIANS), body_rates=rounded((s.p, s.q, s.r), METRES),
                         wind=rounded(wind, METRES), motor_speeds=rounded((s.w1, s.w2, s.w3, s.w4), RAD_PER_S_MOTOR))
@@ -80,10 +80,10 @@ class TruthPublisher:
         """A client session, retried until a router answers or close() is called."""
         while not self._stop.is_set():
             try:
-                if tm.config_source() == "defaults":
-                    return zenoh.open(tm.client_config(self.endpoint, CONNECT_TIMEOUT_S))
-                return zenoh.open(tm.load_config("client"))     # ZENOH_CONFIG, as every mlcs client
-            except (zenoh.ZError, tm.ConfigError):
+                if sessions.config_source() == "defaults":
+                    return zenoh.open(sessions.client_config(self.endpoint, CONNECT_TIMEOUT_S))
+                return zenoh.open(sessions.load_config("client"))     # ZENOH_CONFIG, as every mlcs client
+            except (zenoh.ZError, sessions.ConfigError):
                 self._stop.wait(RETRY_WALL_S)
         return None
 
@@ -92,12 +92,12 @@ class TruthPublisher:
         if session is None:
             return
         self.connected = True
-        pubs = tm.Publishers(session)
+        pubs = publishing.Publishers(session)
         told = -CONDITIONS_EVERY_WALL_S
         try:
             while not self._stop.is_set():
                 if self.conditions is not None and time.monotonic() - told >= CONDITIONS_EVERY_WALL_S:
-                    pubs.put(tm.sim_conditions(self.sysid), self.conditions)
+                    pubs.put(keys.sim_conditions(self.sysid), self.conditions)
                     told = time.monotonic()
                 self._wake.wait(BURST_WALL_S)
                 self._wake.clear()
@@ -116,6 +116,6 @@ class TruthPublisher:
 
     def summary(self) -> str:
         """One line for the vehicle's exit report."""
-        where = (self.endpoint or tm.default_endpoint()) if tm.config_source() == "defaults" else tm.config_source()
+        where = (self.endpoint or sessions.default_endpoint()) if sessions.config_source() == "defaults" else sessions.config_source()
         state = "connected" if self.connected else "never reached a router"
         return f"truth on {self.key} via {where}: {state}, {self.published} published, {self.dropped} dropped"

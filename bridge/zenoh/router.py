@@ -9,7 +9,7 @@ import os
 import sys
 
 from bridge.stop_signal import stop_on_signals, wait_until_stopped
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import sessions
 
 
 def router_main(argv: list[str] | None = None) -> int:
@@ -17,33 +17,33 @@ def router_main(argv: list[str] | None = None) -> int:
     router until Ctrl-C/SIGTERM; --connect joins it to other routers (one per host)."""
     p = argparse.ArgumentParser(prog="mlcs router", description=(
         "Run the zenoh router every mlcs process connects to (loopback only, no scouting). "
-        f"Default endpoint: ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT}; a JSON5 config from "
-        f"--zenoh-config or ${tm.CONFIG_ENV} replaces the defaults. With --connect, the router joins "
+        f"Default endpoint: ${sessions.ENDPOINT_ENV} or {sessions.DEFAULT_ROUTER_ENDPOINT}; a JSON5 config from "
+        f"--zenoh-config or ${sessions.CONFIG_ENV} replaces the defaults. With --connect, the router joins "
         "the routers of other hosts (router to router), retrying until they answer."))
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help=f"endpoint to listen on, repeatable (default {tm.default_endpoint()})")
+                   help=f"endpoint to listen on, repeatable (default {sessions.default_endpoint()})")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another host's router to join, repeatable (e.g. tcp/192.168.1.10:7447)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="exit after S seconds")
     a = p.parse_args(argv)
     stop = stop_on_signals()
-    if (a.zenoh_config or os.environ.get(tm.CONFIG_ENV, "").strip()) and (a.listen or a.connect):
+    if (a.zenoh_config or os.environ.get(sessions.CONFIG_ENV, "").strip()) and (a.listen or a.connect):
         print("mlcs router: --listen/--connect and a zenoh config file exclude each other "
               "(put the endpoints in the file)", file=sys.stderr)
         return 2
     try:
-        if a.zenoh_config or os.environ.get(tm.CONFIG_ENV, "").strip():
-            session = tm.open_session("router", a.zenoh_config)
+        if a.zenoh_config or os.environ.get(sessions.CONFIG_ENV, "").strip():
+            session = sessions.open_session("router", a.zenoh_config)
         else:
-            session = tm.open_session_with(tm.router_config(a.listen, a.connect), "router",
+            session = sessions.open_session_with(sessions.router_config(a.listen, a.connect), "router",
                                            endpoint=", ".join(a.listen or []))
-    except tm.ConfigError as exc:
+    except sessions.ConfigError as exc:
         print(f"mlcs router: {exc}", file=sys.stderr)
         return 1
-    where = tm.config_source(a.zenoh_config)
+    where = sessions.config_source(a.zenoh_config)
     if where == "defaults":
-        where = ", ".join(a.listen or [tm.default_endpoint()]) + \
+        where = ", ".join(a.listen or [sessions.default_endpoint()]) + \
             (f"; joined to {', '.join(a.connect)}" if a.connect else "")
     print(f"mlcs router: zenoh router {session.zid()} listening ({where}); Ctrl-C to stop",
           file=sys.stderr, flush=True)

@@ -21,7 +21,7 @@ from pathlib import Path
 from bridge.mavlink import signing_key
 from bridge.mavlink.px4 import sitl_api_urls
 from bridge.mavlink.url import parse_url
-from bridge.zenoh import telemetry
+from bridge.zenoh import sessions
 from ground_station.environment import AirspaceError, SeparationError
 from ground_station.fleets.mavlink.fleet import MavlinkFleet
 from ground_station.fleets.mavlink.preflight import PreflightRefusal
@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go")
     p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config file (else ZENOH_CONFIG)")
     p.add_argument("--listen", default=None, help="zenoh router endpoint to listen on "
-                   f"(default {telemetry.DEFAULT_ROUTER_ENDPOINT})")
+                   f"(default {sessions.DEFAULT_ROUTER_ENDPOINT})")
     p.add_argument("--connect", default=None, help="join an existing zenoh router at ENDPOINT instead")
     p.add_argument("--duration", type=float, default=None, help="fly only the first S seconds of the mission")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="seconds to wait for each vehicle")
@@ -113,8 +113,8 @@ def _mission(a: argparse.Namespace):
 
 def _open_session(a: argparse.Namespace):
     if a.connect:
-        return telemetry.open_session("client", a.zenoh_config, a.connect)
-    return telemetry.open_session("router", a.zenoh_config, a.listen)
+        return sessions.open_session("client", a.zenoh_config, a.connect)
+    return sessions.open_session("router", a.zenoh_config, a.listen)
 
 
 def _judged_on_truth(outcome, fleet: AssignedFleet, layer: FormationLayer):

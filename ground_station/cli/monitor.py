@@ -28,7 +28,7 @@ import time
 
 import zenoh
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, sessions
 from ground_station.outputs.monitor import REFRESH_PLAIN_S, REFRESH_TTY_S, JsonOutput, MonitorModel, TableOutput
 
 
@@ -36,10 +36,10 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="mlcs monitor", description=(
         "Live table (or JSON lines) of every vehicle's state, health and liveliness and the "
         "formation's errors, from zenoh only."))
-    p.add_argument("keyexpr", nargs="?", default=tm.ALL, help=f"key expression to watch (default {tm.ALL})")
+    p.add_argument("keyexpr", nargs="?", default=keys.ALL, help=f"key expression to watch (default {keys.ALL})")
     p.add_argument("--json", action="store_true", help="one JSON line per sample instead of the table")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help=f"zenoh router endpoint (default ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT})")
+                   help=f"zenoh router endpoint (default ${sessions.ENDPOINT_ENV} or {sessions.DEFAULT_ROUTER_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N samples")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -78,8 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        session = tm.open_session("client", a.zenoh_config, a.connect)
-    except tm.ConfigError as exc:
+        session = sessions.open_session("client", a.zenoh_config, a.connect)
+    except sessions.ConfigError as exc:
         print(f"mlcs monitor: {exc}", file=sys.stderr)
         return 1
 

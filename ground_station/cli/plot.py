@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas
 from ground_station.flight.series import FormationSeries
 from ground_station.outputs.figures import write_figures
 from ground_station.outputs.run_log import read_timeseries
@@ -28,8 +28,8 @@ def series_from_mcap(path: Path) -> FormationSeries:
     """The formation time series of an MCAP recording (its mlcs/formation/state messages)."""
     rows = []
     with open(path, "rb") as f:
-        for _, _, msg in make_reader(f).iter_messages(topics=[tm.FORMATION_STATE]):
-            st = tm.decode(msg.data, tm.encoding_of(tm.FormationState))
+        for _, _, msg in make_reader(f).iter_messages(topics=[keys.FORMATION_STATE]):
+            st = schemas.decode(msg.data, schemas.encoding_of(schemas.FormationState))
             rows.append((st.t, st.q_d, st.q, st.xi_d, st.xi))
     if not rows:
         return FormationSeries(t=np.zeros(0), q_d=np.zeros((0, 9)), q=np.zeros((0, 9)), xi_d=np.zeros((0, 9)),

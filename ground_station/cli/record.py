@@ -24,27 +24,27 @@ import zenoh
 from mcap.reader import make_reader
 
 from bridge.stop_signal import stop_on_signals, wait_until_stopped
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from ground_station.outputs.flight_mcap import JsonChannels
 
 
 def _session(a: argparse.Namespace, prog: str) -> zenoh.Session | None:
     try:
-        return tm.open_session("client", a.zenoh_config, a.connect)
-    except tm.ConfigError as e:
+        return sessions.open_session("client", a.zenoh_config, a.connect)
+    except sessions.ConfigError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help=f"zenoh router (default ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT})")
+                   help=f"zenoh router (default ${sessions.ENDPOINT_ENV} or {sessions.DEFAULT_ROUTER_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
 
 
 def record_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mlcs record", description="Record zenoh traffic to an MCAP file.")
-    p.add_argument("keyexprs", nargs="*", default=[tm.ALL], metavar="KEYEXPR", help="default mlcs/**")
+    p.add_argument("keyexprs", nargs="*", default=[keys.ALL], metavar="KEYEXPR", help="default mlcs/**")
     p.add_argument("--out", type=Path, default=None, help="MCAP file (default mlcs-<UTC time>.mcap)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     _common(p)
@@ -62,10 +62,10 @@ def record_main(argv: list[str] | None = None) -> int:
     def on_sample(sample) -> None:
         encoding = str(sample.encoding)
         with lock:
-            if not encoding.startswith(tm.MIME) or stop.is_set():
+            if not encoding.startswith(schemas.MIME) or stop.is_set():
                 counts["skipped"] += 1                     # not JSON: not ours to put in a JSON channel
                 return
-            channels.log(str(sample.key_expr), tm.SCHEMAS.get(tm.schema_of(encoding)),
+            channels.log(str(sample.key_expr), schemas.SCHEMAS.get(schemas.schema_of(encoding)),
                          sample.payload.to_bytes(), time.time_ns())
             counts["recorded"] += 1
 
@@ -114,7 +114,7 @@ def replay_main(argv: list[str] | None = None) -> int:
                 if channel.message_encoding != "json" or not channel.topic.startswith("mlcs/"):
                     continue
                 name = schema.name if schema is not None else ""
-                encoding = f"{tm.MIME};{name}" if name in tm.SCHEMAS else tm.MIME
+                encoding = f"{schemas.MIME};{name}" if name in schemas.SCHEMAS else schemas.MIME
                 if t0 is None:
                     t0, wall0 = msg.log_time, time.monotonic()
                 delay = wall0 + (msg.log_time - t0) / 1e9 / a.speed - time.monotonic()

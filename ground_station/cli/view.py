@@ -20,7 +20,7 @@ import time
 import foxglove
 
 from bridge.stop_signal import stop_on_signals
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas, sessions
 from ground_station.outputs.flight_mcap import SCENE_RATE_HZ, JsonChannels
 from ground_station.outputs.foxglove_view import (
     DEFAULT,
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mlcs view", description=__doc__.split("\n\n")[0])
     add_foxglove_argument(p, f"where to serve Foxglove's WebSocket protocol (default {DEFAULT})")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help=f"zenoh router (default ${tm.ENDPOINT_ENV} or {tm.DEFAULT_ROUTER_ENDPOINT})")
+                   help=f"zenoh router (default ${sessions.ENDPOINT_ENV} or {sessions.DEFAULT_ROUTER_ENDPOINT})")
     p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--mission", default=None, help="draw this mission's desired path (name or .toml)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -49,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mlcs view: {e}", file=sys.stderr)
         return 2
     try:
-        session = tm.open_session("client", a.zenoh_config, a.connect)
-    except tm.ConfigError as e:
+        session = sessions.open_session("client", a.zenoh_config, a.connect)
+    except sessions.ConfigError as e:
         print(f"mlcs view: {e}", file=sys.stderr)
         return 1
     ctx = foxglove.Context()
@@ -67,9 +67,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_sample(sample) -> None:
         key, encoding, ns = str(sample.key_expr), str(sample.encoding), time.time_ns()
-        if not encoding.startswith(tm.MIME):
+        if not encoding.startswith(schemas.MIME):
             return                                          # not JSON: nothing Foxglove could read
-        cls, payload = tm.SCHEMAS.get(tm.schema_of(encoding)), sample.payload.to_bytes()
+        cls, payload = schemas.SCHEMAS.get(schemas.schema_of(encoding)), sample.payload.to_bytes()
         try:
             with lock:
                 channels.log(key, cls, payload, ns)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # noqa: BLE001 - one bad sample must not stop the view
             skipped(key, e)
 
-    sub = session.declare_subscriber(tm.ALL, on_sample)
+    sub = session.declare_subscriber(keys.ALL, on_sample)
     print(f"mlcs view: serving ws://{host}:{server.port} (Foxglove: Open connection → Foxglove WebSocket; "
           f"layout docs/foxglove-layout.json); Ctrl-C to stop", file=sys.stderr, flush=True)
     deadline = None if a.duration is None else time.monotonic() + a.duration

@@ -6,7 +6,7 @@ factor):
 - JSON channels with our schemas, one per zenoh key: in `mlcs sim` the flight's own messages
   (`mlcs/events`, `mlcs/uav/<id>/setpoint`, `mlcs/formation/state`, `mlcs/formation/error`,
   built as `publisher` builds them); in `mlcs fly` everything the process puts on zenoh and the
-  truth it hears, through `record_sample` as a `telemetry.Publishers` tap (no subscriber: at
+  truth it hears, through `record_sample` as a `publishing.Publishers` tap (no subscriber: at
   x5 one cost the ground station 17 % of a core and its setpoint rate), queued and written in
   batches at the scene's rate;
 - the Foxglove viewing channels of `foxglove_view.FormationView` (scene, transforms, map
@@ -30,7 +30,7 @@ import numpy as np
 from foxglove.mcap import MCAPWriteOptions
 
 from bridge.mavlink.px4 import SITL_HOME
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import publishing, schemas
 from ground_station.flight.fleet import Target
 from ground_station.flight.observer import FlightEvent, FlightObserver, MissionTick
 from ground_station.outputs.foxglove_view import FormationView, desired_path, serve
@@ -112,19 +112,19 @@ class FlightMcap(FlightObserver):
         return self._base_ns + int(round(t * 1e9))
 
     # ----- our schemas, as JSON ---------------------------------------------------------------------
-    def _record(self, key: str, msg: tm._Msg, t: float) -> None:
+    def _record(self, key: str, msg: schemas.Message, t: float) -> None:
         """One of the flight's own messages (`mlcs sim`), written and viewed at once."""
         with self._lock:
             if self.closed:
                 return
             try:
                 ns = self._ns(t)
-                self._json.log(key, type(msg), tm.encode(msg)[0], ns)
+                self._json.log(key, type(msg), schemas.encode(msg)[0], ns)
                 self.view.observe(msg, ns)
             except Exception as e:  # noqa: BLE001 - recording must never stop a flight
                 self._failed(f"cannot record {key}", e)
 
-    def tap(self, now: Callable[[], float], speed_factor: float) -> tm.Tap:
+    def tap(self, now: Callable[[], float], speed_factor: float) -> publishing.Tap:
         """`record_sample`, as the telemetry.Publishers tap of `mlcs fly`, putting what it hears
         on the flight's time line: `now()` is the flight time (vehicle s), which runs
         `speed_factor` times the wall clock."""
@@ -197,10 +197,10 @@ class FlightMcap(FlightObserver):
     def _route(self, key: str, encoding: str) -> tuple[Callable[[bytes, int], None], str, bool] | object:
         """Where a key's samples go: its channel's log, the view's kind and whether it is stamped
         with the time it was due (truth), or _UNKNOWN (not our schema)."""
-        cls = tm.SCHEMAS.get(tm.schema_of(encoding))
+        cls = schemas.SCHEMAS.get(schemas.schema_of(encoding))
         if cls is None:
             return _UNKNOWN
-        return self._json.channel_log(key, cls), self.view.kind(key), cls is tm.Truth
+        return self._json.channel_log(key, cls), self.view.kind(key), cls is schemas.Truth
 
     def _failed(self, what: str, e: Exception) -> None:
         self.errors += 1

@@ -31,7 +31,7 @@ from foxglove import channels as fch
 from foxglove import messages as fm
 
 from bridge.mavlink.frames import enu_to_ned, ned_to_geodetic
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import schemas
 from ground_station.formation.kinematics import rotation_matrix
 from ground_station.planner.mission import Mission
 from ground_station.planner.trajectory import VARIABLES
@@ -102,7 +102,7 @@ class FormationErrors(msgspec.Struct, kw_only=True):
     per_vehicle_mm: list[float]
 
 
-def formation_errors(err: tm.FormationError) -> FormationErrors:
+def formation_errors(err: schemas.FormationError) -> FormationErrors:
     named = {(f"{v}_deg" if v in _ANGLES else f"{v}_mm"): (math.degrees(e) if v in _ANGLES else 1000.0 * e)
              for v, e in zip(VARIABLES, err.q_tilde)}
     return FormationErrors(t=err.t, rot_deg=math.degrees(err.rot),
@@ -172,7 +172,7 @@ class FormationView:
                                    data=msgspec.json.encode(msgspec.json.schema(FormationErrors))))
         self._locations: dict[int, fch.LocationFixChannel] = {}
         self._vehicles: dict[int, tuple[np.ndarray, float]] = {}    # sysid -> (ENU position, ENU yaw)
-        self._formation: tm.FormationState | None = None
+        self._formation: schemas.FormationState | None = None
         self._formation_ns = 0
         self._trail: deque[tuple[float, ...]] = deque()
         self._path_ns: int | None = None
@@ -208,27 +208,27 @@ class FormationView:
 
     def _decode(self, key: str, payload: bytes, encoding: str, ns: int) -> None:
         try:
-            msg = tm.decode(payload, encoding)
-        except tm.SchemaError as e:
+            msg = schemas.decode(payload, encoding)
+        except schemas.SchemaError as e:
             if self._on_error is not None:
                 self._on_error(f"cannot view {key}", e)
             return
         self.observe(msg, ns)
 
-    def observe(self, msg: tm._Msg, ns: int) -> None:
+    def observe(self, msg: schemas.Message, ns: int) -> None:
         """One of our telemetry messages, heard (or made) at log time `ns`."""
         with self._lock:
-            if isinstance(msg, tm.State):
+            if isinstance(msg, schemas.State):
                 self._vehicles[msg.sysid] = (np.asarray(msg.position, dtype=float), float(msg.attitude[2]))
-            elif isinstance(msg, tm.Health):
+            elif isinstance(msg, schemas.Health):
                 if msg.fleet_origin is not None:
                     self._origin = tuple(msg.fleet_origin)
-            elif isinstance(msg, tm.FormationState):
+            elif isinstance(msg, schemas.FormationState):
                 self._formation, self._formation_ns = msg, ns
-            elif isinstance(msg, tm.FormationError):
+            elif isinstance(msg, schemas.FormationError):
                 self._sysids = list(msg.sysids)
                 self._errors.log(msgspec.json.encode(formation_errors(msg)), log_time=ns)
-            elif isinstance(msg, tm.Event):
+            elif isinstance(msg, schemas.Event):
                 self._log.log(fm.Log(timestamp=_stamp(ns), level=_LEVELS.get(msg.kind, fm.LogLevel.Info),
                                      message=msg.message, name=f"mlcs.{msg.phase or 'bridge'}", file=msg.kind,
                                      line=msg.sysid or 0), log_time=ns)
@@ -277,7 +277,7 @@ class FormationView:
                     self._location(s).log(self._fix(ns, s, p), log_time=ns)
 
     def _vehicle_entity(self, ns: int, sysids: list[int], positions: np.ndarray,
-                        form: tm.FormationState | None) -> fm.SceneEntity:
+                        form: schemas.FormationState | None) -> fm.SceneEntity:
         size = fm.Vector3(x=VEHICLE_SIZE_M, y=VEHICLE_SIZE_M, z=VEHICLE_SIZE_M / 2)
         lines = []
         if form is not None:
@@ -300,7 +300,7 @@ class FormationView:
 
     @staticmethod
     def _transforms(ns: int, sysids: list[int], positions: np.ndarray, yaws: list[float],
-                    form: tm.FormationState | None) -> list[fm.FrameTransform]:
+                    form: schemas.FormationState | None) -> list[fm.FrameTransform]:
         centre = np.asarray(form.q[:3]) if form is not None else positions.mean(axis=0)
         r_f = _zyx(*form.q[3:6]) if form is not None else (0.0, 0.0, 0.0, 1.0)
         to_formation = rotation_matrix(form.q).T if form is not None else np.eye(3)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, schemas
 
 REFRESH_TTY_S = 0.2
 REFRESH_PLAIN_S = 1.0
@@ -68,11 +68,11 @@ class LineWriter:
 @dataclass
 class _Row:
     alive: bool | None = None
-    state: tm.State | None = None
+    state: schemas.State | None = None
     state_wall: float = 0.0
-    health: tm.Health | None = None
+    health: schemas.Health | None = None
     health_wall: float = 0.0
-    setpoint: tm.SetpointMsg | None = None
+    setpoint: schemas.SetpointMsg | None = None
 
 
 @dataclass
@@ -80,9 +80,9 @@ class MonitorModel:
     """What the table shows, updated from zenoh callback threads."""
 
     rows: dict[int, _Row] = field(default_factory=dict)
-    formation_error: tm.FormationError | None = None
-    formation_state: tm.FormationState | None = None
-    last_event: tm.Event | None = None
+    formation_error: schemas.FormationError | None = None
+    formation_state: schemas.FormationState | None = None
+    last_event: schemas.Event | None = None
     samples: int = 0
     errors: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -95,24 +95,24 @@ class MonitorModel:
 
     def update(self, key: str, obj, alive: bool | None = None) -> None:
         now = time.time()
-        sysid = tm.sysid_from_key(key)
+        sysid = keys.sysid_from_key(key)
         with self.lock:
             self.samples += 1
             if alive is not None and sysid is not None:
                 self.row(sysid).alive = alive
-            elif isinstance(obj, tm.State):
+            elif isinstance(obj, schemas.State):
                 r = self.row(obj.sysid)
                 r.state, r.state_wall = obj, now
-            elif isinstance(obj, tm.Health):
+            elif isinstance(obj, schemas.Health):
                 r = self.row(obj.sysid)
                 r.health, r.health_wall = obj, now
-            elif isinstance(obj, tm.SetpointMsg):
+            elif isinstance(obj, schemas.SetpointMsg):
                 self.row(obj.sysid).setpoint = obj
-            elif isinstance(obj, tm.FormationError):
+            elif isinstance(obj, schemas.FormationError):
                 self.formation_error = obj
-            elif isinstance(obj, tm.FormationState):
+            elif isinstance(obj, schemas.FormationState):
                 self.formation_state = obj
-            elif isinstance(obj, tm.Event):
+            elif isinstance(obj, schemas.Event):
                 self.last_event = obj
 
     def vehicle_error(self, sysid: int) -> float | None:
@@ -171,13 +171,13 @@ class MonitorModel:
 
 
 def _json_line(key: str, sample) -> str:
-    schema = tm.schema_of(sample.encoding) or None
+    schema = schemas.schema_of(sample.encoding) or None
     kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
     rec: dict = {"key": key, "schema": schema, "kind": kind, "data": None}
     if kind == "put":
         try:
-            rec["data"] = tm.to_builtins(tm.decode(sample))
-        except tm.SchemaError as exc:
+            rec["data"] = schemas.to_builtins(schemas.decode(sample))
+        except schemas.SchemaError as exc:
             rec["error"] = str(exc)
             rec["raw"] = sample.payload.to_bytes().decode("utf-8", "replace")[:500]
     return json.dumps(rec, separators=(",", ":"))
@@ -246,8 +246,8 @@ class TableOutput:
         try:
             if sample.kind == zenoh.SampleKind.PUT:
                 try:
-                    self.model.update(key, tm.decode(sample))
-                except tm.SchemaError:
+                    self.model.update(key, schemas.decode(sample))
+                except schemas.SchemaError:
                     with self.model.lock:
                         self.model.errors += 1
             if self.count is not None and self.model.samples >= self.count:

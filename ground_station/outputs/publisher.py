@@ -1,7 +1,7 @@
 """The flight on zenoh: events, setpoints sent and the formation's state and errors, live.
 
 A flight observer, so any zenoh subscriber (`mlcs monitor`, a notebook, another team's tool)
-sees what the flight does as it does it (keys and schemas: bridge.zenoh.telemetry, docs/design.md §8).
+sees what the flight does as it does it (keys and schemas: bridge.zenoh, docs/design.md §8).
 Publishing never stops a flight: a closed session or a full queue drops the sample.
 """
 
@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bridge.zenoh import telemetry
+from bridge.zenoh import keys, publishing, schemas
 from bridge.zenoh.resolution import METRES, RADIANS, rounded
 from ground_station.flight.fleet import Target
 from ground_station.flight.observer import FlightEvent, FlightObserver, MissionTick
@@ -22,8 +22,8 @@ class FlightPublisher(FlightObserver):
     """Publishes a flight on a zenoh session (mlcs/events, mlcs/uav/<id>/setpoint,
     mlcs/formation/state, mlcs/formation/error)."""
 
-    def __init__(self, session, tap: telemetry.Tap | None = None) -> None:
-        self.pubs = telemetry.Publishers(session, tap)
+    def __init__(self, session, tap: publishing.Tap | None = None) -> None:
+        self.pubs = publishing.Publishers(session, tap)
         self.errors = 0
 
     def _put(self, key: str, msg) -> None:
@@ -51,25 +51,25 @@ class FlightPublisher(FlightObserver):
 
 
 # ----- what a flight says, as (key, message) pairs: zenoh here, flight.mcap (flight_mcap) too ----------
-def event_messages(event: FlightEvent) -> list[tuple[str, telemetry.Event]]:
-    return [(telemetry.EVENTS, telemetry.Event(t=event.t, wall=event.wall, kind=event.kind, phase=event.phase,
+def event_messages(event: FlightEvent) -> list[tuple[str, schemas.Event]]:
+    return [(keys.EVENTS, schemas.Event(t=event.t, wall=event.wall, kind=event.kind, phase=event.phase,
                                                sysid=event.sysid, message=event.message))]
 
 
 def setpoint_messages(t: float, sysids: Sequence[int], targets: Sequence[Target]
-                      ) -> list[tuple[str, telemetry.SetpointMsg]]:
-    return [(telemetry.uav_setpoint(sysid), telemetry.SetpointMsg(
+                      ) -> list[tuple[str, schemas.SetpointMsg]]:
+    return [(keys.uav_setpoint(sysid), schemas.SetpointMsg(
         sysid=sysid, t=t, position=list(rounded(tg.position, METRES)), velocity=list(rounded(tg.velocity, METRES)),
         acceleration=list(rounded(tg.acceleration, METRES)) if tg.acceleration is not None else None,
         yaw=round(tg.yaw, RADIANS)))
         for sysid, tg in zip(sysids, targets)]
 
 
-def tick_messages(tick: MissionTick) -> list[tuple[str, telemetry.FormationState | telemetry.FormationError]]:
+def tick_messages(tick: MissionTick) -> list[tuple[str, schemas.FormationState | schemas.FormationError]]:
     cmd, xi = tick.command, tick.xi
     per = np.sqrt(np.square(cmd.xi_d - xi).reshape(-1, 3).sum(axis=1)).tolist()   # each vehicle's distance
-    return [(telemetry.FORMATION_STATE, telemetry.FormationState(
+    return [(keys.FORMATION_STATE, schemas.FormationState(
         t=tick.t, q_d=tick.q_d.tolist(), q=tick.q.tolist(), xi_d=cmd.xi_d.tolist(), xi=xi.tolist(),
         lyapunov=float(cmd.lyapunov))),
-        (telemetry.FORMATION_ERROR, telemetry.FormationError(
+        (keys.FORMATION_ERROR, schemas.FormationError(
             t=tick.t, q_tilde=cmd.q_tilde.tolist(), rot=float(cmd.rot_error), per_vehicle=per))]

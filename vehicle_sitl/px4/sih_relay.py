@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from bridge.mavlink.frames import attitude_ned_to_enu, body_rates_flu_to_frd, geodetic_to_ned, ned_to_enu
 from bridge.mavlink.px4 import AUTOPILOT_COMPID
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, publishing, schemas, sessions
 from bridge.zenoh.resolution import METRES, RADIANS, rounded
 
 SIH_TRUTH_BASE = 19410              # where SIH's link sends HIL_STATE_QUATERNION
@@ -35,7 +35,7 @@ MOCAP_VELOCITY_NOISE_M_S = 0.01     # a mocap's velocity is differentiated posit
 
 
 def truth_from_hil(msg: mav.MAVLink_hil_state_quaternion_message, sysid: int,
-                   home: tuple[float, float, float], t: float, wall: float) -> tm.Truth:
+                   home: tuple[float, float, float], t: float, wall: float) -> schemas.Truth:
     """SIH's true state (HIL_STATE_QUATERNION: NED, FRD body) as mlcs.Truth in the home's ENU frame.
     Its position is in 1e-7 deg and mm, so truth is good to about a centimetre horizontally."""
     n, e, d = geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, *home)
@@ -44,7 +44,7 @@ def truth_from_hil(msg: mav.MAVLink_hil_state_quaternion_message, sysid: int,
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     rates_flu = body_rates_flu_to_frd(msg.rollspeed, msg.pitchspeed, msg.yawspeed)   # its own inverse
-    return tm.Truth(sysid=sysid, t=t, wall=wall, origin=home,
+    return schemas.Truth(sysid=sysid, t=t, wall=wall, origin=home,
                     local_position=rounded(ned_to_enu(n, e, d), METRES),
                     velocity=rounded(ned_to_enu(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01), METRES),
                     attitude=rounded(attitude_ned_to_enu(roll, pitch, yaw), RADIANS),
@@ -142,7 +142,7 @@ class SihRelay:
         self.mocap = {sysid: Mocap(sysid, home, mocap_noise_m) for sysid, home in vehicles} \
             if mocap_noise_m is not None else {}
         self.published = 0
-        self._pubs: tm.Publishers | None = None
+        self._pubs: publishing.Publishers | None = None
         self._session: zenoh.Session | None = None
         self._selector = selectors.DefaultSelector()
         self._gcs = mav.MAVLink(None, srcSystem=255, srcComponent=mav.MAV_COMP_ID_MISSIONPLANNER)
@@ -162,10 +162,10 @@ class SihRelay:
     def _connect(self) -> None:
         while not self._stop.is_set():
             try:
-                self._session = tm.open_session("client", endpoint=self.endpoint)
-                self._pubs = tm.Publishers(self._session)
+                self._session = sessions.open_session("client", endpoint=self.endpoint)
+                self._pubs = publishing.Publishers(self._session)
                 return
-            except (zenoh.ZError, tm.ConfigError):
+            except (zenoh.ZError, sessions.ConfigError):
                 self._stop.wait(1.0)
 
     def _ask(self) -> None:
@@ -209,7 +209,7 @@ class SihRelay:
             if (t := clock.at(wall)) is not None:
                 truth = truth_from_hil(m, sysid, home, t, wall)
                 pubs = self._pubs
-                if pubs is not None and pubs.put(tm.sim_truth(sysid), truth):
+                if pubs is not None and pubs.put(keys.sim_truth(sysid), truth):
                     self.published += 1
 
     def close(self) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import zenoh
 
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import schemas, sessions
 from vehicle_sitl.testing.sitl_fleet import die_with_tests, zenoh_endpoint
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,10 +47,10 @@ class Collector:
                     return None
                 self.cv.wait(left)
 
-    def decoded(self, leaf: str) -> list[tm._Msg]:
+    def decoded(self, leaf: str) -> list[schemas.Message]:
         with self.cv:
             items = list(self.items)
-        return [tm.decode(p, e) for _, k, kind, e, p in items
+        return [schemas.decode(p, e) for _, k, kind, e, p in items
                 if kind == zenoh.SampleKind.PUT and k.endswith("/" + leaf)]
 
 
@@ -59,7 +59,7 @@ def open_router(endpoint: str | None = None) -> tuple[zenoh.Session, str]:
     for _ in range(5):
         ep = endpoint or zenoh_endpoint()
         try:
-            return zenoh.open(tm.router_config(ep)), ep
+            return zenoh.open(sessions.router_config(ep)), ep
         except zenoh.ZError as exc:   # port taken between probe and bind: try another
             last = exc
     raise RuntimeError(f"cannot start a zenoh router: {last}")
@@ -67,8 +67,8 @@ def open_router(endpoint: str | None = None) -> tuple[zenoh.Session, str]:
 
 def env_without_zenoh() -> dict:
     env = dict(os.environ)
-    env.pop(tm.CONFIG_ENV, None)
-    env.pop(tm.ENDPOINT_ENV, None)
+    env.pop(sessions.CONFIG_ENV, None)
+    env.pop(sessions.ENDPOINT_ENV, None)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 

@@ -27,7 +27,7 @@ from bridge.link.vehicle_link import COMMAND_RETRIES, COMMAND_TIMEOUT_S, Vehicle
 from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink.frames import FleetFrame, yaw_enu_to_ned
 from bridge.mavlink.px4 import Mode
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import publishing
 from ground_station.fleets.mavlink.preflight import PreflightRefusal, audit_links
 from ground_station.fleets.mavlink.truth_view import TruthView
 from ground_station.fleets.mavlink.view import FleetView
@@ -75,7 +75,7 @@ class MavlinkFleet:
 
     def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float = 1.0,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
-                 predict: bool = True, origin: Origin | None = None, tap: tm.Tap | None = None,
+                 predict: bool = True, origin: Origin | None = None, tap: publishing.Tap | None = None,
                  audit: Mission | None = None, force: bool = False, count: int = 3) -> None:
         """session: an open zenoh session (not closed here); tick_hz: the flight's control rate;
         run_dir: where each vehicle's .tlog goes; tap(key, payload, encoding): every state and
@@ -151,7 +151,7 @@ class MavlinkFleet:
         frame = FleetFrame(o.lat_deg, o.lon_deg, o.alt_m) if o is not None else None
         # Fleet origin: the mission's, else the FIRST vehicle's home (not whichever arrives first).
         self.bridge = TelemetryBridge(self.session, fleet=frame, request_home=self._request_home,
-                                      publishers=tm.Publishers(self.session, self._tap),
+                                      publishers=publishing.Publishers(self.session, self._tap),
                                       defer_origin=frame is None, speed_factor=self.speed_factor)
         reached = []
         for k, url in enumerate(self.urls):

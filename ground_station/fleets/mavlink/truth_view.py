@@ -35,7 +35,7 @@ import numpy as np
 import zenoh
 
 from bridge.mavlink.frames import FleetFrame
-from bridge.zenoh import telemetry as tm
+from bridge.zenoh import keys, publishing, schemas
 
 MAX_SAMPLES = 200_000         # per vehicle: over an hour of vehicle time at 50 Hz
 _HEADER = struct.Struct("<IH")   # a kept payload's length, then its encoding's
@@ -55,7 +55,7 @@ class TruthView:
     """
 
     def __init__(self, session, sysids: Sequence[int], frame: Callable[[], FleetFrame | None],
-                 origin_offset: Callable[[int], Vec3 | None], tap: tm.Tap | None = None) -> None:
+                 origin_offset: Callable[[int], Vec3 | None], tap: publishing.Tap | None = None) -> None:
         self.sysids = list(sysids)
         self._tap = tap
         self._frame = frame
@@ -70,7 +70,7 @@ class TruthView:
         self.refused = 0                                  # samples of a frame or vehicle not ours
         self._conditions: dict[int, dict] = {}            # sysid -> what that SITL vehicle simulates
         self._capacity = RING_PER_VEHICLE * max(1, len(self.sysids))
-        self._sub = (session.declare_subscriber(tm.SIM_TRUTH_ALL,
+        self._sub = (session.declare_subscriber(keys.SIM_TRUTH_ALL,
                                                 zenoh.handlers.RingChannel(self._capacity))
                      if session is not None else None)
         self._stop = threading.Event()
@@ -78,7 +78,7 @@ class TruthView:
         if self._sub is not None:
             self._drainer = threading.Thread(target=self._drain_every, name="truth-drain", daemon=True)
             self._drainer.start()
-        self._sub_conditions = (session.declare_subscriber(tm.SIM_CONDITIONS_ALL, self._on_conditions)
+        self._sub_conditions = (session.declare_subscriber(keys.SIM_CONDITIONS_ALL, self._on_conditions)
                                 if session is not None else None)
 
     def _drain_every(self) -> None:
@@ -116,12 +116,12 @@ class TruthView:
         if self._tap is not None:
             self._tap(str(sample.key_expr), payload, encoding)
         try:
-            msg = tm.decode(payload, encoding)
-        except tm.SchemaError:
+            msg = schemas.decode(payload, encoding)
+        except schemas.SchemaError:
             return
-        if isinstance(msg, tm.SimConditions) and msg.sysid in self._rows:
+        if isinstance(msg, schemas.SimConditions) and msg.sysid in self._rows:
             with self._lock:
-                self._conditions[msg.sysid] = tm.to_builtins(msg)
+                self._conditions[msg.sysid] = schemas.to_builtins(msg)
 
     def conditions(self) -> dict[int, dict]:
         """The simulated conditions each of our SITL vehicles announced (none for a real drone)."""
@@ -146,13 +146,13 @@ class TruthView:
             payload, encoding = raw[at:at + n_payload], raw[at + n_payload:at + n_payload + n_encoding].decode()
             at += n_payload + n_encoding
             try:
-                msg = tm.decode(payload, encoding)
-            except tm.SchemaError:
+                msg = schemas.decode(payload, encoding)
+            except schemas.SchemaError:
                 continue
-            if isinstance(msg, tm.Truth):
+            if isinstance(msg, schemas.Truth):
                 self.add(msg)
 
-    def add(self, msg: tm.Truth) -> bool:
+    def add(self, msg: schemas.Truth) -> bool:
         """Keep one sample; False when it cannot be placed in the fleet frame yet or is not our
         vehicle's. A time that goes back (the vehicle restarted) starts afresh."""
         if msg.sysid not in self._rows:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.zenoh import telemetry
+from bridge.zenoh import keys, publishing, schemas
 
 # Vehicle seconds without state before a vehicle counts as lost: PX4's default COM_OF_LOSS_T,
 # when the vehicle itself gives up on our setpoints and fails safe. A shorter gap (a radio's
@@ -39,7 +39,7 @@ RESTART_BACKSTEP_S = 1.0
 
 @dataclass
 class Sample:
-    state: telemetry.State
+    state: schemas.State
     wall: float          # when the bridge received it (time.time())
 
 
@@ -59,16 +59,16 @@ class FleetView:
         self._delay: dict[int, float] = {}    # sysid -> one-way delay of the least-delayed states, vehicle s
         self._restarted: dict[int, str] = {}  # sysid -> what showed it rebooted (never flown again)
         self._subs = [
-            session.declare_subscriber("mlcs/uav/*/state", telemetry.inline(self._on_state)),
+            session.declare_subscriber("mlcs/uav/*/state", publishing.inline(self._on_state)),
             session.liveliness().declare_subscriber("mlcs/uav/*/alive", self._on_alive, history=True),
         ]
 
     # ----- zenoh callbacks (zenoh's threads) ----------------------------------------------
     def _on_state(self, sample) -> None:
-        """Inline (telemetry.inline): on the bridge's reader thread as it puts the state, or on
+        """Inline (publishing.inline): on the bridge's reader thread as it puts the state, or on
         zenoh's for another process's; it only decodes and takes the view's lock."""
         try:
-            st = telemetry.decode(sample)
+            st = schemas.decode(sample)
         except Exception:  # noqa: BLE001 - a foreign publisher must not stop the flight
             return
         if st.sysid not in self.sysids:
@@ -87,7 +87,7 @@ class FleetView:
             if self._awaited is None or st.sysid == self._awaited:
                 self._lock.notify_all()          # nobody waits for the others' states: not woken for them
 
-    def _arrival(self, st: telemetry.State) -> float:
+    def _arrival(self, st: schemas.State) -> float:
         """When the state would have arrived with the least delay seen (wall, time.time()).
 
         A MAVLink reader that was held up (GIL, CPU) parses a backlog at once and stamps every
@@ -113,7 +113,7 @@ class FleetView:
         return arrival
 
     def _on_alive(self, sample) -> None:
-        sysid = telemetry.sysid_from_key(str(sample.key_expr))
+        sysid = keys.sysid_from_key(str(sample.key_expr))
         if sysid is None:
             return
         import zenoh
