@@ -214,7 +214,7 @@ def test_heard_samples_are_logged_at_the_flight_time_they_were_heard_at(tmp_path
     monkeypatch.setattr(flight_mcap.time, "monotonic", lambda: wall[0])
     flight_t = [0.0]
     rec = FlightMcap(tmp_path / "f.mcap", load_mission("circle-yaw"), start_wall=1000.0, own_messages=False)
-    tap = rec.tap(lambda: flight_t[0], 5.0)
+    tap = rec.tap(lambda: flight_t[0], lambda: 5.0)
     st = schemas.State(sysid=1, t=0.0, position=[1.0, 2.0, 3.0], velocity=[0.0, 0.0, 0.0], attitude=[0.0, 0.0, 0.0],
                   local_ned=[2.0, 1.0, -3.0], received=0.0)
     payload, encoding = schemas.encode(st)
@@ -250,7 +250,7 @@ def test_truth_is_logged_at_the_flight_time_it_was_due_at(tmp_path, monkeypatch)
     monkeypatch.setattr(flight_mcap.time, "time", lambda: clock[0])
     flight_t = [30.0]
     rec = FlightMcap(tmp_path / "f.mcap", load_mission("circle-yaw"), start_wall=1000.0, own_messages=False)
-    tap = rec.tap(lambda: flight_t[0], 2.0)
+    tap = rec.tap(lambda: flight_t[0], lambda: 2.0)
 
     def truth(wall: float) -> tuple[bytes, str]:
         return schemas.encode(schemas.Truth(sysid=1, t=0.0, wall=wall, origin=(47.0, 8.0, 400.0), local_position=(0.0, 0.0, 1.0),

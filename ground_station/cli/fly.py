@@ -40,6 +40,19 @@ from ground_station.planner.mission import LinkLossPolicy, MissionError, load_mi
 EXIT_USAGE, EXIT_FAILED = 2, 1
 
 
+def _speed_factor(text: str) -> float | None:
+    """--speed-factor: "auto" (None) or a positive number."""
+    if text == "auto":
+        return None
+    try:
+        k = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be auto or a positive number, got {text!r}") from None
+    if not (math.isfinite(k) and k > 0):
+        raise argparse.ArgumentTypeError(f"must be auto or a positive number, got {text!r}")
+    return k
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("mission", help="shipped mission name (e.g. circle-yaw) or path to a TOML file")
     p.add_argument("--vehicle", action="append", dest="vehicles", metavar="URL",
@@ -48,8 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "them all between them (URL#sysid=N picks one of several on a link; a URL without "
                         "it stands for every system heard on it); default the PX4-SITL API ports "
                         "14540, 14541, … (14540-14542 for three)")
-    p.add_argument("--speed-factor", type=float, default=1.0,
-                   help="the vehicles' simulation speed factor (must match mlcs sitl's)")
+    p.add_argument("--speed-factor", type=_speed_factor, default=None, metavar="auto|K",
+                   help="the vehicles' simulation speed factor: auto (default) takes what they announce "
+                        "(mlcs/sim/<id>/conditions; 1 for real drones); a value that differs from it is "
+                        "refused before anything arms (exit 2)")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run folders go")
     p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config file (else ZENOH_CONFIG)")
     p.add_argument("--listen", default=None, help="zenoh router endpoint to listen on "
@@ -153,8 +168,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for url in a.vehicles or ():
             parse_url(url)
-        if not a.speed_factor > 0:
-            raise ValueError("--speed-factor must be > 0")
         key = signing_key.from_arguments(a)
         live = None if a.foxglove is None else parse_address(a.foxglove)
     except ValueError as e:
@@ -172,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     status = _StatusLine(mission.duration_s)
     status.line(f"mlcs fly: {mission.name} ({mission.duration_s:g} s) with {', '.join(urls)}"
                 + (f", speed factor x{a.speed_factor:g} (vehicle time runs {a.speed_factor:g}x faster)"
-                   if a.speed_factor != 1 else "") + f"; run folder {run_dir}")
+                   if a.speed_factor not in (None, 1) else "") + f"; run folder {run_dir}")
     try:
         session = _open_session(a)
     except Exception as e:  # noqa: BLE001 - zenoh raises its own error types
@@ -191,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         session.close()
         print(f"mlcs fly: {e}; nothing was armed", file=sys.stderr)
         return EXIT_FAILED
-    tap = None if recording is None else recording.tap(lambda: fleet.now(), a.speed_factor)
+    tap = None if recording is None else recording.tap(lambda: fleet.now(), lambda: fleet.clock.factor)
     fleet = MavlinkFleet(session, urls, run_dir, mission.control_rate_hz, a.speed_factor,
                          connect_timeout_s=a.connect_timeout, signing_key=key, predict=not a.no_predict,
                          origin=mission.origin, tap=tap, audit=mission, force=a.force, count=mission.vehicles)
@@ -205,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         outcome = _judged_on_truth(flight.run(), flight.fleet, layer)
         write_run(run_dir, mission, outcome,
-                  {"source": "mlcs fly", "speed_factor": a.speed_factor, "predict": not a.no_predict,
+                  {"source": "mlcs fly", "speed_factor": fleet.clock.factor,
+                   "speed_factor_source": fleet.clock.source, "predict": not a.no_predict,
                    "compensation": a.compensation, "on_link_loss": str(mission.on_link_loss),
                    "vehicles": {str(k): v for k, v in sorted(fleet.sim_conditions().items())}},
                   {"urls": urls, "wall_time_s": round(time.time() - started, 2)})

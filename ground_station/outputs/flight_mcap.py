@@ -100,7 +100,7 @@ class FlightMcap(FlightObserver):
         self._positions = positions
         self._pending: deque[tuple[str, bytes, str, float]] = deque()   # tapped (monotonic), not yet written
         self._routes: dict[tuple[str, str], object] = {}  # (key, encoding) -> _route's answer
-        self._clock: tuple[Callable[[], float], float] = (lambda: 0.0, 1.0)   # tap()
+        self._clock: tuple[Callable[[], float], Callable[[], float]] = (lambda: 0.0, lambda: 1.0)   # tap()
         self._heard_t = 0.0                               # flight time of the last tapped sample written
         self._due_t: dict[str, float] = {}                # truth key -> flight time of its last sample
         self._t = 0.0                                     # flight time of the current tick
@@ -124,10 +124,10 @@ class FlightMcap(FlightObserver):
             except Exception as e:  # noqa: BLE001 - recording must never stop a flight
                 self._failed(f"cannot record {key}", e)
 
-    def tap(self, now: Callable[[], float], speed_factor: float) -> publishing.Tap:
-        """`record_sample`, as the telemetry.Publishers tap of `mlcs fly`, putting what it hears
+    def tap(self, now: Callable[[], float], speed_factor: Callable[[], float]) -> publishing.Tap:
+        """`record_sample`, as the publishing.Publishers tap of `mlcs fly`, putting what it hears
         on the flight's time line: `now()` is the flight time (vehicle s), which runs
-        `speed_factor` times the wall clock."""
+        `speed_factor()` times the wall clock (read at each batch: the fleet settles it on connect)."""
         self._clock = (now, speed_factor)
         return self.record_sample
 
@@ -151,7 +151,8 @@ class FlightMcap(FlightObserver):
                 return
             pending, routes = self._pending, self._routes
             newest: dict[str, tuple[bytes, str, int]] = {}
-            now, speed_factor = self._clock
+            now, factor = self._clock
+            speed_factor = factor()
             wall_now, t = time.monotonic(), self._heard_t
             try:
                 t_now = now()

@@ -28,6 +28,8 @@ from bridge.mav2zenoh import TelemetryBridge
 from bridge.mavlink.frames import FleetFrame, yaw_enu_to_ned
 from bridge.mavlink.px4 import Mode
 from bridge.zenoh import publishing
+from ground_station.fleets.mavlink.clock import Announcements, FleetClock
+from ground_station.fleets.mavlink.performance import link_performance
 from ground_station.fleets.mavlink.preflight import PreflightRefusal, audit_links
 from ground_station.fleets.mavlink.truth_view import TruthView
 from ground_station.fleets.mavlink.view import FleetView
@@ -73,7 +75,7 @@ class MavlinkFleet:
     """Vehicles at MAVLink URLs (one each, `URL#sysid=N` for one of several on a link), in
     formation order (the Fleet interface)."""
 
-    def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float = 1.0,
+    def __init__(self, session, urls: list[str], run_dir: Path, tick_hz: float, speed_factor: float | None = 1.0,
                  connect_timeout_s: float = 10.0, signing_key: bytes | None = None,
                  predict: bool = True, origin: Origin | None = None, tap: publishing.Tap | None = None,
                  audit: Mission | None = None, force: bool = False, count: int = 3) -> None:
@@ -82,14 +84,16 @@ class MavlinkFleet:
         health sample the bridge puts and every truth sample heard (flight.mcap); audit: the
         mission to audit every vehicle against once healthy (preflight.audit_links; its table
         goes to the run folder's preflight.txt), refused unless force; count: the vehicles the
-        formation needs (fewer URLs: the systems heard on them, by sysid)."""
+        formation needs (fewer URLs: the systems heard on them, by sysid); speed_factor: the
+        vehicles' (None: what they announce, clock.FleetClock; refused on connect when it differs)."""
         self.session = session
         self._tap = tap
         self._tick_hz = tick_hz
         self._half_tick = 0.5 / tick_hz
         self.urls = list(urls)
         self.run_dir = run_dir
-        self.speed_factor = speed_factor
+        self.clock = FleetClock(speed_factor)
+        self._announcements = Announcements(session)     # heard from now on: connecting takes a while
         self.connect_timeout_s = connect_timeout_s
         self.signing_key = signing_key
         self.predict = predict
@@ -139,7 +143,7 @@ class MavlinkFleet:
             heard = SystemsHeard(self.urls, self.signing_key).open(self.connect_timeout_s)
         except (LinkError, OSError, ValueError) as e:
             raise FleetError(f"cannot listen for vehicles: {e}") from None
-        urls = heard.wait(self.connect_timeout_s, SYSTEMS_SETTLE_S / self.speed_factor + 0.2, self.count)
+        urls = heard.wait(self.connect_timeout_s, self.clock.wall_s(SYSTEMS_SETTLE_S) + 0.2, self.count)
         if heard.count() != self.count:
             heard.close()
             raise FleetError(f"the formation needs {self.count} vehicles, {heard.count()} heard "
@@ -152,13 +156,12 @@ class MavlinkFleet:
         # Fleet origin: the mission's, else the FIRST vehicle's home (not whichever arrives first).
         self.bridge = TelemetryBridge(self.session, fleet=frame, request_home=self._request_home,
                                       publishers=publishing.Publishers(self.session, self._tap),
-                                      defer_origin=frame is None, speed_factor=self.speed_factor)
+                                      defer_origin=frame is None, speed_factor=self.clock.factor)
         reached = []
         for k, url in enumerate(self.urls):
-            resend = max(MIN_COMMAND_TIMEOUT_WALL_S, COMMAND_TIMEOUT_S / self.speed_factor)
+            resend, retries = self._command_timing()
             link = VehicleLink(url, signing_key=self.signing_key, tlog_path=self.run_dir / f"vehicle{k + 1}.tlog",
-                               command_timeout_s=resend,
-                               command_retries=max(COMMAND_RETRIES, math.ceil(COMMAND_BUDGET_WALL_S / resend) - 1))
+                               command_timeout_s=resend, command_retries=retries)
             try:
                 link.open(timeout=self.connect_timeout_s)
             except (LinkError, OSError, ValueError) as e:
@@ -169,7 +172,8 @@ class MavlinkFleet:
                 raise FleetError(f"vehicle {k + 1} ({url}) has the same MAVLink sysid {link.sysid} as another")
             self.links.append(link)
             reached.append((link.sysid, f"vehicle {link.sysid} ({url}) connected"))
-        self.view = FleetView(self.session, self.sysids, self.speed_factor)
+        self._follow_the_vehicles_clock()
+        self.view = FleetView(self.session, self.sysids, self.clock.factor)
         bridge = self.bridge
         self.truth_view = TruthView(self.session, self.sysids, lambda: bridge.fleet, bridge.origin_offset,
                                     tap=self._tap)
@@ -182,9 +186,26 @@ class MavlinkFleet:
         # A vehicle that never answers TIMESYNC is flown without a delay.
         self._wait_wall_quietly(lambda: all(lk.round_trip.samples() >= ROUND_TRIPS_NEEDED for lk in self.links),
                                 ROUND_TRIP_WAIT_WALL_S)
+        self.clock.check_rates({lk.sysid: None if (c := lk.round_trip.clock()) is None else c.rate for lk in self.links})
         self._measure_delays()
         self._t0 = {s: self.view.sample_time(self.view.state(s)) for s in self.sysids}
         return reached
+
+    def _command_timing(self) -> tuple[float, int]:
+        """(wall seconds between a command's re-sends, re-sends) at the fleet clock's speed factor."""
+        resend = max(MIN_COMMAND_TIMEOUT_WALL_S, self.clock.wall_s(COMMAND_TIMEOUT_S))
+        return resend, max(COMMAND_RETRIES, math.ceil(COMMAND_BUDGET_WALL_S / resend) - 1)
+
+    def _follow_the_vehicles_clock(self) -> None:
+        """Settle the speed factor on what the vehicles announce (clock.SpeedFactorRefusal, before
+        anything arms, when the one given differs) and time the links and the bridge by it."""
+        try:
+            self.clock.resolve(self._announcements.wait(self.sysids))
+        finally:
+            self._announcements.close()
+        self.bridge.speed_factor = self.clock.factor
+        for link in self.links:
+            link.command_timeout_s, link.command_retries = self._command_timing()
 
     def _measure_delays(self) -> None:
         """Each vehicle's one-way delay into the fleet view (vehicle seconds): how old its
@@ -196,9 +217,9 @@ class MavlinkFleet:
             if age is None and (rtt := link.round_trip.min_s()) is not None:
                 age = rtt / 2.0
             if age is not None:
-                self.view.set_delay(link.sysid, self.speed_factor * age)
+                self.view.set_delay(link.sysid, self.clock.vehicle_s(age))
         rtts = [rtt for rtt in (lk.round_trip.median_s() for lk in self.links) if rtt is not None]
-        self._uplink_s = self.speed_factor * float(np.mean(rtts)) / 2.0 if rtts else 0.0
+        self._uplink_s = self.clock.vehicle_s(float(np.mean(rtts)) / 2.0) if rtts else 0.0
 
     def _request_home(self, sysid: int) -> None:
         """The bridge asks for a vehicle's HOME_POSITION until it has one (bridge thread)."""
@@ -218,13 +239,13 @@ class MavlinkFleet:
         for link in self.links:
             ok = link.wait_for(lambda m: m.get_type() == "SYS_STATUS" and
                                m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
-                               HEALTH_TIMEOUT_S / self.speed_factor + 2.0)
+                               self.clock.wall_s(HEALTH_TIMEOUT_S) + 2.0)
             if ok is None:
                 raise FleetError(f"{link.name} never became healthy (pre-arm checks failing)")
         # The separation check before take-off needs each estimate's accuracy: wait (bounded) for
         # ESTIMATOR_STATUS; a vehicle that never sends it is flown on distances alone.
         self._wait_wall_quietly(lambda: all(lk.latest("ESTIMATOR_STATUS") is not None for lk in self.links),
-                                ESTIMATOR_STATUS_WAIT_S / self.speed_factor + 1.0)
+                                self.clock.wall_s(ESTIMATOR_STATUS_WAIT_S) + 1.0)
         if self.audit is not None:
             self._preflight_audit(self.audit)
 
@@ -232,7 +253,7 @@ class MavlinkFleet:
         """`mlcs check` on the open links (home and state are there by now; GPS_RAW_INT streams at
         1 Hz, so up to a second of vehicle time is waited for it): PreflightRefusal unless force."""
         text, refusals = audit_links(self.links, self.urls, mission, AUDIT_PARAM_TIMEOUT_WALL_S,
-                                     AUDIT_STATE_WAIT_S / self.speed_factor + 0.1, AUDIT_PARAM_TRIES)
+                                     self.clock.wall_s(AUDIT_STATE_WAIT_S) + 0.1, AUDIT_PARAM_TRIES)
         lines = [f"REFUSED: {r}" for r in refusals]
         if refusals and self.force:
             lines.append("--force: refusals reported, not enforced")
@@ -273,7 +294,7 @@ class MavlinkFleet:
 
     def start_offboard(self, first: Sequence[Target]) -> None:
         """Stream the first setpoints, keep them alive, switch every vehicle to OFFBOARD."""
-        t_end = time.monotonic() + STREAM_BEFORE_OFFBOARD_S / self.speed_factor
+        t_end = time.monotonic() + self.clock.wall_s(STREAM_BEFORE_OFFBOARD_S)
         while True:
             gone = [s for s in self.lost() if s not in self._retired]
             if gone:
@@ -289,13 +310,13 @@ class MavlinkFleet:
         # Then it covers a stalled tick; a control loop hung for longer than KEEPALIVE_STALE_S of vehicle
         # time stops it, so the vehicles' own offboard-loss failsafe takes over.
         for link in self._flying:
-            link.keep_streaming(self._tick_hz * self.speed_factor, max_stale_s=None)
+            link.keep_streaming(self.clock.wall_rate_hz(self._tick_hz), max_stale_s=None)
         self._all(VehicleLink.start_offboard, "entering offboard", self._flying)
         self._wait_wall(lambda: all(lk.mode is Mode.OFFBOARD for lk in self._flying), max(
-            OFFBOARD_CONFIRM_S / self.speed_factor, OFFBOARD_CONFIRM_WALL_S), "every vehicle to report OFFBOARD")
+            self.clock.wall_s(OFFBOARD_CONFIRM_S), OFFBOARD_CONFIRM_WALL_S), "every vehicle to report OFFBOARD")
         for link in self._flying:
-            link.keep_streaming(KEEPALIVE_RATE_HZ * self.speed_factor,
-                                max_stale_s=KEEPALIVE_STALE_S / self.speed_factor)
+            link.keep_streaming(self.clock.wall_rate_hz(KEEPALIVE_RATE_HZ),
+                                max_stale_s=self.clock.wall_s(KEEPALIVE_STALE_S))
 
     @property
     def _flying(self) -> list[VehicleLink]:
@@ -350,10 +371,10 @@ class MavlinkFleet:
             remaining = wall_end - time.monotonic()
             if remaining <= 0 or self.lost():
                 return False
-            seen = self.view.wait_update(seen, min(remaining, (late - now) / self.speed_factor), ref)
+            seen = self.view.wait_update(seen, min(remaining, self.clock.wall_s(late - now)), ref)
 
     def wait(self, seconds: float) -> None:
-        time.sleep(seconds / self.speed_factor)
+        self.clock.sleep(seconds)
 
     # ----- control ------------------------------------------------------------------------------
     def observe(self) -> np.ndarray:
@@ -470,28 +491,10 @@ class MavlinkFleet:
         return bool(self.links) and not any(lk.armed for lk in self._reachable(sysids))
 
     def performance(self) -> dict[str, object]:
-        """Each link's TIMESYNC round trip (wall ms, over its last WINDOW answers), the one-way
-        delay the clock and the prediction used (ms of vehicle time), the least-delayed state's
-        age on arrival (wall ms) and the vehicle clock's rate, both from TIMESYNC, the command
-        re-sends and the fraction of the vehicle's messages lost on the way."""
-        def ms(x: float | None) -> float | None:
-            return None if x is None else round(1000.0 * x, 3)
-        return {"round_trip_ms": {str(lk.sysid): {"median": ms(lk.round_trip.median_s()), "min": ms(lk.round_trip.min_s()),
-                                                  "answers": lk.round_trip.answered} for lk in self.links},
-                "one_way_delay_ms": {str(s): ms(self.view.delay(s)) for s in self.sysids} if self.view else {},
-                "state_latency_ms": {str(s): ms(self.bridge.state_latency_s(s)) for s in self.sysids}
-                if self.bridge else {},
-                "clock_rate": {str(lk.sysid): None if (c := lk.round_trip.clock()) is None else round(c.rate, 6)
-                               for lk in self.links},
-                "commands_retried": {str(lk.sysid): lk.stats.commands_retried for lk in self.links},
-                "link_loss": {str(s): self._loss(s) for s in self.sysids} if self.bridge else {}}
-
-    def _loss(self, sysid: int) -> float | None:
-        """The fraction of a vehicle's messages that never arrived, by their sequence numbers."""
-        got, missed = self.bridge.link_loss(sysid)
-        return round(missed / (got + missed), 4) if got + missed else None
+        return link_performance(self.links, self.sysids, self.view, self.bridge)
 
     def close(self) -> None:
+        self._announcements.close()
         for part in (*self.links, self.view, self.truth_view, self.bridge):
             if part is not None:
                 part.close()

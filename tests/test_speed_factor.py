@@ -1,0 +1,61 @@
+"""The fleet's speed factor comes from the vehicles (ground_station/fleets/mavlink/clock.py):
+`mlcs fly` without --speed-factor follows what `mlcs sitl` announces, and a value that differs is
+refused before anything arms, naming both. Real `mlcs sitl` processes at x5, real zenoh."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+from test_fly import fleet3, fly_cmd, quick_mission, run_folder  # noqa: F401 - fleet3: a fixture
+
+from ground_station.fleets.mavlink.clock import FleetClock, SpeedFactorRefusal
+from vehicle_sitl.testing.sitl_fleet import MavClient
+from vehicle_sitl.testing.zenoh_helpers import ROOT
+
+
+def _without_speed_factor(cmd: list[str]) -> list[str]:
+    k = cmd.index("--speed-factor")
+    return cmd[:k] + cmd[k + 2:]
+
+
+def test_clock_settles_on_what_the_vehicles_announce():
+    assert FleetClock(None).resolve({1: 5.0, 2: 5.0}) == 5.0
+    assert FleetClock(None).resolve({1: None, 2: None}) == 1.0              # real drones announce nothing
+    assert FleetClock(3.0).resolve({1: None}) == 3.0                       # nothing heard: the given one
+    with pytest.raises(SpeedFactorRefusal, match=r"--speed-factor 1 was given but the vehicles announce speed factor 5"):
+        FleetClock(1.0).resolve({1: 5.0, 2: 5.0})
+    with pytest.raises(SpeedFactorRefusal, match="different speed factors"):
+        FleetClock(None).resolve({1: 5.0, 2: 2.0})
+    with pytest.raises(SpeedFactorRefusal, match="a real drone flies at x1"):
+        FleetClock(None).resolve({1: 5.0, 2: None})
+    clock = FleetClock(None)
+    clock.resolve({1: 4.0})
+    assert (clock.wall_s(2.0), clock.vehicle_s(0.5), clock.wall_rate_hz(10.0)) == (0.5, 2.0, 40.0)
+    clock.check_rates({1: 4.1, 2: None})                                   # TIMESYNC agrees, or not measured yet
+    with pytest.raises(SpeedFactorRefusal, match=r"TIMESYNC measures vehicle 2: x1.00"):
+        clock.check_rates({1: 4.0, 2: 1.0})
+    with pytest.raises(ValueError):
+        FleetClock(0.0)
+
+
+@pytest.mark.sitl
+def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at_and_follows_theirs(fleet3, tmp_path):  # noqa: F811
+    assert fleet3.speed_factor == 5.0
+    cmd = _without_speed_factor(fly_cmd(fleet3, tmp_path, "circle-yaw", "--no-mcap"))
+    refused = subprocess.run(cmd + ["--speed-factor", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert "refused before anything was armed" in refused.stderr
+    assert "--speed-factor 1 was given but the vehicles announce speed factor 5" in refused.stderr, refused.stderr
+    for i in range(3):
+        c = MavClient(fleet3.api_remote_port(i), sysid=i + 1)
+        assert c.armed(timeout=5) is False
+        c.close()
+    # auto (the default): the vehicles' x5, and the flight completes on it
+    mission = quick_mission(tmp_path)
+    cmd = _without_speed_factor(fly_cmd(fleet3, tmp_path, str(mission), "--duration", "2", "--no-mcap"))
+    flown = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert flown.returncode == 0, flown.stdout + flown.stderr
+    conditions = json.loads((run_folder(tmp_path) / "report.json").read_text())["conditions"]
+    assert conditions["speed_factor"] == 5.0 and conditions["speed_factor_source"] == "announced by the vehicles"
