@@ -29,7 +29,7 @@ test-fast: .venv/stamp
 test-slow: .venv/stamp
 	$(PY) -m pytest -q -m "slow and not px4"
 
-# Against real PX4 SITL with SIH (README: real PX4 SITL): PX4_DIR=/path/to/PX4-Autopilot make test-px4.
+# Against real PX4 SITL with SIH (docs/guide/real-drones.md): PX4_DIR=/path/to/PX4-Autopilot make test-px4.
 # Without PX4_DIR every test says so and is skipped.
 test-px4: .venv/stamp
 	$(PY) -m pytest -q -rs -m px4

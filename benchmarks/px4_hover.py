@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="a PX4 parameter at start (as mlcs px4-sih --param), repeatable")
     ap.add_argument("--imu-noise-scales", default="1",
-                    help="a row per scale of SIH's IMU noise (1: upstream; others need the README's SIH noise patch)")
+                    help="a row per scale of SIH's IMU noise (1: upstream; others need the SIH noise patch of docs/guide/real-drones.md)")
     a = ap.parse_args(argv)
     params = dict(name_value(t) for t in a.param)
     px4_dir()

@@ -8,7 +8,7 @@ factor, and `mlcs fly` runs unchanged against each. Errors are on ground truth (
 HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth) and, beside them, on
 what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal estimate). With
 `--imu-noise-scales 1,0.25` each PX4 row is flown again with SIH's IMU noise scaled (a build with
-the README's SIH noise patch): how much of PX4 SIH's error is its simulated IMU. Needs PX4_DIR.
+the SIH noise patch of docs/guide/real-drones.md): how much of PX4 SIH's error is its simulated IMU. Needs PX4_DIR.
 
     PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_vs_sitl [--missions ...]
 """
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="mlcs sitl's speed factor (default: --speed-factor; its figures are in simulation time)")
     ap.add_argument("--imu-noise-scales", default="1",
                     help="PX4 rows for each of these scales of SIH's IMU noise (1: upstream SIH; others need "
-                         "the README's SIH noise patch)")
+                         "the SIH noise patch of docs/guide/real-drones.md)")
     ap.add_argument("--keep", type=Path,
                     help="keep each flight's run folders under this directory (default: discarded)")
     a = ap.parse_args(argv)

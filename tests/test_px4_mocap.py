@@ -29,7 +29,7 @@ from vehicle_sitl.testing.sitl_fleet import MavClient
 ROOT = Path(__file__).resolve().parents[1]
 needs_px4 = pytest.mark.skipif(
     not __import__("os").environ.get(px4_sih.PX4_DIR_ENV),
-    reason="PX4_DIR is unset: build PX4 SITL (README: real PX4 SITL) and set PX4_DIR to run it")
+    reason="PX4_DIR is unset: build PX4 SITL (docs/guide/real-drones.md) and set PX4_DIR to run it")
 TRIANGLE = [(0.0, 0.0), (-2.0, 0.0), (-1.0, -1.732)]   # the shipped positioning mission's 2 m triangle
 
 

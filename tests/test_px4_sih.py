@@ -1,7 +1,7 @@
 """`mlcs px4-sih`: real PX4 SITL with SIH as a development peer (vehicle_sitl/px4/sih.py).
 
-The tests marked px4 start real PX4 processes from $PX4_DIR (`make test-px4`; README: real PX4
-SITL) and skip, saying why, where it is unset. The rest check, without PX4, what the launcher
+The tests marked px4 start real PX4 processes from $PX4_DIR (`make test-px4`; docs/guide/real-drones.md,
+real PX4 SITL) and skip, saying why, where it is unset. The rest check, without PX4, what the launcher
 decides before it starts anything and how it converts SIH's truth.
 """
 
@@ -33,7 +33,7 @@ from vehicle_sitl.testing.sitl_fleet import MavClient
 ROOT = Path(__file__).resolve().parents[1]
 HAVE_PX4 = bool(os.environ.get(px4_sih.PX4_DIR_ENV))
 needs_px4 = pytest.mark.skipif(
-    not HAVE_PX4, reason="PX4_DIR is unset: build PX4 SITL (README: real PX4 SITL) and set PX4_DIR to run it")
+    not HAVE_PX4, reason="PX4_DIR is unset: build PX4 SITL (docs/guide/real-drones.md) and set PX4_DIR to run it")
 TRIANGLE = [(0.0, 0.0), (-3.0, 0.0), (-1.5, -2.598)]   # homes: the 3 m positioning triangle, translated
 
 
@@ -147,7 +147,7 @@ def _imu_noise_on_the_ground(scale: float) -> float:
 @pytest.mark.px4
 def test_sihs_imu_noise_is_scaled_in_a_patched_build():
     if not px4_sih.scales_imu_noise(px4_dir()):
-        pytest.skip("this PX4 build has no SIH noise patch (README: SIH's IMU noise)")
+        pytest.skip("this PX4 build has no SIH noise patch (docs/guide/real-drones.md: SIH's IMU noise)")
     upstream, quiet = _imu_noise_on_the_ground(1.0), _imu_noise_on_the_ground(0.25)
     assert 0.15 < quiet / upstream < 0.4, (upstream, quiet)
 

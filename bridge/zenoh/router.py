@@ -1,6 +1,6 @@
 """`mlcs router`: the zenoh router every mlcs process connects to, alone or joined to the
 routers of other hosts (router to router: vehicles and their router on one host, the ground
-station and monitoring on another; README "Two hosts", docs/design.md §8)."""
+station and monitoring on another; docs/guide/telemetry.md "Two hosts", docs/design.md §8)."""
 
 from __future__ import annotations
 

@@ -68,7 +68,7 @@ NAVIGATION_PARAMS = {
 }
 # SIH adds white noise to its IMU (armed: accel 0.5/1.7/1.4 m/s², gyro 0.14/0.07/0.03 rad/s per
 # body axis, from a fixed-wing aerobatics study), enough to make PX4 wander 0.1 m while it holds a
-# point. Upstream SIH has no setting for it; a build carrying the README's diagnosis patch scales
+# point. Upstream SIH has no setting for it; a build carrying the diagnosis patch in docs/guide/real-drones.md scales
 # it from this variable, so a run can show how much of a result is SIH's IMU (benchmarks.px4_hover).
 IMU_NOISE_ENV = "MLCS_SIH_IMU_NOISE_SCALE"
 START_TIMEOUT_S = 60.0
@@ -86,7 +86,7 @@ def px4_dir(explicit: str | os.PathLike | None = None) -> Path:
     where = explicit if explicit is not None else os.environ.get(PX4_DIR_ENV)
     if not where:
         raise Px4SihError(f"set {PX4_DIR_ENV} to a PX4-Autopilot tree built with `make px4_sitl_default` "
-                          "(README: real PX4 SITL)")
+                          "(docs/guide/real-drones.md)")
     root = Path(where).expanduser().resolve()
     if not (root / BINARY).is_file():
         raise Px4SihError(f"{root / BINARY} not found: build PX4 there with `make px4_sitl_default`")
@@ -214,7 +214,7 @@ class Px4SihFleet:
             raise Px4SihError("--imu-noise-scale must be a positive number (at 0 PX4 takes its IMU, whose "
                               "readings never change, for a stale sensor and will not arm)")
         if self.imu_noise_scale != 1.0 and not scales_imu_noise(self.root):
-            raise Px4SihError(f"--imu-noise-scale needs a PX4 build with the SIH noise patch (the README's "
+            raise Px4SihError(f"--imu-noise-scale needs a PX4 build with the SIH noise patch (docs/guide/real-drones.md, "
                               f"'SIH's IMU noise'); {self.root / BINARY} does not read {IMU_NOISE_ENV}")
         for i in range(self.count):
             for base in LOCAL_PORT_BASES:
@@ -282,7 +282,7 @@ class Px4SihFleet:
         outside = [(a, p) for a, p in udp_binds(inst.process.pid) if not a.startswith("127.")]
         if outside:
             raise Px4SihError(f"PX4 instance {inst.instance} binds {outside[0][0]}:{outside[0][1]}, not loopback: "
-                              "apply the loopback patch to mavlink_main.cpp (README: real PX4 SITL) and rebuild")
+                              "apply the loopback patch to mavlink_main.cpp (docs/guide/real-drones.md) and rebuild")
 
     def stop(self) -> None:
         """SIGTERM each process group started, SIGKILL what is left after STOP_TIMEOUT_S, remove the
@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="EKF2 on SIH's GPS (PX4's default), or on a motion-capture system made of SIH's truth "
                         "(1 mm noise, as mlcs sitl --sensors mocap)")
     p.add_argument("--imu-noise-scale", type=float, default=1.0,
-                   help=f"SIH's IMU noise times this (default 1, upstream SIH); needs a build with the README's "
+                   help=f"SIH's IMU noise times this (default 1, upstream SIH); needs a build with docs/guide/real-drones.md's "
                         f"SIH noise patch ({IMU_NOISE_ENV})")
     p.add_argument("--connect", default=None, help="zenoh router for --truth (default tcp/127.0.0.1:7447)")
     a = p.parse_args(argv)
