@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from bridge.zenoh import keys, publishing, schemas
+from ground_station.fleets.mavlink.clock import FleetClock
 from ground_station.fleets.mavlink.view import MAX_DELAY_S, MAX_EXTRAPOLATION_S, FleetView
 from vehicle_sitl.testing.zenoh_helpers import open_router
 
@@ -24,7 +25,7 @@ W0 = 1.7e9
 @pytest.fixture
 def view():
     session, _ = open_router()
-    fv = FleetView(session, [1], speed_factor=K)
+    fv = FleetView(session, [1], FleetClock(K))
     yield fv, publishing.Publishers(session)
     fv.close()
     session.close()

@@ -173,7 +173,7 @@ class MavlinkFleet:
             self.links.append(link)
             reached.append((link.sysid, f"vehicle {link.sysid} ({url}) connected"))
         self._follow_the_vehicles_clock()
-        self.view = FleetView(self.session, self.sysids, self.clock.factor)
+        self.view = FleetView(self.session, self.sysids, self.clock)
         bridge = self.bridge
         self.truth_view = TruthView(self.session, self.sysids, lambda: bridge.fleet, bridge.origin_offset,
                                     tap=self._tap)

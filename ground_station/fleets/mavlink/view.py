@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridge.zenoh import keys, publishing, schemas
+from ground_station.fleets.mavlink.clock import FleetClock
 
 # Vehicle seconds without state before a vehicle counts as lost: PX4's default COM_OF_LOSS_T,
 # when the vehicle itself gives up on our setpoints and fails safe. A shorter gap (a radio's
@@ -46,9 +47,10 @@ class Sample:
 class FleetView:
     """Latest state and liveliness per vehicle, plus the fleet clock."""
 
-    def __init__(self, session, sysids: list[int], speed_factor: float = 1.0) -> None:
+    def __init__(self, session, sysids: list[int], clock: FleetClock | None = None) -> None:
+        """clock: the fleet's (its speed factor settled; default x1)."""
         self.sysids = list(sysids)
-        self.speed_factor = speed_factor
+        self.clock = clock if clock is not None else FleetClock(1.0)
         self._lock = threading.Condition()
         self._state: dict[int, Sample] = {}
         self._alive: set[int] = set()
@@ -95,7 +97,7 @@ class FleetView:
         fleet clock backwards. The offset vehicle time - K*wall of the least-delayed recent
         samples does not move with a backlog; it is re-seeded when a vehicle's clock really
         jumps (a SITL that fell behind resyncs)."""
-        k = self.speed_factor
+        k = self.clock.factor
         off = st.t - k * st.received
         c = self._clock.get(st.sysid)
         if c is None:
@@ -170,7 +172,7 @@ class FleetView:
         s = self.state(sysid)
         if s is None:
             raise KeyError(sysid)
-        return self.sample_time(s) + min(self.speed_factor * (time.time() - s.wall), MAX_EXTRAPOLATION_S)
+        return self.sample_time(s) + min(self.clock.vehicle_s(time.time() - s.wall), MAX_EXTRAPOLATION_S)
 
     def predicted_position(self, sysid: int, predict: bool = True) -> np.ndarray:
         """Fleet-ENU position now: the delayed sample pushed forward by its velocity (docs/design.md §5)."""
@@ -185,7 +187,7 @@ class FleetView:
         p = np.asarray(s.state.position, dtype=float)
         if not predict:
             return p
-        tau = self._delay.get(s.state.sysid, 0.0) + min(self.speed_factor * (time.time() - s.wall),
+        tau = self._delay.get(s.state.sysid, 0.0) + min(self.clock.vehicle_s(time.time() - s.wall),
                                                         MAX_EXTRAPOLATION_S)
         return p + np.asarray(s.state.velocity, dtype=float) * tau
 
@@ -196,10 +198,10 @@ class FleetView:
 
     def lost(self) -> list[int]:
         """Vehicles that went silent, whose liveliness token was deleted, or that rebooted."""
-        now, k = time.time(), self.speed_factor
+        now, clock = time.time(), self.clock
         with self._lock:           # one look under the lock: the flight asks at every state it waits for
             gone = {i for i in self._ever_alive if i not in self._alive} | set(self._restarted)
-            gone.update(i for i, s in self._state.items() if (now - s.state.received) * k > LOST_AFTER_S)
+            gone.update(i for i, s in self._state.items() if clock.vehicle_s(now - s.state.received) > LOST_AFTER_S)
         return sorted(gone)
 
     def close(self) -> None:
