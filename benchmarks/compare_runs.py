@@ -1,6 +1,6 @@
 """Are two runs the same flight? Compares two run folders' report.json errors and time series.
 
-    .venv/bin/python -m benchmarks.compare_runs RUN_A RUN_B [--tol 1e-9]
+    .venv/bin/python -m benchmarks compare_runs RUN_A RUN_B [--tol 1e-9] [--csv PATH]
 
 For checking that a restructuring changed nothing: fly the same mission with two versions of
 the code (e.g. `git worktree add /tmp/old <commit>` and, there, `python -m ground_station.cli
@@ -10,13 +10,13 @@ time-series column group with the largest absolute difference; exits 1 above --t
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import common
 from ground_station.outputs.run_log import read_timeseries
 
 
@@ -54,7 +54,7 @@ def _series_differences(a: Path, b: Path) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.compare_runs", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)
     ap.add_argument("--tol", type=float, default=1e-9)
@@ -62,16 +62,16 @@ def main(argv: list[str] | None = None) -> int:
     ra = json.loads((args.a / "report.json").read_text())
     rb = json.loads((args.b / "report.json").read_text())
     rows = {**_report_differences(ra, rb), **_series_differences(args.a, args.b)}
-    print(f"{ra['mission']}: {args.a} vs {args.b}")
-    print(f"| {'compared':<40} | {'max |difference|':>16} |")
-    print(f"|{'-' * 42}|{'-' * 18}|")
-    for name, d in rows.items():
-        print(f"| {name:<40} | {d:16.3e} |")
-    worst = max(rows.values())
-    print(f"largest difference {worst:.3e}: {'the same flight' if worst <= args.tol else 'NOT the same'} "
-          f"(tolerance {args.tol:g})")
+    with common.start(args) as run:
+        table = common.Table("differences", ["compared", "max abs difference"],
+                             title=f"{ra['mission']}: {args.a} vs {args.b}")
+        for name, d in rows.items():
+            table.add(name, f"{d:.3e}")
+        run.show(table)
+        worst = max(rows.values())
+        print(f"largest difference {worst:.3e}: {'the same flight' if worst <= args.tol else 'NOT the same'} "
+              f"(tolerance {args.tol:g})")
     return 0 if worst <= args.tol else 1
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,7 +1,7 @@
 """Accuracy in the real world's conditions (issue 8's table), measured on truth, in `mlcs sim`.
 
-    .venv/bin/python -m benchmarks.conditions [--missions circle-yaw,line-pitch]
-        [--conditions ideal,lab,harsh,field,gps] [--compensation none,adaptive] [--jobs 2]
+    .venv/bin/python -m benchmarks conditions [--missions circle-yaw,line-pitch]
+        [--conditions ideal,lab,harsh,field,gps] [--compensation none,adaptive] [--jobs 2] [--csv PATH]
 
 Each row flies the full mission with take-off, assembly and the paper's T0, and prints the
 peak |x̃_F|, |ỹ_F|, |z̃_F| after T0 against the target, plus the shape errors, for each
@@ -11,16 +11,13 @@ command is printed with it).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import subprocess
-import sys
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from benchmarks import common
+from benchmarks.common import peak_mm
 
 CONDITIONS: dict[str, tuple[str, ...]] = {
     "ideal": (),
@@ -38,22 +35,14 @@ def _target(cond: str, mission: str) -> float | None:
 
 
 def run(mission: str, cond: str, compensation: str, work: Path, extra: tuple[str, ...] = ()) -> dict:
-    out = work / f"{mission}-{cond}-{compensation}"
-    cmd = ["mlcs", "sim", mission, *CONDITIONS[cond], "--compensation", compensation, *extra]
-    subprocess.run([sys.executable, "-m", "ground_station.cli", *cmd[1:], "--out", str(out), "--quiet"],
-                   cwd=ROOT, check=False, timeout=900)
-    rep = json.loads((out / "report.json").read_text())
-    return {"mission": mission, "cond": cond, "compensation": compensation, "cmd": " ".join(cmd), "report": rep}
-
-
-def peak_mm(rep: dict, key: str) -> float:
-    """A report's peak error after T0 of one formation variable, mm (NaN when it has none)."""
-    v = (rep.get("errors") or {}).get(key, {}).get("peak")
-    return float("nan") if v is None else 1000.0 * v
+    flags = (*CONDITIONS[cond], "--compensation", compensation, *extra)
+    rep = common.sim_report(mission, flags, work / f"{mission}-{cond}-{compensation}")
+    return {"mission": mission, "cond": cond, "compensation": compensation,
+            "cmd": " ".join(["mlcs", "sim", mission, *flags]), "report": rep}
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.conditions", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--missions", default="circle-yaw,line-pitch")
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
     ap.add_argument("--compensation", default="none,adaptive")
@@ -62,25 +51,25 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     jobs = [(m, c, k) for c in a.conditions.split(",") for m in a.missions.split(",")
             for k in a.compensation.split(",")]
-    print(f"running {len(jobs)} simulations ({a.jobs} at a time): peaks after T0 on truth, mm", flush=True)
-    with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(a.jobs) as pool:
-        extra = ("--no-observer",) if a.no_observer else ()
-        rows = list(pool.map(lambda j: run(*j, Path(tmp), extra), jobs))
-    print(f"| {'condition':<7} | {'mission':<10} | {'compensation':<12} | {'x_F':>7} | {'y_F':>7} | {'z_F':>7} "
-          f"| {'target':>6} | {'p_F':>7} | {'q_F':>7} | {'rot °':>6} | ended / command |")
-    print("|" + "|".join("-" * w for w in (9, 12, 14, 9, 9, 9, 8, 9, 9, 8, 17)) + "|")
-    for r in rows:
-        rep = r["report"]
-        peaks = [peak_mm(rep, k) for k in ("x_F", "y_F", "z_F")]
-        target = _target(r["cond"], r["mission"])
-        verdict = "—" if target is None else ("ok" if max(peaks) < target else "MISSED")
-        rot = rep["errors"]["rot"]["peak"]
-        print(f"| {r['cond']:<7} | {r['mission']:<10} | {r['compensation']:<12} | {peaks[0]:7.1f} | {peaks[1]:7.1f} "
-              f"| {peaks[2]:7.1f} | {('< %g' % target) if target else '':>6} | {peak_mm(rep, 'p_F'):7.1f} "
-              f"| {peak_mm(rep, 'q_F'):7.1f} | {math.degrees(rot) if rot is not None else float('nan'):6.2f} "
-              f"| {verdict} {rep['ended'][:40]} / `{r['cmd']}` |", flush=True)
+    with common.start(a) as out:
+        print(f"running {len(jobs)} simulations ({a.jobs} at a time): peaks after T0 on truth, mm", flush=True)
+        with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(a.jobs) as pool:
+            extra = ("--no-observer",) if a.no_observer else ()
+            rows = list(pool.map(lambda j: run(*j, Path(tmp), extra), jobs))
+        table = common.Table("conditions", ["condition", "mission", "compensation", "x_F", "y_F", "z_F", "target",
+                                            "p_F", "q_F", "rot °", "ended / command"])
+        for r in rows:
+            rep = r["report"]
+            peaks = [peak_mm(rep, k) for k in ("x_F", "y_F", "z_F")]
+            target = _target(r["cond"], r["mission"])
+            verdict = "—" if target is None else ("ok" if max(peaks) < target else "MISSED")
+            rot = rep["errors"]["rot"]["peak"]
+            table.add(r["cond"], r["mission"], r["compensation"], *(f"{p:.1f}" for p in peaks),
+                      f"< {target:g}" if target else "", f"{peak_mm(rep, 'p_F'):.1f}", f"{peak_mm(rep, 'q_F'):.1f}",
+                      f"{math.degrees(rot) if rot is not None else float('nan'):.2f}",
+                      f"{verdict} {rep['ended'][:40]} / `{r['cmd']}`")
+        out.show(table)
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

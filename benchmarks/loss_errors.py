@@ -1,25 +1,25 @@
 """Formation errors before and after a vehicle is lost (on_loss), in-process (`mlcs sim`'s fleet).
 
-    .venv/bin/python -m benchmarks.loss_errors [--conditions ideal,lab] [--duration 55]
+    .venv/bin/python -m benchmarks loss_errors [--conditions ideal,lab] [--duration 55] [--csv PATH]
 
-Flies hexagon with on_loss = "reshape" losing robot 2 (a corner of the triangle) or robot 5, and
-hexagon-spare losing robot 2 (the spare takes it), each link lost at flight time 45 s (mission
-time 17.5 s). Prints report.json's figures on the true positions: the peak errors before and
+Flies each of CASES: hexagon with on_loss = "reshape" losing robot 2 (a corner of the triangle)
+or robot 5, and hexagon-spare losing robot 2 (the spare takes it), each link lost at flight
+time LOSS_AT_S. Prints report.json's figures on the true positions: the peak errors before and
 after the first loss (position x/y/z_F, shape p/q_F, the further robots' max |s̃_k|, rot) and the
 lowest coverage after it, judged on the robots that fly (formation.flown); and, for contrast,
 the peak x/y_F error after the loss as the formation layer measures it (a virtual slot on its
-desired position), which a report used to give. "lab" is drag 0.17 kg/s, 50 ms latency, mocap
-sensors.
+desired position), which a report used to give. The conditions are CONDITIONS ("lab": drag,
+latency and mocap sensors).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 
 import numpy as np
 
+from benchmarks import common
 from ground_station.fleets.sim.config import SimConfig
 from ground_station.fleets.sim.fleet import simulate
 from ground_station.formation.controller import measure
@@ -47,7 +47,7 @@ def _as_the_layer_measured(series, layer: FormationLayer, after: np.ndarray) -> 
     return 1000.0 * worst
 
 
-def run(name: str, policy: str, lost: int, cond: dict, duration_s: float) -> dict[str, object]:
+def run_case(name: str, policy: str, lost: int, cond: dict, duration_s: float) -> dict[str, object]:
     m = dataclasses.replace(load_mission(name), on_loss=policy)
     r = simulate(m, SimConfig(duration_s=duration_s, link_losses=((lost, LOSS_AT_S),), **cond))
     rep = build_report(m.name, r.series, m.transient_s)
@@ -65,27 +65,27 @@ def run(name: str, policy: str, lost: int, cond: dict, duration_s: float) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.loss_errors", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--conditions", default="ideal,lab", help="subset of: " + ", ".join(CONDITIONS))
     ap.add_argument("--duration", type=float, default=55.0, help="mission seconds flown (default 55)")
     args = ap.parse_args(argv)
     unknown = set(args.conditions.split(",")) - set(CONDITIONS)
     if unknown:
         ap.error(f"unknown conditions {', '.join(sorted(unknown))}; choose from {', '.join(CONDITIONS)}")
-    print("peak errors on the true positions, mm (rot in degrees); 'as the layer' = x/y_F after the loss with a "
-          "virtual slot on its ξ_d")
-    print(f"| {'mission':<13} | {'lost':>4} | {'cond':<5} | {'pos before':>10} | {'pos after':>9} | "
-          f"{'as the layer':>12} | {'shape b/a':>11} | {'s_k b/a':>11} | {'rot b/a':>13} | {'cover after':>11} | ok |")
-    print("|" + "|".join("-" * w for w in (15, 6, 7, 12, 11, 14, 13, 13, 15, 13, 4)) + "|")
-    for name, policy, lost in CASES:
-        for cname in args.conditions.split(","):
-            r = run(name, policy, lost, CONDITIONS[cname], args.duration)
-            b, a = r["before_loss"], r["after_loss"]
-            print(f"| {name:<13} | {lost:>4} | {cname:<5} | {b['pos']:10.2f} | {a['pos']:9.2f} | {r['layer']:12.2f} | "
-                  f"{b['shape']:5.2f}/{a['shape']:5.2f} | {b['further']:5.2f}/{a['further']:5.2f} | "
-                  f"{b['rot']:6.3f}/{a['rot']:6.3f} | {100 * r['lowest']:10.1f}% | {'y' if r['ok'] else 'n':<2} |")
+    with common.start(args) as run:
+        table = common.Table("losses", ["mission", "lost", "cond", "pos before", "pos after", "as the layer",
+                                        "shape b/a", "s_k b/a", "rot b/a", "cover after", "ok"], live=True,
+                             title="peak errors on the true positions, mm (rot in degrees); 'as the layer' = "
+                                   "x/y_F after the loss with a virtual slot on its ξ_d")
+        for name, policy, lost in CASES:
+            for cname in args.conditions.split(","):
+                r = run_case(name, policy, lost, CONDITIONS[cname], args.duration)
+                b, a = r["before_loss"], r["after_loss"]
+                table.add(name, lost, cname, f"{b['pos']:.2f}", f"{a['pos']:.2f}", f"{r['layer']:.2f}",
+                          f"{b['shape']:.2f}/{a['shape']:.2f}", f"{b['further']:.2f}/{a['further']:.2f}",
+                          f"{b['rot']:.3f}/{a['rot']:.3f}", f"{100 * r['lowest']:.1f}%", "y" if r["ok"] else "n")
+        run.show(table)
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,23 +1,25 @@
-"""How `mlcs sim` scales with the number of vehicles (issue: formations of N, their speed).
+"""How `mlcs sim` scales with the number of vehicles: its speed and accuracy for formations of N.
 
-    .venv/bin/python -m benchmarks.sim_scaling [--counts 3,4,6,9,12] [--duration S]
+    .venv/bin/python -m benchmarks sim_scaling [--counts 3,4,6,9,12] [--duration S] [--csv PATH]
 
 One row per formation size, each flown whole (take-off, assembly, mission, return, landing) in
-ideal conditions, side by side in one run: 3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9 and
-12 a regular 12-gon (radius 3 m) on circle-yaw's path, written here. Columns: simulated seconds
-per wall second (the report's performance.sim_s_per_wall_s), the formation layer's wall time per
-tick, its share of the run, the vehicles' physics steps per wall second, and the largest peak
-formation error after T0 on truth (lengths, mm) — the accuracy the speed was bought with.
-Targets from the issue: circle-yaw ≥ 100×, grid-9 ≥ 20× (plots excluded: there are none here).
+ideal conditions, side by side in one run: the shipped mission of that size (MISSIONS: 3
+circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) and, for other multiples of three, a regular
+N-gon (radius 3 m) on circle-yaw's path, written here. Columns: simulated seconds per wall
+second (the report's performance.sim_s_per_wall_s), the formation layer's wall time per tick,
+its share of the run, the vehicles' physics steps per wall second, and the largest peak
+formation error after T0 on truth (lengths, mm): the accuracy the speed was bought with.
+Targets from the issue (TARGETS): circle-yaw ≥ 100×, grid-9 ≥ 20× (plots excluded: there are
+none here).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import tempfile
 from pathlib import Path
 
+from benchmarks import common
 from ground_station.fleets.sim.config import SimConfig
 from ground_station.fleets.sim.fleet import simulate
 from ground_station.outputs.report import ANGLE_KEYS, error_metrics
@@ -60,23 +62,23 @@ def row(count: int, folder: Path, duration: float | None) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = common.parser(__file__, __doc__)
     p.add_argument("--counts", default="3,4,6,9,12", help="formation sizes, comma-separated")
     p.add_argument("--duration", type=float, default=None, help="fly only the first S s of each mission")
     a = p.parse_args(argv)
     counts = [int(c) for c in a.counts.split(",")]
-    with tempfile.TemporaryDirectory() as tmp:
-        rows = [row(c, Path(tmp), a.duration) for c in counts]
-    print("| N | mission | ended | sim s / wall s | target | layer µs/tick | layer share | vehicle steps/s "
-          "| peak error (mm, truth) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        target = TARGETS.get(r["n"])
-        print(f"| {r['n']} | {r['mission']} | {r['ended']} | {r['speed']:.1f}× | "
-              f"{f'≥ {target:g}×' if target else ''} | {r['tick_us']:.0f} | {100 * r['layer_share']:.0f} % | "
-              f"{r['steps_per_s']:.0f} | {r['peak_mm']:.1f} |")
+    with common.start(a) as run:
+        table = common.Table("sizes", ["N", "mission", "ended", "sim s / wall s", "target", "layer µs/tick",
+                                       "layer share", "vehicle steps/s", "peak error (mm, truth)"], live=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for c in counts:
+                r = row(c, Path(tmp), a.duration)
+                target = TARGETS.get(r["n"])
+                table.add(r["n"], r["mission"], r["ended"], f"{r['speed']:.1f}×", f"≥ {target:g}×" if target else "",
+                          f"{r['tick_us']:.0f}", f"{100 * r['layer_share']:.0f} %", f"{r['steps_per_s']:.0f}",
+                          f"{r['peak_mm']:.1f}")
+        run.show(table)
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,24 +1,24 @@
 """Speed and accuracy of the in-process simulator (`mlcs sim`).
 
-    .venv/bin/python -m benchmarks.sim_speed [--missions circle-yaw,line-pitch] [--repeat N]
+    .venv/bin/python -m benchmarks sim_speed [--missions circle-yaw,line-pitch] [--conditions ...] [--csv PATH]
 
 Prints two tables:
-1. the cost of one formation-layer tick (FormationLayer.step, and controller.control + measure
-   for comparison) and of precomputing a mission's desired track;
-2. for each mission (full length, with take-off, assembly, return and landing phases as in
-   `mlcs sim`): simulated seconds per wall second and the formation errors after T0 (true
-   positions) — with and without acceleration feed-forward, in the ideal case, with
-   drag 0.17 kg/s + 50 ms latency (predicted) + 1 mm noise, and in 1 m/s wind with 0.75 m/s gusts
-   (drag 0.17, since wind acts through drag).
+1. `tick`: the cost of one formation-layer tick (FormationLayer.step, and controller.control +
+   measure for comparison) and of precomputing a mission's desired track;
+2. `missions`: for each mission (full length, with take-off, assembly, return and landing
+   phases as in `mlcs sim`): simulated seconds per wall second and the formation errors after
+   T0 (true positions), with and without acceleration feed-forward, in each of CONDITIONS:
+   ideal; drag, latency (predicted) and position noise; wind with gusts (with drag, since wind
+   acts through drag).
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
+from benchmarks import common
 from ground_station.fleets.sim.config import SimConfig
 from ground_station.fleets.sim.fleet import simulate
 from ground_station.formation.controller import control, measure
@@ -55,7 +55,7 @@ def tick_cost(mission_name: str = "circle-yaw", n: int = 2000) -> dict[str, floa
             "ticks": layer.n_ticks}
 
 
-def run(mission_name: str, cond: dict[str, object], feedforward: bool) -> dict[str, object]:
+def run_mission(mission_name: str, cond: dict[str, object], feedforward: bool) -> dict[str, object]:
     m = load_mission(mission_name)
     r = simulate(m, SimConfig(feedforward=feedforward, **cond))
     e = error_metrics(r.series, m.transient_s)["errors"]
@@ -64,40 +64,41 @@ def run(mission_name: str, cond: dict[str, object], feedforward: bool) -> dict[s
             "formation_s": r.outcome.performance["formation_layer_wall_s"], "e": e, "shape_peak": shape}
 
 
+MISSION_COLUMNS = ["mission", "conditions", "ff", "sim s", "wall s", "sim/wall", "form s", "x rms", "x peak",
+                   "y rms", "y peak", "z peak", "pq peak", "rot pk", "ended"]
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.sim_speed", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--missions", default="circle-yaw,line-pitch")
     ap.add_argument("--conditions", default=",".join(c for c, _ in CONDITIONS),
                     help="subset of: " + ", ".join(c for c, _ in CONDITIONS))
     args = ap.parse_args(argv)
-
-    c = tick_cost()
-    print("Formation layer, one 50 Hz tick (circle-yaw):")
-    print(f"  FormationLayer.step          {c['layer_step_us']:8.1f} µs")
-    print(f"  measure + controller.control {c['control_measure_us']:8.1f} µs   (reference path)")
-    print(f"  precompute {c['ticks']} ticks          {c['precompute_ms']:8.1f} ms   (once per mission)")
-    print()
-    wanted = set(args.conditions.split(","))
-    hdr = (f"{'mission':<11} {'conditions':<14} {'ff':<3} {'sim s':>6} {'wall s':>6} {'sim/wall':>8} "
-           f"{'form s':>6} | {'x rms':>7} {'x peak':>7} {'y rms':>7} {'y peak':>7} {'z peak':>7} "
-           f"{'pq peak':>7} {'rot pk':>7}  ended")
-    print("errors after T0, true positions: mm (rot: deg)")
-    print(hdr)
-    print("-" * len(hdr))
-    for name in args.missions.split(","):
-        for cname, cond in CONDITIONS:
-            if cname not in wanted:
-                continue
-            for ff in (True, False):
-                r = run(name, cond, ff)
-                e = r["e"]
-                mm = lambda k, s: 1000.0 * e[k][s]  # noqa: E731
-                print(f"{name:<11} {cname:<14} {'on' if ff else 'off':<3} {r['sim_s']:6.1f} {r['wall_s']:6.2f} "
-                      f"{r['speed']:8.1f} {r['formation_s']:6.2f} | {mm('x_F', 'rms'):7.2f} {mm('x_F', 'peak'):7.2f} "
-                      f"{mm('y_F', 'rms'):7.2f} {mm('y_F', 'peak'):7.2f} {mm('z_F', 'peak'):7.2f} "
-                      f"{1000 * r['shape_peak']:7.2f} {np.degrees(e['rot']['peak']):7.3f}  {r['ended']}", flush=True)
+    with common.start(args) as run:
+        c = tick_cost()
+        tick = common.Table("tick", ["formation layer (circle-yaw)", "cost", "note"])
+        tick.add("FormationLayer.step", f"{c['layer_step_us']:.1f} µs", "one 50 Hz tick")
+        tick.add("measure + controller.control", f"{c['control_measure_us']:.1f} µs", "one tick, the reference path")
+        tick.add(f"precompute {c['ticks']} ticks", f"{c['precompute_ms']:.1f} ms", "once per mission")
+        run.show(tick)
+        print()
+        wanted = set(args.conditions.split(","))
+        table = common.Table("missions", MISSION_COLUMNS, live=True,
+                             title="errors after T0, true positions: mm (rot: deg); ff: acceleration feed-forward")
+        for name in args.missions.split(","):
+            for cname, cond in CONDITIONS:
+                if cname not in wanted:
+                    continue
+                for ff in (True, False):
+                    r = run_mission(name, cond, ff)
+                    e = r["e"]
+                    mm = lambda k, s: f"{1000.0 * e[k][s]:.2f}"  # noqa: E731
+                    table.add(name, cname, "on" if ff else "off", f"{r['sim_s']:.1f}", f"{r['wall_s']:.2f}",
+                              f"{r['speed']:.1f}", f"{r['formation_s']:.2f}", mm("x_F", "rms"), mm("x_F", "peak"),
+                              mm("y_F", "rms"), mm("y_F", "peak"), mm("z_F", "peak"), f"{1000 * r['shape_peak']:.2f}",
+                              f"{np.degrees(e['rot']['peak']):.3f}", r["ended"])
+        run.show(table)
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())
