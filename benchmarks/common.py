@@ -133,14 +133,14 @@ def start(args: argparse.Namespace) -> Iterator[Run]:
 
 @contextmanager
 def sitl_fleet(count: int = 3, speed_factor: float = 1.0, extra: tuple[str, ...] | list[str] = (),
-               truth: bool = True) -> Iterator[tuple[object, str | None]]:
+               truth: bool = True, endpoint: str | None = None) -> Iterator[tuple[object, str | None]]:
     """`mlcs sitl --count N` (vehicle_sitl.testing.sitl_fleet.Fleet) on a free loopback port block
     with `extra` flags, stopped on the way out; yields (fleet, endpoint). With truth the vehicles
-    publish their ground truth to endpoint, tcp/127.0.0.1 on a free port (something must listen
-    there: `mlcs fly --listen`, a router; a flight on the default ports is not disturbed); without,
-    endpoint is None and they run with --no-truth."""
+    publish their ground truth to endpoint (default tcp/127.0.0.1 on a free port; something must
+    listen there: `mlcs fly --listen`, a router; a flight on the default ports is not disturbed);
+    without, endpoint is None and they run with --no-truth."""
     from vehicle_sitl.testing.sitl_fleet import Fleet, zenoh_endpoint
-    endpoint = zenoh_endpoint() if truth else None
+    endpoint = (endpoint or zenoh_endpoint()) if truth else None
     fleet = Fleet(count=count, speed_factor=speed_factor,
                   extra=[*extra, *(["--zenoh", endpoint] if truth else ["--no-truth"])]).start()
     try:

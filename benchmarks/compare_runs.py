@@ -59,10 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("b", type=Path)
     ap.add_argument("--tol", type=float, default=1e-9)
     args = ap.parse_args(argv)
-    ra = json.loads((args.a / "report.json").read_text())
-    rb = json.loads((args.b / "report.json").read_text())
-    rows = {**_report_differences(ra, rb), **_series_differences(args.a, args.b)}
     with common.start(args) as run:
+        ra = json.loads((args.a / "report.json").read_text())
+        rb = json.loads((args.b / "report.json").read_text())
+        rows = {**_report_differences(ra, rb), **_series_differences(args.a, args.b)}
         table = common.Table("differences", ["compared", "max abs difference"],
                              title=f"{ra['mission']}: {args.a} vs {args.b}")
         for name, d in rows.items():
@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"largest difference {worst:.3e}: {'the same flight' if worst <= args.tol else 'NOT the same'} "
               f"(tolerance {args.tol:g})")
     return 0 if worst <= args.tol else 1
+
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -100,5 +100,6 @@ def main(argv: list[str] | None = None) -> int:
         run.show(table)
     return 0
 
+
 if __name__ == "__main__":
     raise SystemExit(main())
