@@ -1,6 +1,7 @@
 """What `mlcs fly` costs as the formation grows: 3, 6 and 9 SITL vehicles at x1, side by side.
 
-    .venv/bin/python -m benchmarks.fly_scaling [--counts 3,6,9] [--duration S] [--repeats K] [--keep DIR]
+    .venv/bin/python -m benchmarks fly_scaling [--counts 3,6,9] [--duration S] [--repeats K] [--keep DIR]
+        [--csv PATH]
 
 For each size it starts `mlcs sitl --count N` on free loopback ports and flies the shipped
 mission of that size (3 circle-yaw, 4 tetrahedron, 6 hexagon, 9 grid-9) with `mlcs fly` for
@@ -17,19 +18,39 @@ a row each, so one run shows how far the host moves the same flight's CPU.
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import tempfile
 from pathlib import Path
 
+from benchmarks import common
 from benchmarks.host_speed import reference_ms
 from benchmarks.sim_scaling import MISSIONS
 from benchmarks.sitl_flight import fly
 from ground_station.outputs.report import ANGLE_KEYS
 
 
+COLUMNS = ["N", "mission", "ended", "min setpoint rate (Hz)", "latency median / p99 (ms)", "CPU (% of a core)",
+           "per vehicle", "peak error (mm)", "judged on", "host reference before / after (ms)"]
+
+
+def _f(v: float | None, digits: int = 2) -> str:
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def _row(n: int, rep: dict, host: tuple[float, float]) -> list[str]:
+    perf = rep.get("performance", {})
+    rates = perf.get("setpoint_rate_hz") or {}
+    cpu = perf.get("cpu_percent_of_one_core")
+    peak = max((v["peak"] for k, v in (rep.get("errors") or {}).items()
+                if k not in ANGLE_KEYS and v.get("peak") is not None), default=float("nan"))
+    return [n, MISSIONS[n], rep.get("ended"), _f(min(rates.values()) if rates else None),
+            f"{_f(perf.get('latency_ms_median'))} / {_f(perf.get('latency_ms_p99'))}", _f(cpu, 1),
+            "" if cpu is None else f"{cpu / n:.1f}", f"{1000.0 * peak:.1f}", rep.get("errors_source"),
+            f"{host[0]:.1f} / {host[1]:.1f}"]
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = common.parser(__file__, __doc__)
     p.add_argument("--counts", default="3,6,9", help="formation sizes (3, 4, 6 or 9), comma-separated")
     p.add_argument("--duration", type=float, default=40.0, help="seconds of mission flown (default 40)")
     p.add_argument("--repeats", type=int, default=1, help="flights of each size, taken in turn (default 1)")
@@ -37,31 +58,19 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be at least 1, got {a.repeats}")
-    rows = []
-    tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
-    try:
-        for k, n in ((k, int(c)) for k in range(a.repeats) for c in a.counts.split(",")):
-            before = reference_ms()
-            rep = fly(MISSIONS[n], 1.0, a.duration, tmp / (f"n{n}-{k + 1}" if k else f"n{n}"), count=n)
-            host = (before, reference_ms())
-            perf = rep.get("performance", {})
-            rates = perf.get("setpoint_rate_hz") or {}
-            cpu = perf.get("cpu_percent_of_one_core")
-            peak = max((v["peak"] for k, v in rep.get("errors", {}).items()
-                        if k not in ANGLE_KEYS and v.get("peak") is not None), default=float("nan"))
-            rows.append((n, MISSIONS[n], rep.get("ended"), min(rates.values()) if rates else None,
-                         perf.get("latency_ms_median"), perf.get("latency_ms_p99"), cpu,
-                         None if cpu is None else cpu / n, 1000.0 * peak, rep.get("errors_source"), host))
-        if a.keep is not None:
-            shutil.copytree(tmp, a.keep, dirs_exist_ok=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    print("| N | mission | ended | min setpoint rate (Hz) | latency median / p99 (ms) | CPU (% of a core) "
-          "| per vehicle | peak error (mm) | judged on | host reference before / after (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for n, m, ended, rate, lat, p99, cpu, per, peak, src, host in rows:
-        print(f"| {n} | {m} | {ended} | {rate} | {lat} / {p99} | {cpu} | "
-              f"{'' if per is None else f'{per:.1f}'} | {peak:.1f} | {src} | {host[0]:.1f} / {host[1]:.1f} |")
+    table = common.Table("sizes", COLUMNS, live=True)
+    with common.start(a) as run:
+        tmp = Path(tempfile.mkdtemp(prefix="fly-scaling-"))
+        try:
+            for k, n in ((k, int(c)) for k in range(a.repeats) for c in a.counts.split(",")):
+                before = reference_ms()
+                rep = fly(MISSIONS[n], 1.0, a.duration, tmp / (f"n{n}-{k + 1}" if k else f"n{n}"), count=n)
+                table.add(*_row(n, rep, (before, reference_ms())))
+            if a.keep is not None:
+                shutil.copytree(tmp, a.keep, dirs_exist_ok=True)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        run.show(table)
     return 0
 
 

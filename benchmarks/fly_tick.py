@@ -1,9 +1,10 @@
 """Where `mlcs fly`'s own thread spends its CPU in a tick of a grid-9 mission against SITL.
 
-    .venv/bin/python -m benchmarks.fly_tick [--count 9] [--duration 40]
+    .venv/bin/python -m benchmarks fly_tick [--count 9] [--duration 40] [--csv PATH]
 
-`mlcs sitl --count N` at x1 with truth on, and `mlcs fly` run in this process (its mission for
-N: 3 circle-yaw ... 9 grid-9) for `--duration` s of mission, with the parts of its tick wrapped
+`mlcs sitl --count N` at x1 with truth on (benchmarks.common.sitl_fleet), and `mlcs fly` run
+in this process with benchmarks.sitl_flight's arguments (its mission for N: 3 circle-yaw ... 9
+grid-9) for `--duration` s of mission, with the parts of its tick wrapped
 by a meter of the flight thread's own CPU (`time.thread_time`; calls from other threads are
 not metered). The table: each part's CPU per mission tick (µs), its share of a core during the
 mission, and its calls per tick; parts nest as indented. The link readers and zenoh's threads
@@ -12,21 +13,18 @@ are not in it (`benchmarks.fly_receive`); the whole process is (`benchmarks.fly_
 
 from __future__ import annotations
 
-import argparse
 import collections
 import tempfile
 import threading
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-from benchmarks.sim_scaling import MISSIONS  # noqa: E402
-from benchmarks.sitl_flight import fly_args  # noqa: E402
+from benchmarks import common
+from benchmarks.sim_scaling import MISSIONS
+from benchmarks.sitl_flight import fly_args
 from ground_station.cli import fly as fly_cli
 from ground_station.fleets.mavlink import fleet as mavlink_fleet
 from ground_station.flight import sequence as flight
-from ground_station.outputs import flight_mcap, publisher  # noqa: E402
-from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+from ground_station.outputs import flight_mcap, publisher
 
 PARTS = [   # (label, class, method), in the order printed; indented labels are inside the one above
     ("mission (all of the tick)", flight.Flight, "_fly_mission"),
@@ -66,34 +64,39 @@ class _Meter:
         return metered
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--count", type=int, default=9, choices=sorted(MISSIONS), help="vehicles (default 9)")
-    p.add_argument("--duration", type=float, default=40.0, help="seconds of mission flown (default 40)")
-    a = p.parse_args(argv)
+def _fly_metered(count: int, duration: float) -> tuple[int, _Meter]:
+    """mlcs fly in this process against `count` SITL vehicles at x1, its tick's parts metered."""
     meter = _Meter()
     originals = [(cls, name, getattr(cls, name)) for _, cls, name in PARTS]
     for k, ((label, cls, name), (_, _, method)) in enumerate(zip(PARTS, originals)):
         setattr(cls, name, meter.wrap(method, label, outermost=k == 0))
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet = Fleet(count=a.count, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
     try:
-        with tempfile.TemporaryDirectory(prefix="fly-tick-") as runs:
-            code = fly_cli.main(fly_args(MISSIONS[a.count], fleet, endpoint, runs, duration=a.duration))
+        with common.sitl_fleet(count, 1.0, truth=True) as (fleet, endpoint), \
+                tempfile.TemporaryDirectory(prefix="fly-tick-") as runs:
+            code = fly_cli.main(fly_args(MISSIONS[count], fleet, endpoint, runs, duration=duration))
     finally:
-        fleet.stop()
         for cls, name, method in originals:
             setattr(cls, name, method)
-    spent, calls = meter.spent, meter.calls
-    ticks = max(1, calls[PARTS[-1][0]])            # the mission tick's observers: once a tick
-    print(f"mlcs fly {MISSIONS[a.count]} ({a.count} vehicles, x1, {a.duration:g} s of mission, exit {code}): "
-          f"the flight thread's CPU, {ticks} ticks")
-    print("| part | µs per tick | % of a core in the mission | calls per tick |")
-    print("|---|---|---|---|")
-    for k, (label, _, _) in enumerate(PARTS):
-        per_tick = "" if k == 0 else f"{calls[label] / ticks:.2f}"    # the mission: one call
-        print(f"| {label.replace('  ', '· ')} | {1e6 * spent[label] / ticks:.0f} | "
-              f"{100 * spent[label] / a.duration:.1f} | {per_tick} |")
+    return code, meter
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = common.parser(__file__, __doc__)
+    p.add_argument("--count", type=int, default=9, choices=sorted(MISSIONS), help="vehicles (default 9)")
+    p.add_argument("--duration", type=float, default=40.0, help="seconds of mission flown (default 40)")
+    a = p.parse_args(argv)
+    with common.start(a) as run:
+        code, meter = _fly_metered(a.count, a.duration)
+        spent, calls = meter.spent, meter.calls
+        ticks = max(1, calls[PARTS[-1][0]])            # the mission tick's observers: once a tick
+        table = common.Table("parts", ["part", "µs per tick", "% of a core in the mission", "calls per tick"],
+                             title=f"mlcs fly {MISSIONS[a.count]} ({a.count} vehicles, x1, {a.duration:g} s of "
+                                   f"mission, exit {code}): the flight thread's CPU, {ticks} ticks")
+        for k, (label, _, _) in enumerate(PARTS):
+            per_tick = "" if k == 0 else f"{calls[label] / ticks:.2f}"    # the mission: one call
+            table.add(label.replace("  ", "· "), f"{1e6 * spent[label] / ticks:.0f}",
+                      f"{100 * spent[label] / a.duration:.1f}", per_tick)
+        run.show(table)
     return code
 
 

@@ -1,16 +1,17 @@
 """`mlcs fly circle-yaw` over bad links, beside the clean run (issue 9's table), errors on truth.
 
-    .venv/bin/python -m benchmarks.lossy_links [--speed-factor 2[,1...]] [--duration S] [--seeds 1[-5]]
-        [--rows clean,loss20,loss30,loss50] [--keep DIR]
+    .venv/bin/python -m benchmarks lossy_links [--speed-factor 2[,1...]] [--duration S] [--seeds 1[-5]]
+        [--rows clean,loss20,loss30,loss50] [--keep DIR] [--csv PATH]
 
 Three `mlcs sitl` vehicles with `--link-*` on every link, both ways (vehicle time), flown by
 `mlcs fly` over loopback MAVLink + zenoh, one flight per row, speed factor and seed. Per flight:
 the x/y/z_F peaks after T0 on truth, how it ended, the setpoint rate the vehicles received in
 OFFBOARD (their own count), the vehicles' messages the ground station counted lost, the commands
 it had to re-send, and the vehicle seconds from asking to land to every vehicle disarmed.
-Targets (issue 9): 20 % loss with 100 ± 20 ms completes within the paper's bounds and within 2x
-of the clean run; 50 % loss completes or aborts safely, saying why. Issue 31: the same at x1
-(`--speed-factor 1 --seeds 1-5 --rows loss20,loss30`: a real radio's timing; about 4.5 min each).
+Targets (issue 9): 20 % loss with 100 ± 20 ms (ROWS) completes within the paper's bounds
+(PAPER_BOUND_MM) and within 2x of the clean run; 50 % loss completes or aborts safely, saying
+why. Issue 31: the same at x1 (`--speed-factor 1 --seeds 1-5 --rows loss20,loss30`: a real
+radio's timing, each flight the whole mission in wall time).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.conditions import peak_mm
+from benchmarks import common
+from benchmarks.common import peaks_mm
 from benchmarks.sitl_flight import fly
 
 IMPAIRED = ("--link-delay", "100", "--link-jitter", "20")
@@ -31,12 +33,7 @@ ROWS: dict[str, tuple[str, ...]] = {
     "loss30": ("--link-loss", "0.3", *IMPAIRED),
     "loss50": ("--link-loss", "0.5", *IMPAIRED),
 }
-AXES = ("x_F", "y_F", "z_F")
 PAPER_BOUND_MM = 250.0      # circle-yaw's bound on x/y/z_F (docs/design.md §5.7)
-
-
-def _peaks(rep: dict) -> list[float]:
-    return [peak_mm(rep, k) for k in AXES]
 
 
 def _time_to_land(rep: dict) -> float | None:
@@ -76,57 +73,57 @@ def _rows(text: str) -> list[str]:
     return names
 
 
-def _line(name: str, k: float, seed: int, rep: dict) -> str:
-    peaks = _peaks(rep)
+COLUMNS = ["run", "x", "seed", "x_F", "y_F", "z_F", "errors on", "sp Hz*", "loss %", "retry", "land s", "ended"]
+
+
+def _line(name: str, k: float, seed: int, rep: dict) -> list[str]:
     hz = rep.get("_offboard_hz") or {}
     perf = rep.get("performance") or {}
     retried = perf.get("commands_retried") or {}
     loss = [x for x in (perf.get("link_loss") or {}).values() if x is not None]
     land = _time_to_land(rep)
-    return (f"| {name:<6} | x{k:<3g} | {seed:4d} | " + " | ".join(f"{p:6.1f}" for p in peaks)
-            + f" | {rep.get('errors_source', '?'):<9} | {min(hz.values()) if hz else float('nan'):6.1f}"
-            f" | {100 * max(loss) if loss else float('nan'):6.1f} | {sum(retried.values()):5d}"
-            f" | {'—' if land is None else f'{land:5.1f}'} | {rep.get('ended', '?')[:70]} |")
+    return [name, f"x{k:g}", seed, *(f"{p:.1f}" for p in peaks_mm(rep)), rep.get("errors_source", "?"),
+            f"{min(hz.values()) if hz else float('nan'):.1f}", f"{100 * max(loss) if loss else float('nan'):.1f}",
+            sum(retried.values()), "—" if land is None else f"{land:.1f}", rep.get("ended", "?")[:70]]
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.lossy_links", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--rows", type=_rows, default=list(ROWS))
     ap.add_argument("--speed-factor", type=_factors, default=[2.0], metavar="K[,K...]")
     ap.add_argument("--duration", type=float, default=None, help="mission seconds (default: all 200)")
     ap.add_argument("--seeds", "--seed", type=_seeds, default=[1], metavar="N[-M]")
     ap.add_argument("--keep", type=Path, default=None)
     a = ap.parse_args(argv)
-    work = a.keep or Path(tempfile.mkdtemp(prefix="lossy-links-"))
-    lines, worst = [], {}
-    try:
-        for k in a.speed_factor:
-            for seed in a.seeds:
-                for name in a.rows:
-                    flags = (*ROWS[name], "--seed", str(seed))
-                    print(f"{name}: mlcs fly circle-yaw against mlcs sitl {' '.join(flags)} at x{k:g} ...",
-                          file=sys.stderr, flush=True)
-                    rep = fly("circle-yaw", k, a.duration, work / f"x{k:g}-seed{seed}-{name}", sitl_flags=flags)
-                    worst[(k, seed, name)] = max(_peaks(rep))
-                    lines.append(_line(name, k, seed, rep))
-                    print(lines[-1], file=sys.stderr, flush=True)
-    finally:
-        if a.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
-    print(f"mlcs fly circle-yaw{'' if a.duration is None else f' ({a.duration:g} s)'}; peaks after T0, mm; "
-          + "; ".join(f"{n}: {' '.join(ROWS[n]) or 'no impairment'}" for n in a.rows))
-    print("| run    | x    | seed |    x_F |    y_F |    z_F | errors on | sp Hz* | loss % | retry | land s | ended |")
-    print("|" + "|".join("-" * w for w in (8, 6, 6, 8, 8, 8, 11, 8, 8, 7, 8, 7)) + "|")
-    print("\n".join(lines))
-    print("* setpoints received a second of vehicle time in OFFBOARD, the least of the three vehicles "
-          "(the ground station sends 50); loss %: the most of the vehicles' messages the ground station "
-          "counted lost (sequence numbers)")
-    for (k, seed, name), peak in worst.items():
-        if name == "loss20" and (k, seed, "clean") in worst:
-            ratio = peak / worst[(k, seed, "clean")]
-            ok = peak < PAPER_BOUND_MM and ratio <= 2.0
-            print(f"Target (issue 9), x{k:g} seed {seed}: loss20 within {PAPER_BOUND_MM:g} mm and 2x of clean: "
-                  f"{peak:.1f} mm = {ratio:.2f}x of clean {'ok' if ok else 'MISSED'}")
+    table = common.Table("flights", COLUMNS, live=True, title=(
+        f"mlcs fly circle-yaw{'' if a.duration is None else f' ({a.duration:g} s)'}; peaks after T0, mm; "
+        + "; ".join(f"{n}: {' '.join(ROWS[n]) or 'no impairment'}" for n in a.rows)))
+    worst = {}
+    with common.start(a) as run:
+        work = a.keep or Path(tempfile.mkdtemp(prefix="lossy-links-"))
+        try:
+            for k in a.speed_factor:
+                for seed in a.seeds:
+                    for name in a.rows:
+                        flags = (*ROWS[name], "--seed", str(seed))
+                        print(f"{name}: mlcs fly circle-yaw against mlcs sitl {' '.join(flags)} at x{k:g} ...",
+                              file=sys.stderr, flush=True)
+                        rep = fly("circle-yaw", k, a.duration, work / f"x{k:g}-seed{seed}-{name}", sitl_flags=flags)
+                        worst[(k, seed, name)] = max(peaks_mm(rep))
+                        table.add(*_line(name, k, seed, rep))
+        finally:
+            if a.keep is None:
+                shutil.rmtree(work, ignore_errors=True)
+        run.show(table)
+        print("* setpoints received a second of vehicle time in OFFBOARD, the least of the three vehicles "
+              "(the ground station sends 50); loss %: the most of the vehicles' messages the ground station "
+              "counted lost (sequence numbers)")
+        for (k, seed, name), peak in worst.items():
+            if name == "loss20" and (k, seed, "clean") in worst:
+                ratio = peak / worst[(k, seed, "clean")]
+                ok = peak < PAPER_BOUND_MM and ratio <= 2.0
+                print(f"Target (issue 9), x{k:g} seed {seed}: loss20 within {PAPER_BOUND_MM:g} mm and 2x of clean: "
+                      f"{peak:.1f} mm = {ratio:.2f}x of clean {'ok' if ok else 'MISSED'}")
     return 0
 
 

@@ -1,27 +1,26 @@
-"""PX4 SIH holding a point on its own: how far its position wanders, and how far EKF2's estimate
-is from SIH's truth, on SIH's GPS and on motion capture (`mlcs px4-sih --navigation mocap`).
+"""PX4 SIH holding a point on its own: its position's wander and EKF2's error against SIH's truth.
 
-No formation layer is involved: one PX4 takes off to 2 m and holds (AUTO.LOITER); after it
-settles, HOLD_S seconds of LOCAL_POSITION_NED are compared, sample by sample on arrival, with
-SIH's truth (mlcs/sim/1/truth). What a formation on PX4 SIH can reach is bounded by this.
-Needs PX4_DIR.
+On SIH's GPS and on motion capture (`mlcs px4-sih --navigation mocap`). No formation layer is
+involved: one PX4 takes off to 2 m and holds (AUTO.LOITER); after it settles, `--hold` seconds of
+LOCAL_POSITION_NED are compared, sample by sample on arrival, with SIH's truth
+(mlcs/sim/1/truth). What a formation on PX4 SIH can reach is bounded by this. Needs PX4_DIR.
 
-    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_hover [--hold S]
+    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks px4_hover [--hold S] [--csv PATH]
 """
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
 
 import numpy as np
 import zenoh
 
-from benchmarks.sitl_flight import free_tcp_port
+from benchmarks import common
 from bridge.link.vehicle_link import VehicleLink
 from bridge.zenoh import keys, schemas, sessions
 from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4_dir
+from vehicle_sitl.testing.sitl_fleet import free_tcp_port
 
 SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured
 
@@ -73,7 +72,7 @@ def hover(navigation: str, hold_s: float, params: dict[str, str] | None = None,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_hover", description=__doc__.split("\n\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--hold", type=float, default=20.0, help="seconds of hold measured (default 20)")
     ap.add_argument("--navigation", default=",".join(NAVIGATION_PARAMS))
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -83,16 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     params = dict(name_value(t) for t in a.param)
     px4_dir()
-    print(f"PX4 SIH holding 2 m up in AUTO.LOITER, {a.hold:g} s after {SETTLE_S:g} s to settle; cm, N / E / D")
-    print("| navigation | SIH IMU noise | position wander (truth std) | estimate std | estimate − truth std "
-          "| estimate − truth mean |")
-    print("|---|---|---|---|---|---|", flush=True)
-    for nav in a.navigation.split(","):
-        for scale in (float(x) for x in a.imu_noise_scales.split(",")):
-            r = hover(nav, a.hold, params, scale)
-            cells = [" / ".join(f"{100 * v:.1f}" for v in r[k])
-                     for k in ("truth_std", "est_std", "err_std", "err_mean")]
-            print(f"| {nav} | x{scale:g} | {' | '.join(cells)} |", flush=True)
+    with common.start(a) as run:
+        table = common.Table("hover", ["navigation", "SIH IMU noise", "position wander (truth std)", "estimate std",
+                                       "estimate − truth std", "estimate − truth mean"], live=True,
+                             title=f"PX4 SIH holding 2 m up in AUTO.LOITER, {a.hold:g} s after {SETTLE_S:g} s to "
+                                   "settle; cm, N / E / D")
+        for nav in a.navigation.split(","):
+            for scale in (float(x) for x in a.imu_noise_scales.split(",")):
+                r = hover(nav, a.hold, params, scale)
+                table.add(nav, f"x{scale:g}", *(" / ".join(f"{100 * v:.1f}" for v in r[k])
+                                                for k in ("truth_std", "est_std", "err_std", "err_mean")))
+        run.show(table)
     return 0
 
 

@@ -1,30 +1,27 @@
-"""The paper's missions on three real PX4 SITL (SIH) vehicles and on three `mlcs sitl` vehicles,
-with and without the adaptive compensation: peak formation errors after T0, side by side.
+"""The paper's missions on three PX4 SITL (SIH) vehicles and on three `mlcs sitl`, side by side.
 
-PX4 navigates on SIH's GPS (PX4's default EKF2 set-up) or on motion capture made of SIH's truth
-(`mlcs px4-sih --navigation mocap`), `mlcs sitl` on its ideal estimate or its mocap preset.
-Both fleets start from the same homes (the positioning triangle, which that mission only translates) at the same speed
-factor, and `mlcs fly` runs unchanged against each. Errors are on ground truth (SIH's
-HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth) and, beside them, on
-what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal estimate). With
-`--imu-noise-scales 1,0.25` each PX4 row is flown again with SIH's IMU noise scaled (a build with
-the README's SIH noise patch): how much of PX4 SIH's error is its simulated IMU. Needs PX4_DIR.
+With and without the adaptive compensation: peak formation errors after T0. PX4 navigates on
+SIH's GPS (PX4's default EKF2 set-up) or on motion capture made of SIH's truth (`mlcs px4-sih
+--navigation mocap`), `mlcs sitl` on its ideal estimate or its mocap preset. Both fleets start
+from the same homes (the positioning triangle, which that mission only translates) at the same
+speed factor, and `mlcs fly` runs unchanged against each (benchmarks.sitl_flight). Errors are on
+ground truth (SIH's HIL_STATE_QUATERNION via `mlcs px4-sih --truth`; `mlcs sitl`'s own truth)
+and, beside them, on what the ground station saw (PX4's EKF2 estimate; our vehicles' ideal
+estimate). With `--imu-noise-scales 1,0.25` each PX4 row is flown again with SIH's IMU noise
+scaled (a build with the README's SIH noise patch): how much of PX4 SIH's error is its simulated
+IMU. Needs PX4_DIR.
 
-    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks.px4_vs_sitl [--missions ...]
+    PX4_DIR=/path/to/PX4-Autopilot .venv/bin/python -m benchmarks px4_vs_sitl [--missions ...] [--csv PATH]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.sitl_flight import ROOT, fly
+from benchmarks import common
+from benchmarks.sitl_flight import fly, run_fly
 from ground_station.planner.mission import load_mission
 from vehicle_sitl.px4.sih import Px4SihFleet, px4_dir
 from vehicle_sitl.testing.sitl_fleet import free_tcp_port
@@ -40,25 +37,12 @@ def fly_px4(mission: str, k: float, compensation: str, runs: Path, navigation: s
     """One flight of `mlcs fly` against three fresh PX4 SIH instances navigating on `navigation`
     (px4_sih.NAVIGATION_PARAMS), SIH's IMU noise scaled by `imu_noise_scale`; the report.json dict."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    runs.mkdir(parents=True, exist_ok=True)
     with Px4SihFleet(count=3, root=px4_dir(), positions=HOMES, speed_factor=k, truth=True,
                      truth_endpoint=endpoint, navigation=navigation, imu_noise_scale=imu_noise_scale) as fleet:
-        cmd = [sys.executable, "-m", "ground_station.cli.fly", mission,
-               *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
-               "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
-               "--compensation", compensation]
-        with open(runs / "fly_cli.stderr", "w") as err:
-            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
-            try:
-                proc.wait(timeout=(load_mission(mission).duration_s + 150.0) / k)
-            except subprocess.TimeoutExpired:
-                proc.send_signal(signal.SIGINT)          # fly_cli lands the fleet on SIGINT
-                proc.wait(timeout=60.0)
-    report = runs / "latest" / "report.json"
-    if not report.exists():                             # refused before anything armed
-        last = (runs / "fly_cli.stderr").read_text().strip().splitlines()[-1:] or ["no report"]
-        return {"ended": last[0], "errors": None, "errors_estimated": None}
-    return json.loads(report.read_text())
+        args = [mission, *sum((["--vehicle", inst.vehicle_url] for inst in fleet.instances), []),
+                "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(runs), "--no-mcap",
+                "--compensation", compensation]
+        return run_fly(args, runs, (load_mission(mission).duration_s + 150.0) / k, grace_s=60.0)
 
 
 def _peaks(errors: dict | None) -> list[str]:
@@ -69,8 +53,23 @@ def _peaks(errors: dict | None) -> list[str]:
     return out
 
 
+def _jobs(a) -> list[tuple[str, str, str, float]]:
+    scales = [float(x) for x in a.imu_noise_scales.split(",")]
+    return [(m, v, c, n) for m in a.missions.split(",") for v in a.vehicles.split(",")
+            for n in (scales if v.startswith("px4") else [1.0]) for c in a.compensation.split(",")]
+
+
+def _flight(a, mission: str, vehicles: str, comp: str, noise: float, runs: Path) -> dict:
+    if vehicles.startswith("px4"):
+        return fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps", noise)
+    sensors = ("--sensors", "mocap") if vehicles == "sitl-mocap" else ()
+    return fly(mission, a.sitl_speed_factor or a.speed_factor, None, runs,
+               sitl_flags=("--positions", SITL_POSITIONS, *sensors),
+               fly_flags=("--compensation", comp, "--no-mcap"), mission_s=load_mission(mission).duration_s)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.px4_vs_sitl", description=__doc__.split("\n\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--missions", default="positioning,line-pitch,circle-yaw",
                     help="shipped mission names or TOML files (e.g. a copy with other [gains]), comma-separated")
     ap.add_argument("--vehicles", default="px4,px4-mocap,sitl,sitl-mocap",
@@ -87,30 +86,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep each flight's run folders under this directory (default: discarded)")
     a = ap.parse_args(argv)
     px4_dir()                                            # refuse at once without a PX4 build
-    scales = [float(x) for x in a.imu_noise_scales.split(",")]
-    jobs = [(m, v, c, n) for m in a.missions.split(",") for v in a.vehicles.split(",")
-            for n in (scales if v.startswith("px4") else [1.0]) for c in a.compensation.split(",")]
-    k_sitl = a.sitl_speed_factor or a.speed_factor
-    print(f"{len(jobs)} flights (PX4 at x{a.speed_factor:g}, mlcs sitl at x{k_sitl:g}), one at a time: "
-          "peak errors after T0, mm (ψ_F in degrees); truth | what the ground station saw", flush=True)
-    head = " | ".join(f"{v} truth | {v} seen" for v in VARS)
-    print(f"| mission | vehicles | compensation | {head} | ended | wall s |")
-    print("|" + "|".join("---" for _ in range(6 + 2 * len(VARS))) + "|", flush=True)
-    with tempfile.TemporaryDirectory() as tmp:
+    jobs = _jobs(a)
+    head = [c for v in VARS for c in (f"{v} truth", f"{v} seen")]
+    table = common.Table("flights", ["mission", "vehicles", "compensation", *head, "ended", "wall s"], live=True,
+                         title=f"{len(jobs)} flights (PX4 at x{a.speed_factor:g}, mlcs sitl at "
+                               f"x{a.sitl_speed_factor or a.speed_factor:g}), one at a time: peak errors after T0, "
+                               "mm (ψ_F in degrees); truth | what the ground station saw")
+    with common.start(a) as run, tempfile.TemporaryDirectory() as tmp:
         for i, (mission, vehicles, comp, noise) in enumerate(jobs):
             runs = (a.keep or Path(tmp)) / f"{i}-{Path(mission).stem}-{vehicles}-{comp}-imu{noise:g}"
             t0 = time.monotonic()
             label = LABELS[vehicles] + (f", IMU noise x{noise:g}" if noise != 1.0 else "")
-            if vehicles.startswith("px4"):
-                rep = fly_px4(mission, a.speed_factor, comp, runs, "mocap" if vehicles == "px4-mocap" else "gps", noise)
-            else:
-                sensors = ("--sensors", "mocap") if vehicles == "sitl-mocap" else ()
-                rep = fly(mission, k_sitl, None, runs, sitl_flags=("--positions", SITL_POSITIONS, *sensors),
-                          fly_flags=("--compensation", comp, "--no-mcap"), mission_s=load_mission(mission).duration_s)
+            rep = _flight(a, mission, vehicles, comp, noise, runs)
             truth = rep["errors"] if rep.get("errors_source") == "truth" else None
             cells = [c for pair in zip(_peaks(truth), _peaks(rep.get("errors_estimated"))) for c in pair]
-            print(f"| {mission} | {label} | {comp} | {' | '.join(cells)} "
-                  f"| {rep['ended'][:48]} | {time.monotonic() - t0:.0f} |", flush=True)
+            table.add(mission, label, comp, *cells, rep["ended"][:48], f"{time.monotonic() - t0:.0f}")
+        run.show(table)
     return 0
 
 

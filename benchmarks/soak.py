@@ -1,7 +1,7 @@
 """Soak: one long `mlcs fly figure-eight` over lossy links, watching memory and open files.
 
-    .venv/bin/python -m benchmarks.soak [--minutes 30] [--speed-factor 5] [--loss 0.1]
-        [--every 5] [--keep DIR]
+    .venv/bin/python -m benchmarks soak [--minutes 30] [--speed-factor 5] [--loss 0.1]
+        [--every 5] [--seed 1] [--keep DIR] [--csv PATH]
 
 Three `mlcs sitl` vehicles with `--link-loss` on every link (both ways) flown by `mlcs fly` for
 `--minutes` of vehicle time of the figure-eight (its 60 s lap repeated: the shipped mission with
@@ -9,32 +9,32 @@ a longer duration_s). Every `--every` wall seconds it reads each process's resid
 open file descriptors from /proc: the ground station (`mlcs fly` and its children) and every
 vehicle process, with the flight's phase (the run folder's `phase` file). The table gives them
 after the first minute of the mission and at its last sample (writing the run folder at the
-end, plots included, is not the flight); issue 9's target is < 10 % growth, and the flight
-must complete.
+end, plots included, is not the flight); issue 9's target is < TARGET_GROWTH_PERCENT growth,
+and the flight must complete. The flight is benchmarks.sitl_flight's, watched while it flies.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.conditions import peak_mm
-from benchmarks.sitl_flight import ROOT, Fleet, free_tcp_port
+from benchmarks import common
+from benchmarks.common import ROOT, peak_mm
+from benchmarks.sitl_flight import fly
 
 MISSION = ROOT / "ground_station" / "missions" / "figure-eight.toml"
 FIRST_MINUTE_S = 60.0
+TARGET_GROWTH_PERCENT = 10.0
 
 
 def _long_mission(minutes: float, folder: Path) -> Path:
@@ -113,8 +113,32 @@ def _growth_rows(samples: list, first_wall_s: float) -> list[tuple[str, int, flo
     return rows
 
 
+def _watching(samplers: list, every: float, runs: Path):
+    """sitl_flight.fly's watch: a _Sampler of mlcs fly's and the vehicles' processes while they fly."""
+    @contextmanager
+    def watch(proc, fleet):
+        sampler = _Sampler({"ground station": proc.pid, "vehicles": fleet.proc.pid}, every,
+                           runs / "latest" / "phase")
+        samplers.append(sampler)
+        sampler.start()
+        try:
+            yield sampler
+        finally:
+            sampler.stop.set()
+            sampler.join()
+    return watch
+
+
+def _summary(a, rep: dict, run_dir: Path) -> str:
+    return (f"Soak: {a.minutes:g} min of figure-eight (vehicle time) at x{a.speed_factor:g}, {100 * a.loss:g} % "
+            f"loss on every link both ways; ended: {rep['ended']} (exit {rep['_exit']}); x/y/z_F peaks on "
+            f"{rep.get('errors_source')}: " + " / ".join(f"{peak_mm(rep, ax):.1f}" for ax in ("x_F", "y_F", "z_F"))
+            + " mm (99th percentile " + " / ".join(f"{v:.1f}" for v in _p99_mm(run_dir, rep)) + " mm); link loss "
+            "measured " + json.dumps(rep.get("performance", {}).get("link_loss")))
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.soak", description=__doc__.split("\n")[0])
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--minutes", type=float, default=30.0, help="vehicle minutes of mission (default 30)")
     ap.add_argument("--speed-factor", type=float, default=5.0)
     ap.add_argument("--loss", type=float, default=0.1)
@@ -123,58 +147,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", type=Path, default=None)
     a = ap.parse_args(argv)
     k = a.speed_factor
-    work = a.keep or Path(tempfile.mkdtemp(prefix="soak-"))
-    work.mkdir(parents=True, exist_ok=True)
-    mission = _long_mission(a.minutes, work)
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    print(f"soak: {a.minutes:g} min of figure-eight at x{k:g}, --link-loss {a.loss:g} on every link ...",
-          file=sys.stderr, flush=True)
-    fleet = Fleet(count=3, speed_factor=k, extra=["--link-loss", f"{a.loss:g}", "--seed", str(a.seed),
-                                                   "--zenoh", endpoint]).start()
-    cmd = [sys.executable, "-m", "ground_station.cli.fly", str(mission),
-           *sum((["--vehicle", f"udpin://127.0.0.1:{fleet.api_remote_port(i)}"] for i in range(3)), []),
-           "--speed-factor", f"{k:g}", "--listen", endpoint, "--runs", str(work / "runs")]
-    budget = (60.0 * a.minutes + 120.0) / k + 120.0
-    with open(work / "fly_cli.stderr", "w") as err:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
-                                start_new_session=True)
-        sampler = _Sampler({"ground station": proc.pid, "vehicles": fleet.proc.pid}, a.every,
-                           work / "runs" / "latest" / "phase")
-        sampler.start()
-        try:
-            proc.communicate(timeout=budget)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGINT)
-            proc.communicate(timeout=60.0)
-        finally:
-            sampler.stop.set()
-            sampler.join()
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-    fleet.stop()
-    (work / "sitl.stderr").write_text("".join(fleet.lines))
-    run_dir = (work / "runs" / "latest").resolve()
-    rep = json.loads((run_dir / "report.json").read_text())
-    rows = _growth_rows(sampler.samples, FIRST_MINUTE_S / k)
-    print(f"\nSoak: {a.minutes:g} min of figure-eight (vehicle time) at x{k:g}, {100 * a.loss:g} % loss on every "
-          f"link both ways; ended: {rep['ended']} (exit {proc.returncode}); x/y/z_F peaks on "
-          f"{rep.get('errors_source')}: " + " / ".join(f"{peak_mm(rep, ax):.1f}" for ax in ("x_F", "y_F", "z_F"))
-          + " mm (99th percentile " + " / ".join(f"{v:.1f}" for v in _p99_mm(run_dir, rep)) + " mm); link loss "
-          "measured " + json.dumps(rep.get("performance", {}).get("link_loss")) + "\n")
-    print("| process | pid | RSS after 1 min of mission (MB) | at its end (MB) | growth | open files after 1 min "
-          "| at the end |")
-    print("|---|---|---|---|---|---|---|")
-    worst = 0.0
-    for name, pid, mb0, mb1, fd0, fd1 in rows:
-        growth = 100.0 * (mb1 - mb0) / mb0 if mb0 else 0.0
-        worst = max(worst, growth, 100.0 * (fd1 - fd0) / fd0 if fd0 else 0.0)
-        print(f"| {name} | {pid} | {mb0:.1f} | {mb1:.1f} | {growth:+.1f} % | {fd0} | {fd1} |")
-    print(f"\nworst growth {worst:+.1f} % (target < 10 %); samples: {len(sampler.samples)}, every {a.every:g} s; "
-          f"folder {work}")
+    with common.start(a) as run:
+        work = a.keep or Path(tempfile.mkdtemp(prefix="soak-"))
+        work.mkdir(parents=True, exist_ok=True)
+        mission = _long_mission(a.minutes, work)
+        print(f"soak: {a.minutes:g} min of figure-eight at x{k:g}, --link-loss {a.loss:g} on every link ...",
+              file=sys.stderr, flush=True)
+        samplers: list[_Sampler] = []
+        rep = fly(mission, k, None, work / "runs", sitl_flags=("--link-loss", f"{a.loss:g}", "--seed", str(a.seed)),
+                  budget_s=(60.0 * a.minutes + 120.0) / k + 120.0, grace_s=60.0,
+                  watch=_watching(samplers, a.every, work / "runs"))
+        samples = samplers[0].samples
+        run_dir = Path(rep["_run_dir"])
+        print(f"\n{_summary(a, rep, run_dir)}\n")
+        table = common.Table("processes", ["process", "pid", "RSS after 1 min of mission (MB)", "at its end (MB)",
+                                           "growth", "open files after 1 min", "at the end"])
+        worst = 0.0
+        for name, pid, mb0, mb1, fd0, fd1 in _growth_rows(samples, FIRST_MINUTE_S / k):
+            growth = 100.0 * (mb1 - mb0) / mb0 if mb0 else 0.0
+            worst = max(worst, growth, 100.0 * (fd1 - fd0) / fd0 if fd0 else 0.0)
+            table.add(name, pid, f"{mb0:.1f}", f"{mb1:.1f}", f"{growth:+.1f} %", fd0, fd1)
+        run.show(table)
+        print(f"\nworst growth {worst:+.1f} % (target < {TARGET_GROWTH_PERCENT:g} %); samples: {len(samples)}, "
+              f"every {a.every:g} s; folder {work}")
     if a.keep is None:
         shutil.rmtree(work, ignore_errors=True)
-    ok = rep["ended"] == "completed" and worst < 10.0
-    return 0 if ok else 1
+    return 0 if rep["ended"] == "completed" and worst < TARGET_GROWTH_PERCENT else 1
 
 
 if __name__ == "__main__":
