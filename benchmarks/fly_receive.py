@@ -1,25 +1,25 @@
 """What receiving N vehicles costs `mlcs fly`, without flying: the steadiest part of its CPU.
 
-    .venv/bin/python -m benchmarks.fly_receive [--counts 3,9] [--seconds 20] [--repeats 1] [--against DIR]
+    .venv/bin/python -m benchmarks fly_receive [--counts 3,9] [--seconds 20] [--repeats 1] [--against DIR]
+        [--csv PATH]
 
-`mlcs sitl --count N` (disarmed, truth on) and, in this process, what `mlcs fly` connects with
-(`MavlinkFleet.connect`: one link and reader per vehicle, the bridge onto zenoh, the fleet and
-truth views, mlcs fly's stream rates). Then for `--seconds` it only receives: this process's
-CPU (% of one core) and per vehicle, its link readers' share and zenoh's threads' (per-thread
-CPU: the truth arrives on zenoh's), the frames a second each vehicle's link parsed, the
-CPU per frame and, sampled for 5 s after, how long a frame waited from its datagram's arrival
-(the kernel's stamp) until it was handed over. A flight adds the main thread's
-tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves with the host's
-load by ±5 points run to run; this part moves less, so side by side it shows what a change
+`mlcs sitl --count N` (disarmed, truth on: benchmarks.common.sitl_fleet) and, in this process,
+what `mlcs fly` connects with (`MavlinkFleet.connect`: one link and reader per vehicle, the
+bridge onto zenoh, the fleet and truth views, mlcs fly's stream rates). Then for `--seconds` it
+only receives: this process's CPU (% of one core) and per vehicle, its link readers' share and
+zenoh's threads' (per-thread CPU: the truth arrives on zenoh's), the frames a second each
+vehicle's link parsed, the CPU per frame and, sampled for WAIT_SAMPLE_S after, how long a frame
+waited from its datagram's arrival (the kernel's stamp) until it was handed over. A flight adds
+the main thread's tick and the setpoints to this (`benchmarks.fly_scaling`), whose total moves
+with the host's load run to run; this part moves less, so side by side it shows what a change
 to the receive path is worth. `--against DIR` (e.g. `git worktree add /tmp/base <commit>`) runs
 the same measurement from that checkout at the same time, each with its own fleet: both see
-the same moments of a host whose speed swings twofold from minute to minute (two fleets load
-it more than one, so compare the rows with each other, not with a run alone).
+the same moments of a host whose speed moves from minute to minute (two fleets load it more
+than one, so compare the rows with each other, not with a run alone).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import signal
@@ -30,13 +30,13 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks.sitl_speed import cpu_seconds  # noqa: E402
-from bridge.zenoh import sessions  # noqa: E402
-from ground_station.fleets.mavlink.fleet import MavlinkFleet  # noqa: E402
-from vehicle_sitl.testing.sitl_fleet import Fleet, free_tcp_port  # noqa: E402
+from benchmarks import common
+from benchmarks.common import ROOT
+from benchmarks.sitl_speed import cpu_seconds
+from bridge.zenoh import sessions
+from ground_station.fleets.mavlink.fleet import MavlinkFleet
 
 WAIT_SAMPLE_S = 5.0   # after the CPU: the frames' waits are sampled for this long
 RUN_BUDGET_S = 180.0   # wall time one measurement of the other checkout may take (start, settle, measure, stop)
@@ -61,10 +61,9 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float, float, 
     """(CPU %, readers' CPU %, zenoh threads' CPU %, frames/s per vehicle, µs per frame, and the
     median and 99th percentile of a frame's wait from its datagram's arrival to the link handing
     it over, ms) receiving n idle vehicles."""
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet = Fleet(count=n, speed_factor=1.0, extra=["--zenoh", endpoint]).start()
-    session = sessions.open_session("router", None, endpoint)
-    with tempfile.TemporaryDirectory(prefix="fly-receive-") as tlogs:
+    with common.sitl_fleet(n, 1.0, truth=True) as (fleet, endpoint), \
+            tempfile.TemporaryDirectory(prefix="fly-receive-") as tlogs:
+        session = sessions.open_session("router", None, endpoint)
         mf = MavlinkFleet(session, [f"udpin://127.0.0.1:{fleet.api_remote_port(i)}" for i in range(n)],
                           Path(tlogs), 50.0, count=n)
         try:
@@ -83,7 +82,6 @@ def measure(n: int, seconds: float) -> tuple[float, float, float, float, float, 
         finally:
             mf.close()
             session.close()
-            fleet.stop()
     return (100 * cpu / wall, 100 * reader_cpu / wall, 100 * zenoh_cpu / wall, frames / wall / n,
             1e6 * cpu / max(frames, 1), *(1000 * float(np.percentile(waits, q)) for q in (50, 99)))
 
@@ -103,8 +101,37 @@ def _waits(links: list, seconds: float) -> list[float]:
     return list(waits) or [math.nan]
 
 
+COLUMNS = ["code", "N", "run", "CPU (% of a core)", "per vehicle", "readers", "zenoh's threads",
+           "frames/s per vehicle", "µs CPU per frame", "wait before handed over, median / p99 (ms)"]
+
+
+def _their_rows(out: str, name: str) -> list[list[str]]:
+    """The table rows another checkout's fly_receive printed, with its name as their code (an
+    older checkout's rows have no code column)."""
+    rows = []
+    for line in out.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not line.startswith("|") or set(line) <= set("|-: ") or cells[0] in ("code", "N"):
+            continue                                     # not a row, a rule or a header
+        rows.append(cells if len(cells) == len(COLUMNS) else [name, *cells])
+    return [r for r in rows if len(r) == len(COLUMNS)]
+
+
+def _against(other: subprocess.Popen, checkout: Path, runs: int) -> list[list[str]] | None:
+    try:
+        out, _ = other.communicate(timeout=RUN_BUDGET_S * runs)
+    except subprocess.TimeoutExpired:
+        other.send_signal(signal.SIGINT)           # its measure() stops its fleet on the way out
+        out, _ = other.communicate(timeout=30.0)
+    theirs = _their_rows(out, checkout.resolve().name)
+    if other.returncode != 0 or not theirs:
+        print(f"fly_receive in {checkout} failed (exit {other.returncode})", file=sys.stderr)
+        return None
+    return theirs
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = common.parser(__file__, __doc__)
     p.add_argument("--counts", default="3,9", help="fleet sizes, comma-separated")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of receiving measured (default 20)")
     p.add_argument("--repeats", type=int, default=1, help="measurements per size")
@@ -114,33 +141,23 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be at least 1, got {a.repeats}")
-    other = None
-    if a.against is not None:                  # the same host moments for both: this host's speed swings 2x
-        other = subprocess.Popen([sys.executable, "-m", "benchmarks.fly_receive", "--counts", a.counts,
-                                  "--seconds", str(a.seconds), "--repeats", str(a.repeats)],
-                                 cwd=a.against, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    rows = [(n, k + 1, *measure(n, a.seconds)) for n in (int(c) for c in a.counts.split(","))
-            for k in range(a.repeats)]
-    print("| code | N | run | CPU (% of a core) | per vehicle | readers | zenoh's threads | frames/s per vehicle "
-          "| µs CPU per frame | wait before handed over, median / p99 (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for n, run, cpu, readers, zenoh, rate, per_frame, wait, wait99 in rows:
-        print(f"| {ROOT.name} | {n} | {run} | {cpu:.1f} | {cpu / n:.2f} | {readers:.1f} | {zenoh:.1f} | {rate:.1f} "
-              f"| {per_frame:.0f} | {wait:.2f} / {wait99:.2f} |", flush=True)
-    if other is not None:
-        try:
-            out, _ = other.communicate(timeout=RUN_BUDGET_S * len(rows))
-        except subprocess.TimeoutExpired:
-            other.send_signal(signal.SIGINT)           # its measure() stops its fleet on the way out
-            out, _ = other.communicate(timeout=30.0)
-        name = a.against.resolve().name
-        theirs = [line for line in out.splitlines() if line.startswith("| ") and line[2].isalnum()][1:]
-        if other.returncode != 0 or not theirs:
-            print(f"fly_receive in {a.against} failed (exit {other.returncode})", file=sys.stderr)
-            return 1
-        for line in theirs:                            # an older checkout's rows have no code column
-            print(line if line.startswith(f"| {name} |") else f"| {name} {line}")
-    return 0
+    with common.start(a) as run:
+        other = None
+        if a.against is not None:                  # the same host moments for both: this host's speed moves
+            other = subprocess.Popen([sys.executable, "-m", "benchmarks.fly_receive", "--counts", a.counts,
+                                      "--seconds", str(a.seconds), "--repeats", str(a.repeats)],
+                                     cwd=a.against, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        table = common.Table("receiving", COLUMNS, live=True)
+        for n in (int(c) for c in a.counts.split(",")):
+            for k in range(a.repeats):
+                cpu, readers, zenoh, rate, per_frame, wait, wait99 = measure(n, a.seconds)
+                table.add(ROOT.name, n, k + 1, f"{cpu:.1f}", f"{cpu / n:.2f}", f"{readers:.1f}", f"{zenoh:.1f}",
+                          f"{rate:.1f}", f"{per_frame:.0f}", f"{wait:.2f} / {wait99:.2f}")
+        theirs = [] if other is None else _against(other, a.against, len(table.rows))
+        for row in theirs or []:
+            table.add(*row)
+        run.show(table)
+    return 1 if theirs is None else 0
 
 
 if __name__ == "__main__":

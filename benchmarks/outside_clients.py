@@ -1,25 +1,27 @@
-"""What outside clients get from `mlcs sitl` and from PX4 SIH, measured side by side (issue 10,
-item 3): the figures behind the shared expectations of vehicle_sitl/testing/mission_wire.py and
-vehicle_sitl/testing/sitl_wire.py, on one vehicle of each, as their estimates report them.
+"""What outside clients get from `mlcs sitl` and from PX4 SIH, measured side by side (issue 10).
+
+Issue 10, item 3: the figures behind the shared expectations of
+vehicle_sitl/testing/mission_wire.py and vehicle_sitl/testing/sitl_wire.py, on one vehicle of
+each, as their estimates report them.
 
 - mission: AUTO.MISSION from the ground (take-off, a waypoint, DO_CHANGE_SPEED 0.6 m/s, a
   waypoint, land): closest pass to each waypoint, the second leg's speed, where it landed;
 - attitude: SET_ATTITUDE_TARGET 5 deg nose down, then body rates 30 deg/s in yaw;
 - joystick: MANUAL_CONTROL in POSCTL (forward, stop, climb, turn).
 
-    .venv/bin/python -m benchmarks.outside_clients [--speed-factor 5]     # PX4 too with PX4_DIR set
+    .venv/bin/python -m benchmarks outside_clients [--speed-factor 5] [--csv PATH]    # PX4 too with PX4_DIR set
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
 
-from vehicle_sitl.testing.mission_wire import mission_flight_as_px4  # noqa: E402
-from vehicle_sitl.testing.sitl_fleet import Fleet, StreamingClient  # noqa: E402
-from vehicle_sitl.testing.sitl_wire import attitude_offboard_as_px4, enter_offboard, manual_control_as_px4  # noqa: E402
+from benchmarks import common
+from vehicle_sitl.testing.mission_wire import mission_flight_as_px4
+from vehicle_sitl.testing.sitl_fleet import StreamingClient
+from vehicle_sitl.testing.sitl_wire import attitude_offboard_as_px4, enter_offboard, manual_control_as_px4
 
 ROWS = [("mission", "closest to waypoint 1, m", lambda o: o["mission"]["near"][1]),
         ("mission", "closest to waypoint 2, m", lambda o: o["mission"]["near"][3]),
@@ -54,14 +56,13 @@ def measure(c: StreamingClient, tol: float) -> dict:
 
 
 def on_sitl(speed_factor: float) -> dict:
-    fleet = Fleet(1, speed_factor=speed_factor).start()
-    c = StreamingClient(fleet.api_remote_port(0), sysid=1)
-    try:
-        return measure(c, tol=1.0)
-    finally:
-        c.stream = None
-        c.close()
-        fleet.stop()
+    with common.sitl_fleet(1, speed_factor, truth=False) as (fleet, _):
+        c = StreamingClient(fleet.api_remote_port(0), sysid=1)
+        try:
+            return measure(c, tol=1.0)
+        finally:
+            c.stream = None
+            c.close()
 
 
 def on_px4() -> dict:
@@ -77,17 +78,18 @@ def on_px4() -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = common.parser(__file__, __doc__)
     p.add_argument("--speed-factor", type=float, default=5.0, help="mlcs sitl's (PX4 SIH runs at x1)")
     a = p.parse_args(argv)
-    results = {"mlcs sitl": on_sitl(a.speed_factor)}
-    if os.environ.get("PX4_DIR"):
-        results["PX4 SIH (GPS)"] = on_px4()
-    names = list(results)
-    print("| session | figure | " + " | ".join(names) + " |")
-    print("|---|---|" + "---|" * len(names))
-    for session, figure, get in ROWS:
-        print(f"| {session} | {figure} | " + " | ".join(f"{get(results[n]):.2f}" for n in names) + " |")
+    with common.start(a) as run:
+        results = {"mlcs sitl": on_sitl(a.speed_factor)}
+        if os.environ.get("PX4_DIR"):
+            results["PX4 SIH (GPS)"] = on_px4()
+        names = list(results)
+        table = common.Table("figures", ["session", "figure", *names])
+        for session, figure, get in ROWS:
+            table.add(session, figure, *(f"{get(results[n]):.2f}" for n in names))
+        run.show(table)
     return 0
 
 

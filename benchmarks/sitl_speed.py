@@ -1,48 +1,52 @@
-"""Simulation cost of the SITL vehicle: in-process steps per second, and the real-time factor
-`mlcs sitl --count N` reaches at each speed factor while a client flies it in offboard.
+"""Simulation cost of the SITL vehicle: steps per second in-process, real-time factor in `mlcs sitl`.
 
-The client behaves like our ground station: it asks for the stream rates mlcs fly asks for,
-follows the vehicles' clock (a state's stamp advanced by the scaled wall time since it came, as
-mlcs fly's fleet view does) and sends position, velocity and acceleration setpoints at 50 Hz
-of *simulation* time along a circle. Tracking in simulation time is what "unchanged" means:
-when the machine cannot keep up, the client's replies arrive later in simulation time and the
-vehicles' loops fall behind. A vehicle that left offboard or disarmed (its setpoints came
-more than 1 s of its time apart) shows as tracking "inf".
+The real-time factor is what `mlcs sitl --count N` reaches at each speed factor while a client
+flies it in offboard. The client behaves like our ground station: it asks for the stream rates
+mlcs fly asks for, follows the vehicles' clock (a state's stamp advanced by the scaled wall time
+since it came, as mlcs fly's fleet view does) and sends position, velocity and acceleration
+setpoints at CLIENT_HZ of *simulation* time along a circle. Tracking in simulation time is what
+"unchanged" means: when the machine cannot keep up, the client's replies arrive later in
+simulation time and the vehicles' loops fall behind. A vehicle that left offboard or disarmed
+(its setpoints came more than 1 s of its time apart) shows as tracking "inf".
 
-    .venv/bin/python -m benchmarks.sitl_speed [--quick] [--counts 1,3] [--speeds ...] [--idle S]
-                                              [--truth off|retry|router]
+    .venv/bin/python -m benchmarks sitl_speed [--quick] [--counts 1,3] [--speeds ...] [--idle S]
+                                              [--truth off|retry|router] [--csv PATH]
 
 --idle S: afterwards, each fleet size disarmed at x1 with no client for S seconds: CPU (% of
 one core) and resident memory per vehicle, with the truth publisher off and on.
 --truth: `off` runs the vehicles with --no-truth; `retry` with their truth publisher on and no
 router to reach (it keeps retrying); `router` with a zenoh router in this process receiving
 every truth sample (the rate it received is printed in vehicle-time Hz per vehicle).
+With --csv PATH: PATH the real-time factors, PATH-idle the idle table (benchmarks.common).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import select
 import socket
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.mavlink.px4 import message_interval_us  # noqa: E402
-from bridge.zenoh import keys  # noqa: E402
-from ground_station.fleets.mavlink.fleet import SLOW_STREAMS_HZ  # noqa: E402
-from ground_station.fleets.mavlink.view import MAX_EXTRAPOLATION_S  # noqa: E402
-from vehicle_sitl.control.controller import Setpoint  # noqa: E402
-from vehicle_sitl.dynamics.model import hover_state  # noqa: E402
-from vehicle_sitl.testing.sitl_fleet import Fleet, zenoh_endpoint  # noqa: E402
-from vehicle_sitl.testing.zenoh_helpers import Collector, open_router  # noqa: E402
-from vehicle_sitl.vehicle import SimVehicle  # noqa: E402
+from benchmarks import common
+from bridge.mavlink.px4 import message_interval_us
+from bridge.zenoh import keys
+from ground_station.fleets.mavlink.fleet import SLOW_STREAMS_HZ
+from ground_station.fleets.mavlink.view import MAX_EXTRAPOLATION_S
+from vehicle_sitl.control.controller import Setpoint
+from vehicle_sitl.dynamics.model import hover_state
+from vehicle_sitl.testing.sitl_fleet import zenoh_endpoint
+from vehicle_sitl.testing.zenoh_helpers import Collector, open_router
+from vehicle_sitl.vehicle import SimVehicle
 
 RADIUS, PERIOD, ALT = 1.0, 30.0, 2.0
+IN_PROCESS_TARGET = 50.0   # x real time, one vehicle in-process
+IDLE_TARGET_PERCENT = 3.0  # of a core per idle vehicle
 CLIENT_HZ = 50.0           # setpoints per second of simulation time
 POS_VEL_ACC = 0b110000000000   # position, velocity and acceleration; ignore yaw and yaw rate
 
@@ -115,8 +119,9 @@ class Client:
 
     def clock(self) -> float:
         """The vehicle's time now: its newest state's stamp advanced by the (scaled) wall time since
-        it arrived, at most 0.25 s, as mlcs fly's fleet view keeps it (FleetView.vehicle_time):
-        at x20 the 2 ms a reply takes are 40 ms of the vehicle's time."""
+        it arrived, at most MAX_EXTRAPOLATION_S, as mlcs fly's fleet view keeps it
+        (FleetView.vehicle_time): at a high speed factor the wall time a reply takes is K times
+        longer in the vehicle's time."""
         return self.t_sim + min(self.speed * (time.monotonic() - self.rx_at), MAX_EXTRAPOLATION_S)
 
     def send_setpoint(self) -> None:
@@ -176,80 +181,78 @@ def idle(count: int, seconds: float, truth: bool) -> tuple[float, float]:
     """(CPU % of one core, resident MB) per vehicle of `count` disarmed vehicles at x1 with no
     client, measured over `seconds` after a 5 s settling (start-up and the compiled physics'
     loading excluded)."""
-    fleet = Fleet(count=count, speed_factor=1.0, extra=["--zenoh", zenoh_endpoint()] if truth else []).start()
-    try:
+    with common.sitl_fleet(count, 1.0, truth=truth) as (fleet, _):
         time.sleep(5.0)
         vehicles = [p for p in _tree(fleet.proc.pid) if count == 1 or p != fleet.proc.pid]
         c0, w0 = cpu_seconds(vehicles), time.monotonic()
         time.sleep(seconds)
         cpu = (cpu_seconds(vehicles) - c0) / (time.monotonic() - w0)
         return 100.0 * cpu / count, sum(_rss_mb(p) for p in vehicles) / count
-    finally:
-        fleet.stop()
 
 
 def fly(count: int, speed: float, track_s: float, truth: str = "off") -> tuple[float, float, float | None]:
     """(achieved real-time factor, worst vehicle's RMS tracking error in m, truth Hz received
     or None) for one run."""
-    router = seen = None
-    extra: list[str] = []
-    if truth != "off":
-        ep = zenoh_endpoint()
-        extra = ["--zenoh", ep]
-        if truth == "router":
+    with ExitStack() as stack:
+        seen = None
+        ep = zenoh_endpoint() if truth != "off" else None
+        if truth == "router":                         # listening before the vehicles start
             router, _ = open_router(ep)
+            stack.callback(router.close)
             seen = Collector()
             router.declare_subscriber(keys.SIM_TRUTH_ALL, seen)
-    fleet = Fleet(count=count, speed_factor=speed, extra=extra).start()
-    clients = [Client(fleet.api_remote_port(i), i + 1, speed) for i in range(count)]
-    try:
-        def pump(wall_s: float, each=None) -> None:
-            end = time.monotonic() + wall_s
-            while time.monotonic() < end:
-                select.select([c.sock for c in clients], [], [], 0.002)
-                for c in clients:
-                    c.poll()
-                    if each is not None:
-                        each(c)
-        pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
-        for c in clients:                             # the stream rates mlcs fly asks for
-            for msg_id, hz in SLOW_STREAMS_HZ.items():
-                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, message_interval_us(hz))
+        fleet, _ = stack.enter_context(common.sitl_fleet(count, speed, truth=truth != "off", endpoint=ep))
+        clients = [Client(fleet.api_remote_port(i), i + 1, speed) for i in range(count)]
         for c in clients:
-            c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        # Waits scale with the speed factor: an armed vehicle that idles on the ground for
-        # COM_DISARM_PRFLT (10 s of vehicle time) disarms itself, as PX4 does.
-        pump(0.2 / speed + 0.05)
-        pump(0.5 / speed + 0.05, lambda c: c.send_setpoint())   # stream before entering offboard
-        for c in clients:
-            c.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
-        pump(15.0 / speed + 0.5, lambda c: c.send_setpoint())  # climb and converge onto the circle
-        errs: list[list[float]] = [[] for _ in clients]
-        t_start = [c.t_sim for c in clients]
-        wall0 = time.monotonic()
-
-        def track(c: Client) -> None:
-            if c.t_sim >= c.next_sp:
-                (n, e, d), _, _ = c.reference(c.t_sim)
-                errs[c.sysid - 1].append(math.dist((n, e, d), c.pos))
-            c.send_setpoint()
-        pump(track_s / speed, track)
-        wall = time.monotonic() - wall0
-        rtf = min(c.t_sim - t0 for c, t0 in zip(clients, t_start)) / wall
-        rms = max(math.sqrt(sum(x * x for x in e) / max(1, len(e))) for e in errs)
-        if any(c.custom_mode != (6 << 16) or not c.armed for c in clients):
-            rms = math.inf                            # a vehicle fell out of offboard or disarmed
+            stack.callback(c.sock.close)
+        rtf, rms = _track(clients, speed, track_s)
         return rtf, rms, (_truth_rate(seen, count) if seen is not None else None)
-    finally:
-        fleet.stop()
-        for c in clients:
-            c.sock.close()
-        if router is not None:
-            router.close()
+
+
+def _track(clients: list[Client], speed: float, track_s: float) -> tuple[float, float]:
+    """Fly the clients' vehicles into offboard and along the circle: (real-time factor reached,
+    worst RMS tracking error, m; inf when a vehicle fell out of offboard or disarmed)."""
+    def pump(wall_s: float, each=None) -> None:
+        end = time.monotonic() + wall_s
+        while time.monotonic() < end:
+            select.select([c.sock for c in clients], [], [], 0.002)
+            for c in clients:
+                c.poll()
+                if each is not None:
+                    each(c)
+    pump(1.5 / speed + 1.0)                       # health warm-up and first heartbeats
+    for c in clients:                             # the stream rates mlcs fly asks for
+        for msg_id, hz in SLOW_STREAMS_HZ.items():
+            c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, message_interval_us(hz))
+    for c in clients:
+        c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    # Waits scale with the speed factor: an armed vehicle that idles on the ground for
+    # COM_DISARM_PRFLT (10 s of vehicle time) disarms itself, as PX4 does.
+    pump(0.2 / speed + 0.05)
+    pump(0.5 / speed + 0.05, lambda c: c.send_setpoint())   # stream before entering offboard
+    for c in clients:
+        c.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    pump(15.0 / speed + 0.5, lambda c: c.send_setpoint())  # climb and converge onto the circle
+    errs: list[list[float]] = [[] for _ in clients]
+    t_start = [c.t_sim for c in clients]
+    wall0 = time.monotonic()
+
+    def track(c: Client) -> None:
+        if c.t_sim >= c.next_sp:
+            (n, e, d), _, _ = c.reference(c.t_sim)
+            errs[c.sysid - 1].append(math.dist((n, e, d), c.pos))
+        c.send_setpoint()
+    pump(track_s / speed, track)
+    wall = time.monotonic() - wall0
+    rtf = min(c.t_sim - t0 for c, t0 in zip(clients, t_start)) / wall
+    rms = max(math.sqrt(sum(x * x for x in e) / max(1, len(e))) for e in errs)
+    if any(c.custom_mode != (6 << 16) or not c.armed for c in clients):
+        rms = math.inf                            # a vehicle fell out of offboard or disarmed
+    return rtf, rms
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = common.parser(__file__, __doc__)
     ap.add_argument("--quick", action="store_true", help="fewer speed factors, shorter runs")
     ap.add_argument("--speeds", default=None, help="comma-separated speed factors to run")
     ap.add_argument("--counts", default="1,3", help="comma-separated fleet sizes to run")
@@ -258,35 +261,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--truth", choices=("off", "retry", "router"), default="off",
                     help="the vehicles' ground-truth publisher: off, on without a router, on with one")
     a = ap.parse_args(argv)
-    print("running one vehicle in-process ...", file=sys.stderr, flush=True)
-    steps, rtf = in_process_rate(10.0 if a.quick else 30.0)
-    print(f"in-process, one vehicle (model + firmware + controller, 200 Hz physics): "
-          f"{steps:,.0f} steps/s = {rtf:.0f}x real time (target >= 50x)\n")
-    speeds = [1, 5, 10] if a.quick else [1, 2, 5, 10, 20, 40]
-    if a.speeds:
-        speeds = [int(k) for k in a.speeds.split(",")]
+    speeds = [int(k) for k in a.speeds.split(",")] if a.speeds else ([1, 5, 10] if a.quick else [1, 2, 5, 10, 20, 40])
     track_s = 20.0 if a.quick else 40.0
-    print(f"truth publisher: {a.truth}\n")
-    print("| vehicles | speed factor | real-time factor reached | RMS tracking error (sim time) | vs x1 "
-          "| truth received |")
-    print("|---:|---:|---:|---:|---:|---:|")
-    for count in (int(n) for n in a.counts.split(",")):
-        base = None
-        for k in speeds:
-            print(f"running {count} mlcs sitl at x{k} for {track_s:g} s of vehicle time ...", file=sys.stderr, flush=True)
-            reached, rms, hz = fly(count, float(k), track_s, a.truth)
-            base = rms if base is None else base
-            got = "—" if hz is None else f"{hz:.1f} Hz"
-            print(f"| {count} | {k} | {reached:.2f} | {rms * 1000:.1f} mm | {rms / base:.2f} | {got} |", flush=True)
-    if a.idle > 0:
-        print(f"\nidle at x1 (disarmed, no client), per vehicle over {a.idle:g} s; target <= 3 % of a core\n")
-        print("| vehicles | truth publisher | CPU (% of a core) | resident memory |")
-        print("|---:|---|---:|---:|")
+    with common.start(a) as run:
+        print("running one vehicle in-process ...", file=sys.stderr, flush=True)
+        steps, rtf = in_process_rate(10.0 if a.quick else 30.0)
+        print(f"in-process, one vehicle (model + firmware + controller, 200 Hz physics): "
+              f"{steps:,.0f} steps/s = {rtf:.0f}x real time (target >= {IN_PROCESS_TARGET:g}x)\n")
+        table = common.Table("rtf", ["vehicles", "speed factor", "real-time factor reached",
+                                     "RMS tracking error (sim time)", "vs x1", "truth received"],
+                             title=f"truth publisher: {a.truth}", live=True)
         for count in (int(n) for n in a.counts.split(",")):
-            for truth in (False, True):
-                print(f"measuring {count} idle mlcs sitl ...", file=sys.stderr, flush=True)
-                cpu, rss = idle(count, a.idle, truth)
-                print(f"| {count} | {'on, no router' if truth else 'off'} | {cpu:.2f} % | {rss:.0f} MB |", flush=True)
+            base = None
+            for k in speeds:
+                print(f"running {count} mlcs sitl at x{k} for {track_s:g} s of vehicle time ...", file=sys.stderr,
+                      flush=True)
+                reached, rms, hz = fly(count, float(k), track_s, a.truth)
+                base = rms if base is None else base
+                table.add(count, k, f"{reached:.2f}", f"{rms * 1000:.1f} mm", f"{rms / base:.2f}",
+                          "—" if hz is None else f"{hz:.1f} Hz")
+        run.show(table)
+        if a.idle > 0:
+            idle_table = common.Table("idle", ["vehicles", "truth publisher", "CPU (% of a core)", "resident memory"],
+                                      live=True, title=f"\nidle at x1 (disarmed, no client), per vehicle over "
+                                                       f"{a.idle:g} s; target <= {IDLE_TARGET_PERCENT:g} % of a core")
+            for count in (int(n) for n in a.counts.split(",")):
+                for truth in (False, True):
+                    print(f"measuring {count} idle mlcs sitl ...", file=sys.stderr, flush=True)
+                    cpu, rss = idle(count, a.idle, truth)
+                    idle_table.add(count, "on, no router" if truth else "off", f"{cpu:.2f} %", f"{rss:.0f} MB")
+            run.show(idle_table)
     return 0
 
 
