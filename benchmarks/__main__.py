@@ -43,7 +43,7 @@ def listing() -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help"):
-        print(__doc__.strip() + "\n\n" + listing())
+        print(__doc__.strip() + "\n\n" + listing(), file=sys.stdout if argv else sys.stderr)
         return 0 if argv else 2
     if argv[0] == "--list":
         print(listing())
