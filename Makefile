@@ -34,23 +34,14 @@ test-slow: .venv/stamp
 test-px4: .venv/stamp
 	$(PY) -m pytest -q -rs -m px4
 
-# Every benchmark, one after the other (about an hour: fly_vs_sim flies 12 real flights).
+# Every benchmark, one after the other, through the runner (`python -m benchmarks --list` says what
+# each measures; fly_vs_sim alone flies 12 real flights). BENCH_CSV=DIR also writes each one's
+# tables as CSV, DIR/NAME.csv (benchmarks/common.py).
+BENCHMARKS := sitl_speed sim_speed sim_scaling loss_errors fly_latency fly_scaling fly_receive fly_tick \
+	mavlink_codec spaced_frames conditions fly_vs_sim lossy_links recording_cost soak
+
 bench: .venv/stamp
-	$(PY) -m benchmarks.sitl_speed
-	$(PY) -m benchmarks.sim_speed
-	$(PY) -m benchmarks.sim_scaling
-	$(PY) -m benchmarks.loss_errors
-	$(PY) -m benchmarks.fly_latency
-	$(PY) -m benchmarks.fly_scaling
-	$(PY) -m benchmarks.fly_receive
-	$(PY) -m benchmarks.fly_tick
-	$(PY) -m benchmarks.mavlink_codec
-	$(PY) -m benchmarks.spaced_frames
-	$(PY) -m benchmarks.conditions
-	$(PY) -m benchmarks.fly_vs_sim
-	$(PY) -m benchmarks.lossy_links
-	$(PY) -m benchmarks.recording_cost
-	$(PY) -m benchmarks.soak
+	for b in $(BENCHMARKS); do $(PY) -m benchmarks $$b $(if $(BENCH_CSV),--csv $(BENCH_CSV)/$$b.csv) || exit 1; done
 
 clean:
 	rm -rf .venv runs .pytest_cache
