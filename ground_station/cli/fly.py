@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_FAILED
     started = time.time()
-    # Built before the flight: precomputing every tick takes ~0.1 s, a first compile seconds.
+    # Built before the flight: precomputing every tick (and, on a cold cache, compiling) must not delay it.
     layer = FormationLayer(mission, rate_hz=mission.control_rate_hz, jacobian="desired")
     layer.warm_up()
     # flight.mcap taps what this process puts on zenoh and the truth it hears: no subscriber of its own

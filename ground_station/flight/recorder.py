@@ -52,8 +52,8 @@ class FlightRecorder(FlightObserver):
     """Collects a flight as it happens (the flight sequence feeds it).
 
     The time series goes to an anonymous temporary file, one float64 row per mission tick, not
-    into memory: a half-hour flight would otherwise grow the ground station by ~2 KB a tick
-    (benchmarks/soak.py); it is read back once, by series()."""
+    into memory: a long flight would otherwise grow the ground station tick by tick
+    (benchmarks/soak.py measures its memory); it is read back once, by series()."""
 
     def __init__(self, width: int = 9) -> None:
         """`width`: 3N, the floats of each block (the formation's variables)."""

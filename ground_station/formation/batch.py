@@ -2,10 +2,11 @@
 
 The desired part of the formation layer depends on the mission alone: ξ_d(t) = ik(q_d(t)) and the
 acceleration feed-forward ξ̈_ff(t) = d²/dt² ik(q_d(t)). Evaluating them for every control tick of a
-mission in one numpy pass costs milliseconds, where the per-tick scalar path (kinematics.inverse,
-controller._jinv_rate) costs ~200 µs a tick. The functions here are the same formulas as
-kinematics.inverse / jacobian_inverse / rotation_matrix / rotation_error and
-controller.control's feed-forward; tests check them against those, sample by sample.
+mission in one numpy pass costs a small fraction of what the per-tick scalar path
+(kinematics.inverse, controller._jinv_rate) costs over all its ticks (benchmarks/sim_speed.py
+times both). The functions here are the same formulas as kinematics.inverse / jacobian_inverse /
+rotation_matrix / rotation_error and controller.control's feed-forward; tests check them against
+those, sample by sample.
 
 Shapes: Q (T, 3N) formations [x_F y_F z_F φ_F θ_F ψ_F p_F q_F β_F x4_F … zN_F]; ξ (T, 3N)
 [x1 y1 z1 … zN] (N ≥ 3 robots, kinematics' module doc). ENU, m, rad. (Below, N counts rows.)

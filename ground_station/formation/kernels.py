@@ -1,8 +1,8 @@
 """fk and J⁻¹ of `kinematics`, compiled (numba) for the formation tick (docs/design.md §5.8).
 
 A formation tick is one fk and one J⁻¹ of 3N variables; written with numpy's small-array calls
-they cost ≈ 0.4 ms, most of it per-call overhead, which capped `mlcs sim` near 20× real time.
-These are the same formulas written out as scalar loops. They take validated arrays
+their cost is mostly per-call overhead, which capped `mlcs sim`'s speed (benchmarks/sim_speed.py
+times a tick). These are the same formulas written out as scalar loops. They take validated arrays
 (`kinematics` checks shapes, finiteness and the shape's range, and turns the status codes here
 into its ValueErrors) and agree with the numpy formulation to rounding (≈ 1e-16; tests compare
 them on random formations), not to the bit: numpy's products go through BLAS.

@@ -284,7 +284,7 @@ def rotation_error(q_d: ArrayLike, q: ArrayLike) -> float:
     """Angle of R_dᵀR in [0, π] (reported as `rot`): well defined where Euler errors are not.
 
     atan2(|vee(M − Mᵀ)|/2, (tr M − 1)/2) is accurate at small angles, unlike arccos of the trace,
-    and 5× faster than scipy's Rotation.from_matrix(M).magnitude(), which tests compare it with."""
+    and faster than scipy's Rotation.from_matrix(M).magnitude(), which tests compare it with."""
     m = rotation_matrix(q_d).T @ rotation_matrix(q)
     sin_a = 0.5 * math.sqrt((m[2, 1] - m[1, 2]) ** 2 + (m[0, 2] - m[2, 0]) ** 2 + (m[1, 0] - m[0, 1]) ** 2)
     cos_a = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)

@@ -14,10 +14,10 @@ tick). jacobian="desired" splits ξ̇_r = J⁻¹(q_d)·q̇_d + J⁻¹(q)·K1·ta
 part becomes the exact desired robot velocity d/dt ik(q_d(t)), the feedback part is unchanged.
 The two agree to O(|q̃|·|q̇_d|), but near θ_F = ±90° only the second is well conditioned: there
 the split of the measured rotation between φ and ψ is unobservable, so with any position noise
-the measured φ, ψ jump by up to ~1 rad between ticks, and ∂ξ/∂θ at the measured q (the direction
-J⁻¹(q)·θ̇_d pushes the robots) turns with them — a one-tick velocity spike of ~|b|·θ̇_d (5–9 cm/s
-on line-pitch with 1 mm noise). The φ̃ and ψ̃ feedback terms cancel each other there, as they
-should.
+the measured φ, ψ jump between ticks by angles far above the noise, and ∂ξ/∂θ at the measured q
+(the direction J⁻¹(q)·θ̇_d pushes the robots) turns with them — a one-tick velocity spike of
+~|b|·θ̇_d (on line-pitch with millimetre noise). The φ̃ and ψ̃ feedback terms cancel each other
+there, as they should.
 
 The only other difference from controller.control is that
 the parts that depend on the mission alone (q_d, q̇_d, q̈_d, ξ_d, ξ̈_ff) are evaluated for all ticks
@@ -124,7 +124,7 @@ class FormationLayer:
     def warm_up(self) -> None:
         """Compile the formation kernels (or load them from numba's cache) before a flight's clock
         starts: a first compile holds the GIL for seconds, and met at the mission's first tick it
-        once stopped mlcs fly's setpoints, keep-alive included, for 6 s."""
+        once stopped mlcs fly's setpoints, keep-alive included, that long."""
         self.step(0, self.xi_d[0])
         measure(self.xi_d[0], self.q_d[0])
         jacobian_inverse(self.q_d[0])

@@ -6,8 +6,9 @@ factor):
 - JSON channels with our schemas, one per zenoh key: in `mlcs sim` the flight's own messages
   (`mlcs/events`, `mlcs/uav/<id>/setpoint`, `mlcs/formation/state`, `mlcs/formation/error`,
   built as `publisher` builds them); in `mlcs fly` everything the process puts on zenoh and the
-  truth it hears, through `record_sample` as a `publishing.Publishers` tap (no subscriber: at
-  x5 one cost the ground station 17 % of a core and its setpoint rate), queued and written in
+  truth it hears, through `record_sample` as a `publishing.Publishers` tap (no subscriber: one
+  cost the ground station CPU and, at high speed factors, its setpoint rate; what recording costs
+  is benchmarks/recording_cost.py's), queued and written in
   batches at the scene's rate;
 - the Foxglove viewing channels of `foxglove_view.FormationView` (scene, transforms, map
   positions, named errors, log), fed with the same messages; the scene at SCENE_RATE_HZ.
@@ -67,7 +68,7 @@ class JsonChannels:
         """log(payload, log_time_ns) of `key`'s channel, made on first use.
 
         The payload is JSON bytes already: the channel's own log() would check its encoding and
-        type at every one of ~2000 samples a second (grid-9)."""
+        type at every sample, which adds up at grid-9's rates."""
         ch = self._channels.get(key)
         if ch is None:
             schema = None if cls is None else foxglove.Schema(
@@ -143,7 +144,7 @@ class FlightMcap(FlightObserver):
             self._drain()
 
     def _drain(self) -> None:
-        """Write the tapped samples: ~150 a drain at grid-9, so each takes its key's route (its
+        """Write the tapped samples: many a drain at grid-9, so each takes its key's route (its
         channel, how the view takes it) from a cache, and the newest of the drawn keys go to the
         view under one lock."""
         with self._lock:

@@ -20,7 +20,7 @@ curve through both positions and velocities (exact for cubic motion).
 
 The samples wait in zenoh's own ring buffer and a thread of ours takes them 10 times a
 second, as often as `mlcs sitl` puts a burst: a Python callback on zenoh's network thread would
-take the GIL from the link readers for every sample, 450 a second at grid-9 (docs/design.md §8).
+take the GIL from the link readers for every sample, which adds up at grid-9's rates (docs/design.md §8).
 """
 
 from __future__ import annotations
@@ -63,8 +63,8 @@ class TruthView:
         self._lock = threading.Lock()
         self._draining = threading.Lock()
         self._rows: dict[int, list[tuple[float, ...]]] = {s: [] for s in self.sysids}   # t, wall, p, v
-        # Payloads not decoded yet, length-prefixed in an anonymous temporary file: 150 a second
-        # at x1 would grow a half-hour flight's ground station by ~150 MB (benchmarks/soak.py).
+        # Payloads not decoded yet, length-prefixed in an anonymous temporary file: kept in memory they
+        # would grow a long flight's ground station sample by sample (benchmarks/soak.py measures it).
         self._raw = tempfile.TemporaryFile(prefix="mlcs-truth-")
         self._raw_count = 0
         self.refused = 0                                  # samples of a frame or vehicle not ours

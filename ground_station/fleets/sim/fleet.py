@@ -368,7 +368,7 @@ def build_simulation(mission: Mission, config: SimConfig | None = None,
 
 def run_simulation(flight: Flight, fleet: SimFleet, config: SimConfig) -> SimResult:
     """Fly a built simulation; its performance gets the simulated and wall time it took."""
-    warm_up()                       # the compiled physics and tick load (≈ 0.3 s) before the clock starts
+    warm_up()                       # the compiled physics and tick load before the wall clock starts
     flight.layer.warm_up()
     wall0 = time.perf_counter()
     outcome = flight.run()
