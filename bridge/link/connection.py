@@ -259,11 +259,11 @@ def _datagram_receiver(conn: Any, sock: socket.socket) -> Callable[[float], Iter
     look fresher than it was and hid that wait from the latency the report gives. Elsewhere
     it is the time of the read.
 
-    mavfile's recv_msg/select path costs about twice the parse per frame (a select, a second,
-    empty read ending in an exception, its per-system bookkeeping, which nothing here reads);
-    at 9 vehicles x 95 frames/s that was 5 % of a core. What of mavudp.recv the sending side
-    needs is kept: the peers heard (udpin sends to each, as QGroundControl does) and the
-    vehicle's address after a broadcast.
+    mavfile's recv_msg/select path costs more than the parse per frame (a select, a second,
+    empty read ending in an exception, its per-system bookkeeping, which nothing here reads),
+    which adds up at nine vehicles' rates (benchmarks/fly_receive.py measures a reader's CPU per
+    frame). What of mavudp.recv the sending side needs is kept: the peers heard (udpin sends to
+    each, as QGroundControl does) and the vehicle's address after a broadcast.
     """
     mav = conn.mav
     ancillary = socket.CMSG_SPACE(_TIMESPEC.size) if _kernel_stamps(sock) else 0
@@ -295,7 +295,8 @@ def _whole_frame(mav: Any, data: bytes) -> list[MAVLinkMessage] | None:
     and the parser holds no part of another, decoded by pymavlink's own `decode` (CRC and
     signature checks as in parse_buffer, a bad frame as BAD_DATA, the parser's counters kept);
     None for anything else, which parse_buffer takes. Its framing, byte run by byte run with a
-    second pass for more frames, was a quarter of a frame's parse (benchmarks.mavlink_codec)."""
+    second pass for more frames, was a sizeable share of a frame's parse (benchmarks.mavlink_codec
+    measures it)."""
     n = len(data)
     if n < _V2_OVERHEAD or data[0] != mavlink.PROTOCOL_MARKER_V2 or data[2] & ~mavlink.MAVLINK_IFLAG_SIGNED \
             or not mav.robust_parsing or mav.buf_len() \
@@ -317,7 +318,7 @@ def _read_timeout(sock: socket.socket) -> Callable[[float], None]:
 
     On Linux the socket blocks and the kernel times the read out (SO_RCVTIMEO): one syscall a
     datagram. Python's own timeout sets the blocking mode (an ioctl) and polls before each
-    read: three, at ~720 datagrams a second with nine vehicles. The rounding keeps the kernel's
+    read: three, at every datagram of every vehicle. The rounding keeps the kernel's
     timeout unchanged between most reads (a timer falls due at most one step late when the
     vehicle is silent; frames that come re-check the timers at each one)."""
     if sys.platform != "linux":

@@ -73,7 +73,7 @@ class NedSetpoint:
     yaw_rate: float | None = None
 
     def __post_init__(self) -> None:
-        # 450 setpoints a second at grid-9: checked field by field, no loop over names
+        # every setpoint of every vehicle passes here: checked field by field, no loop over names
         put = object.__setattr__
         put(self, "position", _check_vec("position", self.position))
         put(self, "velocity", _check_vec("velocity", self.velocity))

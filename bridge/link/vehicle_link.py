@@ -312,8 +312,8 @@ class VehicleLink:
         PX4 reads param7 as AMSL and compares it with its own altitude estimate, so it gets the
         latest GLOBAL_POSITION_INT altitude + altitude_m (home AMSL before one arrived): PX4
         re-homes on arming, and on GPS its estimate moves by a metre or more meanwhile, so a
-        home read before arming climbed one PX4 SIH vehicle 3.1 m instead of 2. NaN lat/lon/yaw
-        keep the current position and heading.
+        home read before arming climbed one PX4 SIH vehicle well above the altitude asked for.
+        NaN lat/lon/yaw keep the current position and heading.
         """
         nan = math.nan
         alt = nan

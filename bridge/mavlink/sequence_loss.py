@@ -4,7 +4,7 @@ Each component numbers its messages 0..255, wrapping. A number further on than t
 of that many messages, counted as lost; a number up to REORDER behind the newest is a message
 that arrived late (a radio's jitter lets one overtake another) and, if it was counted as lost,
 it no longer is: at 100 ± 20 ms of jitter a 50 Hz stream is reordered all the time, and counting
-each overtaken message as lost made a 20 % loss look like 32 %. A repeated one counts for nothing.
+each overtaken message as lost made a 20 % loss look far worse. A repeated one counts for nothing.
 """
 
 from __future__ import annotations

@@ -17,8 +17,8 @@ from bridge.zenoh.schemas import Event, Message, Truth, encode, encoding_of
 
 def inline(callback: Callable[[Any], Any]) -> zenoh.handlers.Callback:
     """A subscriber callback run on the thread delivering the sample (zenoh's, or the putter's),
-    not on a Python thread of its own: that hop costs a wake and a GIL hand-over per sample, 900
-    a second at grid-9. Never for a callback that blocks. (zenoh-python's unstable `indirect`.)"""
+    not on a Python thread of its own: that hop costs a wake and a GIL hand-over per sample,
+    which adds up at grid-9's rates. Never for a callback that blocks. (zenoh-python's unstable `indirect`.)"""
     return zenoh.handlers.Callback(callback, indirect=False)
 
 

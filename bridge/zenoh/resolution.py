@@ -1,7 +1,8 @@
 """How finely telemetry floats are written: what the sources resolve, not float64's noise.
 
 A float64 in JSON takes up to 17 significant digits, and the digits below what a measurement
-resolves neither compress nor mean anything: they made flight.mcap of a 200 s `mlcs fly` 23 MB.
+resolves neither compress nor mean anything: they only made flight.mcap larger (its size is one of
+benchmarks/recording_cost.py's columns).
 MAVLink carries positions, velocities and angles as float32 (≈ 0.5 µm at 8 m, 0.1 µrad at 1 rad),
 so states, setpoints and the simulated truth are rounded to 1 µm, 1 µm/s and 0.1 µrad: below
 what the link carries, and a thousand times below the formation's millimetres.
