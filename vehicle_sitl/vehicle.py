@@ -323,7 +323,7 @@ class SimVehicle:
 def warm_up() -> None:
     """Compile every kernel a vehicle flies with (or load it from numba's cache) before any clock
     or link runs. A first compile holds the GIL for seconds: met mid-flight, it stalls the whole
-    process (on a cold cache mlcs fly's setpoints once stopped for 6 s and a vehicle left
+    process (on a cold cache mlcs fly's setpoints once stopped that long and a vehicle left
     offboard). Each path runs once: ideal sensors and sensed, with and without the observer,
     disarmed, idle and flying, in a gusty wind."""
     setpoint = Setpoint(position=(0.0, 0.0, 1.0), velocity=(0.0, 0.0, 0.0), acceleration=(0.0, 0.0, 0.0), yaw=0.0)

@@ -78,7 +78,7 @@ class AxisGains:
     ki_pos: float = 0.0
     ki_vel: float = 0.0
     k3: float = field(init=False)      # the damping term's level and slope, from k1 and k2:
-    k4: float = field(init=False)      # computed once, the controller reads them 60 times a second
+    k4: float = field(init=False)      # computed once, the controller reads them at every update
 
     def __post_init__(self) -> None:
         k3 = math.sqrt(4.0 * self.k1)

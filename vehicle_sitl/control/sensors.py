@@ -65,7 +65,7 @@ Normal = Callable[[], float]
 
 def normal_stream(seed: int, stream: int) -> Normal:
     """Standard normal draws of one sensor of vehicle `seed`, reproducible across runs and
-    machines; drawn from numpy a batch at a time (a Python-level draw costs 5× more)."""
+    machines; drawn from numpy a batch at a time (one Python-level draw at a time costs far more)."""
     def draws() -> Iterator[float]:
         rng = np.random.default_rng([STREAM_TAG, seed % 2 ** 64, stream])
         while True:

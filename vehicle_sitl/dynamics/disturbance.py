@@ -10,8 +10,8 @@ the body's z axis does not explain,
 low-pass filtered with time constant τ, and the controller subtracts it from the acceleration
 it asks for. Since d does not depend on the command (only on drag, wind and thrust error), this
 is a feed-forward: it adds no loop. The attitude loop (≈ 1 s) still limits how fast a gust is
-rejected; a shorter τ follows gusts better and passes more accelerometer noise (τ = 0.2 s:
-harsh gusts 156 → 80 mm on circle-yaw's x_F, see benchmarks/conditions.py).
+rejected; a shorter τ follows gusts better and passes more accelerometer noise (what the observer
+buys in harsh gusts: benchmarks/conditions.py, with and without it).
 """
 
 from __future__ import annotations

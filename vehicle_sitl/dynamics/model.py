@@ -5,8 +5,8 @@ The paper's eq. (1) writes the rotational dynamics in Euler-angle coordinates wi
 M_r = W^T J W; we integrate the same Lagrangian dynamics in body rates (J w' = tau - w x J w,
 eta' = W^-1 w), which is the identical system without inverting M_r.
 
-All functions are pure and scalar (math, not numpy): numpy's per-call cost (~140 us per RK4
-step, docs/design.md §6) would cap the simulation at a few times real time. Their arithmetic is
+All functions are pure and scalar (math, not numpy): numpy's per-call cost, above the arithmetic
+of a whole RK4 step (docs/design.md §6), would cap the simulation's speed. Their arithmetic is
 compiled in `physics` (numba); the functions here are its typed, documented entry points.
 """
 
@@ -69,7 +69,7 @@ class ArDroneParams:
     @cached_property
     def rates(self) -> tuple[float, ...]:
         """The constants `derivative` needs, computed once: the model runs 800 times a vehicle
-        second, and looking them up and recombining them each time was a fifth of its cost."""
+        second, and looking them up and recombining them each time was a sizeable share of its cost."""
         return (self.cf, self.arm * 0.7071067811865476, self.ct / self.cf, 1.0 / self.m, self.drag,
                 self.ixx, self.iyy, self.izz, self.izz - self.iyy, self.ixx - self.izz, self.iyy - self.ixx,
                 (self.bm + self.km * self.kb / self.res) / self.jm, self.km / (self.res * self.jm),

@@ -1,13 +1,13 @@
 """The ArDrone model's per-step arithmetic, compiled (numba): rigid body + motors (RK4), ground
 contact, the firmware's PD loops and the disturbance observer's filter (docs/design.md §6).
 
-These run 200 times a vehicle second, four RK4 derivatives a step; interpreted they were half
-of `mlcs sim`'s wall time and most of an SITL vehicle's CPU. Why numba and not a C extension or
+These run 200 times a vehicle second, four RK4 derivatives a step; interpreted they were a large
+share of `mlcs sim`'s wall time and most of an SITL vehicle's CPU. Why numba and not a C extension or
 numpy: the functions stay the readable Python that `model` documents (the same operations in
 the same order, so the same IEEE results: tests compare them with the interpreted formulas to
 the bit), there is no build step on a fresh machine, and numpy cannot help scalar code of 16
 numbers (its per-call cost is larger than the arithmetic). `cache=True` keeps the machine code
-in `__pycache__`, so only the first process after a change compiles (a few seconds).
+in `__pycache__`, so only the first process after a change waits for the compile.
 
 Everything here takes and returns plain float tuples; `model` and `vehicle` wrap them.
 """

@@ -59,7 +59,7 @@ DEFAULT_PARAMS = {
 # Capture Systems"): EV position, velocity and yaw fused (EV_CTRL 15) and EV the height reference;
 # GPS, magnetometer, barometer and range finder off, so nothing outside the lab's frame pulls.
 # The EV noise floors (defaults 0.1 m, 0.1 m/s, 0.05 rad) down to a mocap's: on PX4 SIH hovering
-# that took EKF2's error against the truth from 2.5/6.0/3.0 cm (N/E/D, std) to 1.3/4.3/2.1 cm.
+# that brought EKF2's error against the truth down on every axis (benchmarks/px4_hover.py measures it).
 NAVIGATION_PARAMS = {
     "gps": {},
     "mocap": {"EKF2_EV_CTRL": "15", "EKF2_HGT_REF": "3", "EKF2_GPS_CTRL": "0", "EKF2_MAG_TYPE": "5",
@@ -67,7 +67,7 @@ NAVIGATION_PARAMS = {
               "EKF2_EVA_NOISE": "0.01"},
 }
 # SIH adds white noise to its IMU (armed: accel 0.5/1.7/1.4 m/s², gyro 0.14/0.07/0.03 rad/s per
-# body axis, from a fixed-wing aerobatics study), enough to make PX4 wander 0.1 m while it holds a
+# body axis, from a fixed-wing aerobatics study), enough to make PX4 wander visibly while it holds a
 # point. Upstream SIH has no setting for it; a build carrying the diagnosis patch in docs/guide/real-drones.md scales
 # it from this variable, so a run can show how much of a result is SIH's IMU (benchmarks.px4_hover).
 IMU_NOISE_ENV = "MLCS_SIH_IMU_NOISE_SCALE"

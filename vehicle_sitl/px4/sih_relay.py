@@ -58,7 +58,7 @@ class _VehicleClock:
     arrives a little late, by a varying amount, so the offset is the largest of the last WINDOW
     (the least delayed), and the times given out never go back: truth_view takes a time that
     goes back for a restarted vehicle and drops what it had (a clock reset at every SYSTEM_TIME
-    cost one flight 95 % of its truth)."""
+    cost one flight nearly all of its truth)."""
 
     WINDOW = 20
 
@@ -129,7 +129,7 @@ class SihRelay:
     """The SIH link of each instance (127.0.0.1:19450+i → 19410+i), from one thread: its
     HIL_STATE_QUATERNION is SIH's truth, published as mlcs/sim/<sysid>/truth stamped with the
     vehicle time of its arrival (loopback: well under a millisecond after SIH sent it), at the
-    25 Hz PX4 streams it (asked for 50 Hz, a quarter of the fly test's ticks lost their truth:
+    25 Hz PX4 streams it (asked for 50 Hz, many of the fly test's ticks lost their truth:
     the arrival-stamped clock then runs backwards now and then). The relay asks the link for
     SYSTEM_TIME. Like `mlcs sitl`'s truth, the zenoh session waits for a router: PX4 is usually
     started before `mlcs fly`, which is one."""

@@ -219,7 +219,8 @@ def mission_flight_as_px4(c: StreamingClient, tol: float, land_tol: float, timeo
     assert {1, 3, 4} <= set(currents), out
     assert near[1] < tol and near[3] < tol, out
     median = sorted(leg2_speeds)[len(leg2_speeds) // 2] if leg2_speeds else math.nan
-    # PX4 SIH flies it at 0.62-0.87 m/s, where its cruise speed is 5 m/s (mlcs sitl's is 1 m/s)
+    # PX4 SIH flies it somewhat faster (benchmarks/outside_clients.py), where its cruise speed is 5 m/s
+    # (mlcs sitl's is 1 m/s)
     assert 0.75 * LEG2_SPEED < median < 1.5 * LEG2_SPEED and max(leg2_speeds) < 2.0 * LEG2_SPEED, out
     assert last is not None and math.hypot(last.x - wp3[0], last.y - wp3[1]) < land_tol, \
         (math.hypot(last.x - wp3[0], last.y - wp3[1]), out)

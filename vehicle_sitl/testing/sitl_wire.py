@@ -1,8 +1,8 @@
 """Helpers shared by the tests of the SITL vehicle on the MAVLink wire (docs/design.md §7).
 
 Those tests start real `python -m vehicle_sitl` fleets on free loopback ports and talk to them
-with pymavlink, like MAVSDK or QGroundControl would. The vehicles run 4-5x faster than real
-time, so every duration that matters is measured in simulation time (time_boot_ms).
+with pymavlink, like MAVSDK or QGroundControl would. The vehicles run faster than real time (each
+test's speed factor), so every duration that matters is measured in simulation time (time_boot_ms).
 """
 
 from __future__ import annotations
@@ -196,8 +196,8 @@ def attitude_offboard_as_px4(c: StreamingClient, tol: float, tilt_deg: float = 5
     reports. SET_ATTITUDE_TARGET with the nose tilt_deg down and that thrust (over the tilt's
     cosine) for 1.5 s pitches the vehicle to it (within 2 deg) and speeds it up forward, holding
     altitude to 0.5 m/s; level for 1 s; then body rates (yaw 30 deg/s, roll and pitch 0) for 2 s
-    turn it at 30 deg/s (within 8, in the second second: PX4 SIH takes about a second to get
-    there) staying within 4 deg of level; a position setpoint then stops
+    turn it at 30 deg/s (within 8, in the second second: PX4 SIH is still getting there in the
+    first) staying within 4 deg of level; a position setpoint then stops
     it within tol of where the attitude flight began. MAVSDK's set_attitude and
     set_attitude_rate send exactly these. Returns what it measured."""
     start = c.fresh("LOCAL_POSITION_NED")
@@ -277,7 +277,7 @@ def manual_control_as_px4(c: StreamingClient, tol: float) -> dict:
     assert without == ACCEPTED and modes_without == {Mode.LOITER.custom_mode} and entered == ACCEPTED, out
     assert out["rest_drift"] < tol, out
     assert out["forward"] > 0.5 and abs(out["sideways"]) < 0.5 * out["forward"], out
-    assert out["stopped_speed"] < 0.3, out                 # PX4 on GPS: 0.14-0.26 m/s of estimate noise
+    assert out["stopped_speed"] < 0.3, out                 # above PX4's estimate noise on GPS
     assert out["climbed"] > 0.3, out
     assert out["turned_deg"] > 20.0, out
     assert out["after_loss"] is Mode.LOITER, out
