@@ -48,7 +48,7 @@ POLL_WALL_S = 0.02            # wall time between checks in the fleet's own wait
 WAIT_SLICE_WALL_S = 0.05      # wait_until returns after this much wall time without reaching t
 # Commands are re-sent every COMMAND_TIMEOUT_S of vehicle time (PX4's timers run K times faster
 # in a SITL at speed factor K), no faster than MIN_COMMAND_TIMEOUT_WALL_S, for at least
-# COMMAND_BUDGET_WALL_S of wall time (a loaded machine can hold a reader up for most of a second).
+# COMMAND_BUDGET_WALL_S of wall time (a loaded machine can hold a reader up for a long while).
 MIN_COMMAND_TIMEOUT_WALL_S = 0.1
 REACHABLE_WALL_S = 3.0        # a vehicle that sent anything within this is commanded and waited for
 COMMAND_BUDGET_WALL_S = 5.0

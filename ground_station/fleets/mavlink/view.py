@@ -28,8 +28,9 @@ CLOCK_LEAK = 0.002   # vehicle s per wall s the least-delay clock offset is allo
 # Apparent lateness (vehicle s) that, held for CLOCK_RESET_N states in a row, re-seeds the offset.
 # Small on purpose: after a vehicle's clock fell behind the wall clock (a SITL process that could
 # not keep up resumes where it was) its states would otherwise look that much older for a minute
-# (0.13 s behind cost 19 mm of prediction at x5); a re-seed on a backlog instead is undone by the
-# next fresh state, since the offset takes any higher one at once.
+# (CLOCK_LEAK gives the offset back only slowly, and the prediction error grows with the speed
+# factor); a re-seed on a backlog instead is undone by the next fresh state, since the offset
+# takes any higher one at once.
 CLOCK_RESET_S = 0.03
 CLOCK_RESET_N = 10
 MAX_DELAY_S = 0.5    # vehicle s: a longer measured one-way delay is not predicted across (held at this)
@@ -131,7 +132,7 @@ class FleetView:
     def wait_update(self, seen: int, timeout: float, sysid: int | None = None) -> int:
         """Block until a state newer than counter `seen` arrives (or timeout); returns the counter.
         With `sysid`, only that vehicle's next state (or a change of liveliness) wakes the
-        caller: with nine vehicles the others' 400 states a second would, for nothing."""
+        caller: with nine vehicles the others' states would, many times a tick, for nothing."""
         with self._lock:
             if self._new == seen:
                 self._awaited = sysid
