@@ -31,7 +31,7 @@ CONNECT_TIMEOUT_S = 1.0  # wall time one attempt waits for the router
 RETRY_WALL_S = 1.0       # wall time between attempts
 BURST_WALL_S = 0.1       # wall time between bursts: five samples at x1
 BURST = 16               # samples that start a burst sooner (high speed factors; < QUEUE_LEN)
-CONDITIONS_EVERY_WALL_S = 2.0   # a ground station that connects later hears them this soon
+CONDITIONS_EVERY_WALL_S = 0.5   # a ground station that connects later hears them this soon (mlcs fly waits for them)
 Vec3 = tuple[float, float, float]
 
 

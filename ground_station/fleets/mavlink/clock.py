@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 from bridge.zenoh import keys, schemas
 from ground_station.fleets.mavlink.preflight import PreflightRefusal
 
-ANNOUNCE_WAIT_WALL_S = 3.0   # a SITL vehicle announces on connect and every 2 s (vehicle_sitl.truth)
+ANNOUNCE_WAIT_WALL_S = 3.0   # a SITL vehicle announces on connect and every CONDITIONS_EVERY_WALL_S (vehicle_sitl.truth)
 ANNOUNCE_REST_WALL_S = 10.0  # once one vehicle announced, how long the others may take (reconnecting)
 RATE_TOLERANCE = 0.25        # a vehicle clock's TIMESYNC rate this far from the factor is refused
 
@@ -93,7 +93,7 @@ class FleetClock:
 
 class Announcements:
     """The speed factor each vehicle announces on mlcs/sim/<id>/conditions, heard from its
-    construction on (a SITL vehicle announces on connect and every 2 s; a real drone never)."""
+    construction on (a SITL vehicle announces on connect and every CONDITIONS_EVERY_WALL_S; a real drone never)."""
 
     def __init__(self, session) -> None:
         self._since = time.monotonic()
