@@ -21,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 BENCHMARKS = (     # make bench's, in its order, then the ones it leaves out
     "sitl_speed", "sim_speed", "sim_scaling", "loss_errors", "fly_latency", "fly_scaling", "fly_receive",
     "fly_tick", "mavlink_codec", "spaced_frames", "conditions", "fly_vs_sim", "lossy_links", "recording_cost",
-    "soak", "compare_runs", "host_speed", "outside_clients", "px4_hover", "px4_vs_sitl",
+    "soak", "compare_runs", "host_speed", "outside_clients", "px4_hover", "px4_vs_sitl", "fly_connect",
 )
 HELPERS = {
     "common": "flags, host reference, tables and CSV, SITL fleets, report figures",

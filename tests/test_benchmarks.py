@@ -73,7 +73,7 @@ DOCUMENTED = [
     "sitl_speed --quick --counts 3,9 --speeds 1,5 --idle 0 --truth router",
     "sim_speed --missions circle-yaw,line-pitch --conditions ideal", "sim_scaling --counts 3,4,6,9,12 --duration 30",
     "mavlink_codec --rounds 3 --repeats 7", "spaced_frames --frames 400 --rounds 3",
-    "outside_clients --speed-factor 5", "host_speed --samples 3 --every 0.5",
+    "outside_clients --speed-factor 5", "host_speed --samples 3 --every 0.5", "fly_connect --speeds 1,5 --flights 3",
     "px4_hover --imu-noise-scales 1,0.25 --hold 20 --param EKF2_EV_DELAY=0",
     "px4_vs_sitl --imu-noise-scales 1,0.25 --missions positioning --vehicles px4,sitl --compensation none",
 ]
