@@ -140,9 +140,9 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     viewer.start()
     live.start()
     try:
-        r = subprocess.run(fly_cmd(fleet3_e2e, tmp_path, "circle-yaw", "--duration", "40",
-                                   "--foxglove", f"127.0.0.1:{live_port}"),
-                           capture_output=True, text=True, timeout=200)
+        cmd = fly_cmd(fleet3_e2e, tmp_path, "circle-yaw", "--duration", "40", "--foxglove", f"127.0.0.1:{live_port}")
+        k = cmd.index("--speed-factor")            # auto: the speed factor the vehicles announce
+        r = subprocess.run(cmd[:k] + cmd[k + 2:], capture_output=True, text=True, timeout=200)
     finally:
         monitor.send_signal(signal.SIGTERM)
         monitor.wait(timeout=20)
@@ -157,6 +157,8 @@ def test_formation_flight_end_to_end(fleet3_e2e, tmp_path):
     report = json.loads((folder / "report.json").read_text())
     assert report["mission"] == "circle-yaw" and report["ended"] == "completed"
     assert report["errors_source"] == "truth", report.get("performance")
+    assert report["conditions"]["speed_factor"] == E2E_SPEED                       # --speed-factor auto
+    assert report["conditions"]["speed_factor_source"] == "announced by the vehicles"
     # truth with congestion control DROP: a loaded fresh-clone CI run (setpoints at 43 Hz, the
     # machine saturated at x5 with a monitor and two Foxglove clients) kept 97.8 % of the ticks,
     # before truth went through zenoh's ring in bursts; since, every tick had its truth in five

@@ -1,14 +1,14 @@
 """The fleet's speed factor comes from the vehicles (ground_station/fleets/mavlink/clock.py):
-`mlcs fly` without --speed-factor follows what `mlcs sitl` announces, and a value that differs is
-refused before anything arms, naming both. Real `mlcs sitl` processes at x5, real zenoh."""
+a value that differs from what `mlcs sitl` announces is refused before anything arms, naming
+both (real `mlcs sitl` processes at x5, real zenoh); test_fly's end-to-end flight flies on auto,
+the vehicles' factor."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 
 import pytest
-from test_fly import fleet3, fly_cmd, quick_mission, run_folder  # noqa: F401 - fleet3: a fixture
+from test_fly import fleet3, fly_cmd  # noqa: F401 - fleet3: a fixture
 
 from ground_station.fleets.mavlink.clock import FleetClock, SpeedFactorRefusal
 from vehicle_sitl.testing.sitl_fleet import MavClient
@@ -24,7 +24,8 @@ def test_clock_settles_on_what_the_vehicles_announce():
     assert FleetClock(None).resolve({1: 5.0, 2: 5.0}) == 5.0
     assert FleetClock(None).resolve({1: None, 2: None}) == 1.0              # real drones announce nothing
     assert FleetClock(3.0).resolve({1: None}) == 3.0                       # nothing heard: the given one
-    with pytest.raises(SpeedFactorRefusal, match=r"--speed-factor 1 was given but the vehicles announce speed factor 5"):
+    given_1 = r"--speed-factor 1 was given but the vehicles announce speed factor 5"
+    with pytest.raises(SpeedFactorRefusal, match=given_1):
         FleetClock(1.0).resolve({1: 5.0, 2: 5.0})
     with pytest.raises(SpeedFactorRefusal, match="different speed factors"):
         FleetClock(None).resolve({1: 5.0, 2: 2.0})
@@ -41,7 +42,7 @@ def test_clock_settles_on_what_the_vehicles_announce():
 
 
 @pytest.mark.sitl
-def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at_and_follows_theirs(fleet3, tmp_path):  # noqa: F811
+def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at(fleet3, tmp_path):  # noqa: F811
     assert fleet3.speed_factor == 5.0
     cmd = _without_speed_factor(fly_cmd(fleet3, tmp_path, "circle-yaw", "--no-mcap"))
     refused = subprocess.run(cmd + ["--speed-factor", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -52,10 +53,3 @@ def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at_and_follows_their
         c = MavClient(fleet3.api_remote_port(i), sysid=i + 1)
         assert c.armed(timeout=5) is False
         c.close()
-    # auto (the default): the vehicles' x5, and the flight completes on it
-    mission = quick_mission(tmp_path)
-    cmd = _without_speed_factor(fly_cmd(fleet3, tmp_path, str(mission), "--duration", "2", "--no-mcap"))
-    flown = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=180)
-    assert flown.returncode == 0, flown.stdout + flown.stderr
-    conditions = json.loads((run_folder(tmp_path) / "report.json").read_text())["conditions"]
-    assert conditions["speed_factor"] == 5.0 and conditions["speed_factor_source"] == "announced by the vehicles"
