@@ -8,7 +8,7 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from test_fly import fleet3, fly_cmd  # noqa: F401 - fleet3: a fixture
+from test_fly import fleet3, fly_cmd, free_tcp_port  # noqa: F401 - fleet3: a fixture
 
 from ground_station.fleets.mavlink.clock import FleetClock, SpeedFactorRefusal
 from vehicle_sitl.testing.sitl_fleet import MavClient
@@ -34,9 +34,12 @@ def test_clock_settles_on_what_the_vehicles_announce():
     clock = FleetClock(None)
     clock.resolve({1: 4.0})
     assert (clock.wall_s(2.0), clock.vehicle_s(0.5), clock.wall_rate_hz(10.0)) == (0.5, 2.0, 40.0)
-    clock.check_rates({1: 4.1, 2: None})                                   # TIMESYNC agrees, or not measured yet
+    clock.check_rates({1: 2.5})                  # announced: a SITL falling behind on a loaded machine flies
+    unannounced = FleetClock(4.0)
+    unannounced.resolve({1: None, 2: None})
+    unannounced.check_rates({1: 4.1, 2: None})                             # TIMESYNC agrees, or not measured yet
     with pytest.raises(SpeedFactorRefusal, match=r"TIMESYNC measures vehicle 2: x1.00"):
-        clock.check_rates({1: 4.0, 2: 1.0})
+        unannounced.check_rates({1: 4.0, 2: 1.0})
     with pytest.raises(ValueError):
         FleetClock(0.0)
 
@@ -51,5 +54,22 @@ def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at(fleet3, tmp_path)
     assert "--speed-factor 1 was given but the vehicles announce speed factor 5" in refused.stderr, refused.stderr
     for i in range(3):
         c = MavClient(fleet3.api_remote_port(i), sysid=i + 1)
+        assert c.armed(timeout=5) is False
+        c.close()
+
+
+@pytest.mark.sitl
+def test_fly_on_auto_refuses_vehicles_that_announce_nothing_but_run_faster(fleet_factory, tmp_path):
+    """`mlcs sitl --no-truth` announces no speed factor, like a real drone: auto takes 1, and the
+    vehicles' TIMESYNC clocks, five times faster, make mlcs fly refuse before arming."""
+    fleet = fleet_factory(3, speed_factor=5.0, extra=["--no-truth"])
+    fleet.zenoh_port = free_tcp_port()
+    cmd = _without_speed_factor(fly_cmd(fleet, tmp_path, "circle-yaw", "--no-mcap"))
+    refused = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert "the vehicles' clocks run at another speed than the fleet's x1" in refused.stderr, refused.stderr
+    assert "give --speed-factor" in refused.stderr
+    for i in range(3):
+        c = MavClient(fleet.api_remote_port(i), sysid=i + 1)
         assert c.armed(timeout=5) is False
         c.close()

@@ -39,6 +39,7 @@ class FleetClock:
         self.given = given
         self.factor = 1.0 if given is None else float(given)
         self.source = "given" if given is not None else "auto: none announced yet"
+        self.announced = False                  # the factor is one the vehicles announced
 
     def resolve(self, announced: Mapping[int, float | None]) -> float:
         """Settle the factor from what each vehicle (sysid → its announced factor, None: nothing
@@ -61,14 +62,18 @@ class FleetClock:
                 f"--speed-factor {self.given:g} was given but the vehicles announce speed factor {theirs:g} "
                 f"(mlcs/sim/<id>/conditions of vehicle {', '.join(map(str, sorted(heard)))}): "
                 f"omit --speed-factor (auto) or give {theirs:g}")
-        self.factor = theirs
+        self.factor, self.announced = theirs, True
         self.source = "announced by the vehicles" if self.given is None else "given, as the vehicles announce"
         return self.factor
 
     def check_rates(self, rates: Mapping[int, float | None]) -> None:
-        """Cross-check on MAVLink itself: each vehicle clock's rate against our wall clock (TIMESYNC,
-        bridge.link.round_trip; None: not measured yet) must be the factor; SpeedFactorRefusal else
-        (e.g. SITL vehicles that announce nothing, flown as real drones at 1)."""
+        """When no vehicle announced a factor: each vehicle clock's rate against our wall clock
+        (TIMESYNC, bridge.link.round_trip; None: not measured yet) must be the factor, else
+        SpeedFactorRefusal (SITL vehicles that announce nothing, flown as real drones at 1). An
+        announced factor is the vehicle's own word: a SITL on a loaded machine may fall behind it
+        for a while, and that is no reason to refuse the flight."""
+        if self.announced:
+            return
         off = {s: r for s, r in rates.items() if r is not None and abs(r / self.factor - 1.0) > RATE_TOLERANCE}
         if off:
             said = ", ".join(f"vehicle {s}: x{r:.2f}" for s, r in sorted(off.items()))
