@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 SPEED ?= 5
 
-.PHONY: demo test test-fast test-slow test-px4 bench clean
+.PHONY: demo test test-fast test-slow test-px4 test-ardupilot bench clean
 
 .venv/stamp: pyproject.toml
 	python3 -m venv .venv
@@ -18,21 +18,26 @@ demo: .venv/stamp
 # `serial` ones alone: their fleets fly against time or accuracy bounds, and two fleets sharing
 # two cores would slow each other down.
 test: test-fast
-	$(PY) -m pytest -q -m "sitl and not serial and not slow and not px4" -n 2
-	$(PY) -m pytest -q -m "sitl and serial and not slow and not px4"
+	$(PY) -m pytest -q -m "sitl and not serial and not slow and not px4 and not ardupilot" -n 2
+	$(PY) -m pytest -q -m "sitl and serial and not slow and not px4 and not ardupilot"
 
 test-fast: .venv/stamp
-	$(PY) -m pytest -q -m "not sitl and not px4" -n 2
+	$(PY) -m pytest -q -m "not sitl and not px4 and not ardupilot" -n 2
 
 # The rest of the crash matrix and the outages (docs/design.md §11): minutes more than the
 # suite's 10 on two cores.
 test-slow: .venv/stamp
-	$(PY) -m pytest -q -m "slow and not px4"
+	$(PY) -m pytest -q -m "slow and not px4 and not ardupilot"
 
 # Against real PX4 SITL with SIH (docs/guide/real-drones.md): PX4_DIR=/path/to/PX4-Autopilot make test-px4.
 # Without PX4_DIR every test says so and is skipped.
 test-px4: .venv/stamp
 	$(PY) -m pytest -q -rs -m px4
+
+# Against real ArduCopter SITL: AP_DIR=/path/to/ardupilot make test-ardupilot (docs/guide/real-drones.md).
+# Without AP_DIR every test says so and is skipped.
+test-ardupilot: .venv/stamp
+	$(PY) -m pytest -q -rs -m ardupilot
 
 # Every benchmark, one after the other, through the runner (`python -m benchmarks --list` says what
 # each measures; fly_vs_sim alone flies 12 real flights). BENCH_CSV=DIR also writes each one's

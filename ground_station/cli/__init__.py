@@ -10,6 +10,7 @@ USAGE = """usage: mlcs COMMAND [options]
 commands:
   sitl      start PX4-compatible SITL vehicles (mlcs sitl --count 3)
   px4-sih   start real PX4 SITL with SIH from a PX4 build (PX4_DIR=… mlcs px4-sih --count 3)
+  ardupilot-sitl  start real ArduCopter SITL from an ArduPilot build (AP_DIR=… mlcs ardupilot-sitl --count 3)
   fly       fly a formation mission over MAVLink (mlcs fly circle-yaw --vehicle URL x3)
   check     pre-flight audit: each vehicle's failsafe parameters and state (mlcs check circle-yaw --vehicle URL x3)
   sim       fly a mission in the in-process simulator (mlcs sim circle-yaw --out DIR)
@@ -34,6 +35,7 @@ commands:
 COMMANDS = {   # subcommand -> (module, function taking argv); imported only when used
     "sitl": ("vehicle_sitl.cli", "main"),
     "px4-sih": ("vehicle_sitl.px4.sih", "main"),
+    "ardupilot-sitl": ("vehicle_sitl.ardupilot.sitl", "main"),
     "fly": ("ground_station.cli.fly", "main"),
     "check": ("ground_station.cli.check", "main"),
     "sim": ("ground_station.cli.sim", "main"),

@@ -268,14 +268,14 @@ class Px4SihFleet:
             for inst in self.instances:
                 if inst.process.poll() is not None:
                     raise Px4SihError(f"PX4 instance {inst.instance} exited ({inst.process.returncode}):\n"
-                                      + _tail(inst.log_text()))
+                                      + log_tail(inst.log_text()))
                 inst.ready = inst.ready or READY_LINE in inst.log_text()
             if all(inst.ready for inst in self.instances):
                 return
             time.sleep(0.2)
         late = [inst for inst in self.instances if not inst.ready]
         raise Px4SihError(f"PX4 instance {late[0].instance} not ready for take-off in {timeout_s:g} s:\n"
-                          + _tail(late[0].log_text()))
+                          + log_tail(late[0].log_text()))
 
     @staticmethod
     def _check_loopback(inst: Px4Instance) -> None:
@@ -318,7 +318,7 @@ def die_with_parent() -> None:
     _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _tail(text: str, lines: int = 15) -> str:
+def log_tail(text: str, lines: int = 15) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
@@ -359,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         while not stop.wait(0.5):
             dead = [inst for inst in fleet.instances if inst.process.poll() is not None]
             if dead:
-                print(f"mlcs px4-sih: PX4 instance {dead[0].instance} exited:\n{_tail(dead[0].log_text())}",
+                print(f"mlcs px4-sih: PX4 instance {dead[0].instance} exited:\n{log_tail(dead[0].log_text())}",
                       file=sys.stderr)
                 return 1
     finally:
