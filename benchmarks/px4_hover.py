@@ -19,7 +19,8 @@ import zenoh
 from benchmarks import common
 from bridge.link.vehicle_link import VehicleLink
 from bridge.zenoh import keys, schemas, sessions
-from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihFleet, name_value, px4_dir
+from vehicle_sitl.peer import name_value
+from vehicle_sitl.px4.sih import NAVIGATION_PARAMS, Px4SihFleet, px4_dir
 from vehicle_sitl.testing.sitl_fleet import free_tcp_port
 
 SETTLE_S = 10.0     # wall s after the take-off command before the hold is measured

@@ -15,7 +15,7 @@ import pytest
 from bridge.mavlink.dialect import mavlink, mavutil
 from bridge.mavlink.frames import geodetic_to_ned
 from vehicle_sitl.ardupilot.sitl import RC_IN_BASE, ArduCopterSitlFleet, ArduPilotSitlError, ap_dir
-from vehicle_sitl.px4.sih import udp_binds
+from vehicle_sitl.peer import udp_binds
 from vehicle_sitl.testing.zenoh_helpers import ROOT
 
 HAVE_AP = bool(os.environ.get("AP_DIR"))

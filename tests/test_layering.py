@@ -94,9 +94,10 @@ ROOMS: dict[str, set[str]] = {
     "vehicle_sitl.cli": {"vehicle_sitl.dynamics", "vehicle_sitl.control", "vehicle_sitl.vehicle",
                          "vehicle_sitl.autopilot", "vehicle_sitl.runner"},
     "vehicle_sitl.__main__": {"vehicle_sitl.cli"},
-    "vehicle_sitl.px4": {"vehicle_sitl.control", "vehicle_sitl.cli"},   # real PX4 SIH as a peer
-    "vehicle_sitl.ardupilot": {"vehicle_sitl.cli", "vehicle_sitl.px4"},  # real ArduCopter SITL as a peer
-    "vehicle_sitl.testing": {"vehicle_sitl.px4"},                # the SITL test fleet: tests and benchmarks only
+    "vehicle_sitl.peer": set(),                                  # what the real-autopilot launchers share
+    "vehicle_sitl.px4": {"vehicle_sitl.control", "vehicle_sitl.cli", "vehicle_sitl.peer"},   # real PX4 SIH as a peer
+    "vehicle_sitl.ardupilot": {"vehicle_sitl.cli", "vehicle_sitl.peer"},  # real ArduCopter SITL as a peer
+    "vehicle_sitl.testing": {"vehicle_sitl.peer"},               # the SITL test fleet: tests and benchmarks only
 }
 
 

@@ -25,8 +25,9 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.mavlink.frames import geodetic_to_ned, ned_to_enu, ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
 from bridge.zenoh import keys, schemas, sessions
+from vehicle_sitl.peer import udp_binds
 from vehicle_sitl.px4 import sih as px4_sih
-from vehicle_sitl.px4.sih import Px4SihError, Px4SihFleet, home_of, px4_dir, udp_binds
+from vehicle_sitl.px4.sih import Px4SihError, Px4SihFleet, home_of, px4_dir
 from vehicle_sitl.px4.sih_relay import truth_from_hil
 from vehicle_sitl.testing.sitl_fleet import MavClient
 

@@ -20,11 +20,9 @@ import argparse
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,17 +31,24 @@ from bridge.mavlink.dialect import mavlink, mavutil
 from bridge.mavlink.frames import ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
 from vehicle_sitl.cli import parse_positions
-from vehicle_sitl.px4.sih import die_with_parent, log_tail, name_value, udp_binds
+from vehicle_sitl.peer import (
+    API_REMOTE_BASE,
+    PeerInstance,
+    die_with_parent,
+    log_tail,
+    name_value,
+    serve,
+    stop_instances,
+    udp_binds,
+)
 
 AP_DIR_ENV = "AP_DIR"
 BINARY = Path("build/sitl/bin/arducopter")
 COPTER_DEFAULTS = Path("Tools/autotest/default_params/copter.parm")
-API_REMOTE_BASE = 14540             # where instance i's MAVLink goes: the ground station listens there
 RC_IN_BASE = 5501                   # ArduPilot's RC-input UDP port, +10 per instance (not MAVLink)
 MAX_INSTANCES = 10
 DEFAULT_SPACING_M = 3.0             # as `mlcs sitl`
 START_TIMEOUT_S = 120.0             # wall s for every instance's pre-arm checks to pass (EKF3 on GPS)
-STOP_TIMEOUT_S = 5.0
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 ASK_EVERY_S = 2.0                   # wall s between asks for SYS_STATUS while it does not come
 SYS_STATUS_INTERVAL_US = 500_000    # 2 Hz, as mlcs fly asks for it
@@ -67,36 +72,6 @@ def ap_dir(explicit: str | os.PathLike | None = None) -> Path:
 
 
 @dataclass
-class ArduCopterInstance:
-    """One running ArduCopter: its instance number (sysid = instance + 1), home and process."""
-
-    instance: int
-    home: tuple[float, float, float]
-    workdir: Path
-    process: subprocess.Popen
-    log_path: Path
-    ready: bool = False
-
-    @property
-    def sysid(self) -> int:
-        return self.instance + 1
-
-    @property
-    def api_port(self) -> int:
-        return API_REMOTE_BASE + self.instance
-
-    @property
-    def vehicle_url(self) -> str:
-        return f"udpin://127.0.0.1:{self.api_port}"
-
-    def log_text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-
-@dataclass
 class ArduCopterSitlFleet:
     """N ArduCopter SITL instances: `start()` launches them and waits until each one's pre-arm
     checks pass, `stop()` ends every process it started and removes their working directories."""
@@ -108,7 +83,7 @@ class ArduCopterSitlFleet:
     positions: list[tuple[float, float]] | None = None     # (east, north) m of each home; else spacing
     speed_factor: float = 1.0
     params: dict[str, str] = field(default_factory=dict)
-    instances: list[ArduCopterInstance] = field(default_factory=list)
+    instances: list[PeerInstance] = field(default_factory=list)
     _base: Path | None = None
 
     def check(self) -> None:
@@ -135,7 +110,7 @@ class ArduCopterSitlFleet:
             raise
         return self
 
-    def _launch(self, i: int) -> ArduCopterInstance:
+    def _launch(self, i: int) -> PeerInstance:
         assert self._base is not None
         workdir = self._base / str(i)
         workdir.mkdir()
@@ -154,7 +129,7 @@ class ArduCopterSitlFleet:
         with open(log_path, "wb") as log:
             proc = subprocess.Popen(cmd, cwd=workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                     start_new_session=True, preexec_fn=die_with_parent)
-        return ArduCopterInstance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
+        return PeerInstance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
 
     @staticmethod
     def _watch_ready(i: int):
@@ -197,7 +172,7 @@ class ArduCopterSitlFleet:
                                      f"{timeout_s:g} s:\n" + log_tail(late[0].log_text()))
 
     @staticmethod
-    def _check_loopback(inst: ArduCopterInstance) -> None:
+    def _check_loopback(inst: PeerInstance) -> None:
         rc_in = RC_IN_BASE + 10 * inst.instance
         outside = [(a, p) for a, p in udp_binds(inst.process.pid) if not a.startswith("127.") and p != rc_in]
         if outside:
@@ -207,16 +182,7 @@ class ArduCopterSitlFleet:
     def stop(self) -> None:
         """SIGTERM each process group started, SIGKILL what is left after STOP_TIMEOUT_S, remove the
         working directories. Safe to call twice."""
-        for inst in self.instances:
-            if inst.process.poll() is None:
-                os.killpg(inst.process.pid, signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for inst in self.instances:
-            try:
-                inst.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.killpg(inst.process.pid, signal.SIGKILL)
-                inst.process.wait()
+        stop_instances(self.instances)
         if self._base is not None:
             shutil.rmtree(self._base, ignore_errors=True)
             self._base = None
@@ -248,17 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ArduPilotSitlError, ValueError) as e:
         print(f"mlcs ardupilot-sitl: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    print(" ".join(f"--vehicle {inst.vehicle_url}" for inst in fleet.instances), flush=True)
     try:
-        while not stop.wait(0.5):
-            dead = [inst for inst in fleet.instances if inst.process.poll() is not None]
-            if dead:
-                print(f"mlcs ardupilot-sitl: instance {dead[0].instance} exited:\n{log_tail(dead[0].log_text())}",
-                      file=sys.stderr)
-                return 1
+        return serve("mlcs ardupilot-sitl", "ArduCopter", fleet.instances)
     finally:
         fleet.stop()
-    return 0

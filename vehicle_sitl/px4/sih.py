@@ -18,16 +18,13 @@ the relay makes of the same truth (EKF2 on external vision only: NAVIGATION_PARA
 from __future__ import annotations
 
 import argparse
-import ctypes
 import math
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,13 +35,13 @@ from bridge.mavlink.frames import ned_to_geodetic
 from bridge.mavlink.px4 import SITL_HOME
 from vehicle_sitl.cli import parse_positions
 from vehicle_sitl.control.sensors import PRESETS
+from vehicle_sitl.peer import PeerInstance, die_with_parent, log_tail, name_value, serve, stop_instances, udp_binds
 from vehicle_sitl.px4.sih_relay import SIH_LINK_BASE, SihRelay
 
 PX4_DIR_ENV = "PX4_DIR"
 BINARY = Path("build/px4_sitl_default/bin/px4")
 ETC = Path("build/px4_sitl_default/etc")
 AIRFRAME = "10040"                  # sihsim_quadx
-API_REMOTE_BASE = 14540             # where an instance's API/offboard link sends (the ground station)
 API_LOCAL_BASE = 14580
 GCS_LOCAL_BASE = 18570
 LOCAL_PORT_BASES = (API_LOCAL_BASE, GCS_LOCAL_BASE, 14280, 13030, SIH_LINK_BASE)   # px4-rc.mavlink's binds
@@ -72,9 +69,6 @@ NAVIGATION_PARAMS = {
 # it from this variable, so a run can show how much of a result is SIH's IMU (benchmarks.px4_hover).
 IMU_NOISE_ENV = "MLCS_SIH_IMU_NOISE_SCALE"
 START_TIMEOUT_S = 60.0
-PR_SET_PDEATHSIG = 1
-_LIBC = ctypes.CDLL(None, use_errno=True)
-STOP_TIMEOUT_S = 5.0
 
 
 class Px4SihError(RuntimeError):
@@ -110,74 +104,10 @@ def _udp_port_taken(port: int) -> bool:
     return False
 
 
-def _socket_inodes(pid: int) -> set[str]:
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    return inodes
-
-
-def udp_binds(pid: int) -> list[tuple[str, int]]:
-    """The (address, port) of every IPv4/IPv6 UDP socket process `pid` holds, from /proc."""
-    inodes = _socket_inodes(pid)
-    binds = []
-    for table in ("udp", "udp6"):
-        try:
-            lines = Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            cols = line.split()
-            if cols[9] in inodes:
-                addr_hex, port_hex = cols[1].split(":")
-                if table == "udp":
-                    addr = socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr_hex)[::-1])
-                else:
-                    addr = "ipv6:" + addr_hex
-                binds.append((addr, int(port_hex, 16)))
-    return binds
-
-
 def home_of(home: tuple[float, float, float], east: float, north: float) -> tuple[float, float, float]:
     """The geodetic point `east`, `north` m from `home`, rounded to float32 as SIH's SIH_LOC_LAT0/
     LON0/H0 parameters hold it, so that truth's origin is SIH's exactly."""
     return tuple(float(np.float32(v)) for v in ned_to_geodetic(north, east, 0.0, *home))
-
-
-@dataclass
-class Px4Instance:
-    """One running PX4: its instance number (sysid = instance + 1), home and process."""
-
-    instance: int
-    home: tuple[float, float, float]
-    workdir: Path
-    process: subprocess.Popen
-    log_path: Path
-    ready: bool = False
-
-    @property
-    def sysid(self) -> int:
-        return self.instance + 1
-
-    @property
-    def api_port(self) -> int:
-        """The port this instance's API link sends to: the ground station listens here."""
-        return API_REMOTE_BASE + self.instance
-
-    @property
-    def vehicle_url(self) -> str:
-        return f"udpin://127.0.0.1:{self.api_port}"
-
-    def log_text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
 
 
 @dataclass
@@ -196,7 +126,7 @@ class Px4SihFleet:
     truth: bool = False
     navigation: str = "gps"                 # NAVIGATION_PARAMS: SIH's GPS, or mocap from SIH's truth
     imu_noise_scale: float = 1.0            # SIH's IMU noise × this (IMU_NOISE_ENV; needs the patched build)
-    instances: list[Px4Instance] = field(default_factory=list)
+    instances: list[PeerInstance] = field(default_factory=list)
     _base: Path | None = None
     _relay: SihRelay | None = None
 
@@ -241,7 +171,7 @@ class Px4SihFleet:
             raise
         return self
 
-    def _launch(self, i: int) -> Px4Instance:
+    def _launch(self, i: int) -> PeerInstance:
         assert self._base is not None
         workdir = self._base / str(i)
         workdir.mkdir()
@@ -260,7 +190,7 @@ class Px4SihFleet:
             proc = subprocess.Popen([str(self.root / BINARY), "-i", str(i), "-d", str(self.root / ETC)],
                                     cwd=workdir, env=env, stdin=subprocess.DEVNULL, stdout=log,
                                     stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent)
-        return Px4Instance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
+        return PeerInstance(instance=i, home=home, workdir=workdir, process=proc, log_path=log_path)
 
     def _wait_ready(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -278,7 +208,7 @@ class Px4SihFleet:
                           + log_tail(late[0].log_text()))
 
     @staticmethod
-    def _check_loopback(inst: Px4Instance) -> None:
+    def _check_loopback(inst: PeerInstance) -> None:
         outside = [(a, p) for a, p in udp_binds(inst.process.pid) if not a.startswith("127.")]
         if outside:
             raise Px4SihError(f"PX4 instance {inst.instance} binds {outside[0][0]}:{outside[0][1]}, not loopback: "
@@ -290,16 +220,7 @@ class Px4SihFleet:
         if self._relay is not None:
             self._relay.close()
             self._relay = None
-        for inst in self.instances:
-            if inst.process.poll() is None:
-                os.killpg(inst.process.pid, signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for inst in self.instances:
-            try:
-                inst.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.killpg(inst.process.pid, signal.SIGKILL)
-                inst.process.wait()
+        stop_instances(self.instances)
         if self._base is not None:
             shutil.rmtree(self._base, ignore_errors=True)
             self._base = None
@@ -309,17 +230,6 @@ class Px4SihFleet:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-def die_with_parent() -> None:
-    """preexec_fn: the child gets SIGTERM when the process that started it dies, however it dies
-    (its own session keeps it out of reach of a terminal's Ctrl-C, so nothing else would stop
-    it). libc is loaded at import: nothing is loaded between fork and exec."""
-    _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-def log_tail(text: str, lines: int = 15) -> str:
-    return "\n".join(text.splitlines()[-lines:])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -351,24 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     except (Px4SihError, ValueError) as e:
         print(f"mlcs px4-sih: {e}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    print(" ".join(f"--vehicle {inst.vehicle_url}" for inst in fleet.instances), flush=True)
     try:
-        while not stop.wait(0.5):
-            dead = [inst for inst in fleet.instances if inst.process.poll() is not None]
-            if dead:
-                print(f"mlcs px4-sih: PX4 instance {dead[0].instance} exited:\n{log_tail(dead[0].log_text())}",
-                      file=sys.stderr)
-                return 1
+        return serve("mlcs px4-sih", "PX4", fleet.instances)
     finally:
         fleet.stop()
-    return 0
 
-
-def name_value(text: str) -> tuple[str, str]:
-    name, sep, value = text.partition("=")
-    if not sep or not name.isidentifier() or not value:
-        raise ValueError(f"--param {text!r}: expected NAME=VALUE")
-    return name.upper(), value

@@ -17,7 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
-from vehicle_sitl.px4.sih import die_with_parent  # noqa: E402
+from vehicle_sitl.peer import die_with_parent  # noqa: E402
 
 HOST = "127.0.0.1"
 LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
