@@ -8,7 +8,7 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from test_fly import fleet3, fly_cmd, free_tcp_port  # noqa: F401 - fleet3: a fixture
+from test_fly import _fleet3, fly_cmd, free_tcp_port
 
 from ground_station.fleets.mavlink.clock import FleetClock, SpeedFactorRefusal
 from vehicle_sitl.testing.sitl_fleet import MavClient
@@ -45,15 +45,18 @@ def test_clock_settles_on_what_the_vehicles_announce():
 
 
 @pytest.mark.sitl
-def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at(fleet3, tmp_path):  # noqa: F811
-    assert fleet3.speed_factor == 5.0
-    cmd = _without_speed_factor(fly_cmd(fleet3, tmp_path, "circle-yaw", "--no-mcap"))
-    refused = subprocess.run(cmd + ["--speed-factor", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+@pytest.mark.parametrize("theirs, given", [(5.0, 1.0), (1.0, 5.0)])     # a SITL fleet at x5, and at x1 as drones fly
+def test_fly_refuses_a_speed_factor_the_vehicles_do_not_run_at(fleet_factory, tmp_path, theirs, given):
+    fleet = _fleet3(fleet_factory, theirs)
+    cmd = _without_speed_factor(fly_cmd(fleet, tmp_path, "circle-yaw", "--no-mcap"))
+    refused = subprocess.run(cmd + ["--speed-factor", f"{given:g}"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=120)
     assert refused.returncode == 2, refused.stdout + refused.stderr
     assert "refused before anything was armed" in refused.stderr
-    assert "--speed-factor 1 was given but the vehicles announce speed factor 5" in refused.stderr, refused.stderr
+    assert (f"--speed-factor {given:g} was given but the vehicles announce speed factor {theirs:g}"
+            in refused.stderr), refused.stderr
     for i in range(3):
-        c = MavClient(fleet3.api_remote_port(i), sysid=i + 1)
+        c = MavClient(fleet.api_remote_port(i), sysid=i + 1)
         assert c.armed(timeout=5) is False
         c.close()
 
